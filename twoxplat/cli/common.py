@@ -1,0 +1,58 @@
+"""Options every subcommand shares and the wrapper that turns errors into exit codes.
+
+The CLI only parses arguments: each command builds a small config and calls one ``twoxplat.pipeline`` stage.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import traceback
+from typing import Annotated, Any, Callable
+
+import typer
+
+from twoxplat import console
+from twoxplat.errors import EXIT_INTERNAL, EXIT_OUT_OF_MEMORY, TwoxplatError
+from twoxplat.runtime import seed_everything
+
+Seed = Annotated[int, typer.Option("--seed", help="Random seed; the same seed gives the same outputs on CPU.")]
+Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace existing outputs (otherwise refuse).")]
+Device = Annotated[str, typer.Option("--device", help="auto | cpu | cuda | cuda:N.")]
+Debug = Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors.")]
+Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors on stderr.")]
+Json = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")]
+
+
+def execute(fn: Callable[..., Any], *, seed: int, debug: bool, quiet: bool, **kwargs: Any) -> Any:
+    """Seed, run ``fn(**kwargs)``, and map failures to a one-line message and a documented exit code."""
+    console.set_quiet(quiet)
+    seed_everything(seed)
+    try:
+        return fn(**kwargs)
+    except TwoxplatError as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"2xplat: error: {exc}", file=sys.stderr)
+        raise typer.Exit(exc.exit_code) from None
+    except MemoryError:
+        if debug:
+            traceback.print_exc()
+        print("2xplat: error: out of memory (try fewer views, a lower resolution or --device cuda)", file=sys.stderr)
+        raise typer.Exit(EXIT_OUT_OF_MEMORY) from None
+    except KeyboardInterrupt:
+        print("2xplat: interrupted", file=sys.stderr)
+        raise typer.Exit(130) from None
+    except Exception as exc:  # noqa: BLE001 - the last line of defence of a CLI
+        if debug:
+            traceback.print_exc()
+        else:
+            print(f"2xplat: internal error: {type(exc).__name__}: {exc} (rerun with --debug for a traceback)",
+                  file=sys.stderr)
+        raise typer.Exit(EXIT_INTERNAL) from None
+
+
+def print_json(data: Any) -> None:
+    """Machine-readable result on stdout."""
+    json.dump(data, sys.stdout, indent=2, sort_keys=False, default=str)
+    sys.stdout.write("\n")

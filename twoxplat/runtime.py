@@ -1,0 +1,31 @@
+"""Seeds, devices and thread settings shared by every stage."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import torch
+
+from twoxplat.errors import UsageError
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    """Seed Python, numpy and torch; return a CPU generator for explicit sampling."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    return torch.Generator().manual_seed(seed)
+
+
+def resolve_device(device: str = "auto") -> torch.device:
+    """``auto`` -> CUDA when available, else CPU; ``cpu``; ``cuda`` or ``cuda:N`` (must exist)."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cpu":
+        return torch.device("cpu")
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise UsageError(f"--device {device}: no CUDA device is available (use --device cpu)")
+        return torch.device(device)
+    raise UsageError(f"--device {device}: expected auto, cpu, cuda or cuda:N")
