@@ -1,0 +1,80 @@
+"""The command line: subcommands, shared options, exit codes and error formatting."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+import typer
+
+from twoxplat.cli.common import Debug, execute
+from twoxplat.cli.main import app
+from twoxplat.errors import EXIT_NOT_AVAILABLE
+
+runner = CliRunner()
+SUBCOMMANDS = ("poses", "splat", "refine", "render", "eval", "finetune", "run", "convert")
+
+
+def test_help_lists_every_subcommand():
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for name in SUBCOMMANDS:
+        assert name in result.output
+
+
+@pytest.mark.parametrize("name", SUBCOMMANDS)
+def test_every_subcommand_documents_the_shared_options(name):
+    result = runner.invoke(app, [name, "--help"], terminal_width=200)
+    assert result.exit_code == 0
+    for option in ("--seed", "--overwrite", "--device", "--debug", "--quiet"):
+        assert option in result.output, (name, option)
+
+
+def test_console_script_runs():
+    out = subprocess.run([sys.executable, "-m", "twoxplat.cli.main", "--version"], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.startswith("2xplat ")
+
+
+def _app_raising(exc: BaseException):
+    def boom() -> None:
+        raise exc
+
+    mini = typer.Typer()
+
+    @mini.command()
+    def cmd(debug: Debug = False) -> None:
+        execute(boom, seed=0, debug=debug, quiet=True)
+
+    return mini
+
+
+@pytest.mark.parametrize(
+    "exc,code",
+    [
+        ("NotAvailableError", EXIT_NOT_AVAILABLE),
+        ("BadInputError", 3),
+        ("OutputExistsError", 4),
+        ("MissingWeightsError", 5),
+        ("ReconstructionError", 8),
+    ],
+)
+def test_errors_map_to_documented_exit_codes_with_one_line(exc, code):
+    from twoxplat import errors
+
+    result = CliRunner().invoke(_app_raising(getattr(errors, exc)("some/file.ply: problem")), [])
+    assert result.exit_code == code
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert lines == ["2xplat: error: some/file.ply: problem"]
+
+
+def test_unexpected_errors_are_internal_and_debug_shows_the_traceback():
+    app_ = _app_raising(RuntimeError("kaput"))
+    plain = CliRunner().invoke(app_, [])
+    assert plain.exit_code == 1 and "Traceback" not in plain.output and "--debug" in plain.output
+    debug = CliRunner().invoke(app_, ["--debug"])
+    assert debug.exit_code == 1 and "Traceback" in debug.output
+    oom = CliRunner().invoke(_app_raising(MemoryError()), [])
+    assert oom.exit_code == 6
