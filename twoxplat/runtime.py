@@ -3,23 +3,31 @@
 from __future__ import annotations
 
 import random
-
-import numpy as np
-import torch
+from typing import TYPE_CHECKING
 
 from twoxplat.errors import UsageError
 
+if TYPE_CHECKING:
+    import torch
 
-def seed_everything(seed: int) -> torch.Generator:
+# torch and numpy are imported inside the functions so that `2xplat --help` starts fast.
+
+
+def seed_everything(seed: int) -> "torch.Generator":
     """Seed Python, numpy and torch; return a CPU generator for explicit sampling."""
+    import numpy as np
+    import torch
+
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
     return torch.Generator().manual_seed(seed)
 
 
-def resolve_device(device: str = "auto") -> torch.device:
+def resolve_device(device: str = "auto") -> "torch.device":
     """``auto`` -> CUDA when available, else CPU; ``cpu``; ``cuda`` or ``cuda:N`` (must exist)."""
+    import torch
+
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device == "cpu":
