@@ -58,8 +58,10 @@ def find_model_dir(path: str | Path) -> Path:
 def _pinhole_K(cam: pycolmap.Camera, model_dir: Path, image_name: str) -> np.ndarray:
     name = cam.model.name
     if name not in PINHOLE_MODELS:
+        # Name the file pycolmap read the camera from (it prefers .bin over .txt).
+        cameras_file = model_dir / ("cameras.bin" if (model_dir / "cameras.bin").exists() else "cameras.txt")
         raise bad_input(
-            model_dir,
+            cameras_file,
             f"camera {cam.camera_id} of image {image_name!r} is {name}; only PINHOLE and SIMPLE_PINHOLE are "
             "supported (undistort first, e.g. `colmap image_undistorter`)",
         )

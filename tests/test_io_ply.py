@@ -1,0 +1,223 @@
+"""INRIA-layout Gaussian PLY: exact layout, lossless round trip, files from other tools, clear errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from plyfile import PlyData, PlyElement
+
+from twoxplat.errors import BadInputError, OutputExistsError, ReconstructionError
+from twoxplat.gaussians import SH_C0, Gaussians
+from twoxplat.io.ply import read_ply, write_ply
+
+STANDARD = (
+    ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+    + [f"f_rest_{i}" for i in range(45)]
+    + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+)
+
+
+def _gaussians(n=7, degree=1, opacity_sh=True, seed=0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+
+    def r(*shape):
+        return torch.randn(*shape, generator=g, dtype=dtype)
+
+    a = r(n, 9) if opacity_sh else None
+    return Gaussians(
+        means=r(n, 3), quats=r(n, 4), log_scales=r(n, 3) - 4,
+        opacity_logits=SH_C0 * a[:, 0] if opacity_sh else r(n),
+        sh=r(n, (degree + 1) ** 2, 3), opacity_sh=a,
+        metadata={"producer": "test", "context_views": ["a.png", "b.png"], "seed": 3, "scale": 0.1 + 0.2},
+    )
+
+
+def _header(path):
+    raw = path.read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    return raw[:end].decode("ascii").splitlines(), len(raw) - end
+
+
+def _assert_same(a: Gaussians, b: Gaussians):
+    for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert (a.opacity_sh is None) == (b.opacity_sh is None)
+    if a.opacity_sh is not None:
+        assert torch.equal(a.opacity_sh, b.opacity_sh)
+    assert a.metadata == b.metadata
+
+
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+@pytest.mark.parametrize("opacity_sh", [False, True])
+@pytest.mark.parametrize("layout", ["inria", "compact"])
+def test_round_trip_bit_exact(tmp_path, degree, opacity_sh, layout):
+    g = _gaussians(degree=degree, opacity_sh=opacity_sh)
+    back = read_ply(write_ply(tmp_path / "g.ply", g, layout=layout))
+    assert back.sh_degree == degree
+    _assert_same(g, back)
+
+
+@pytest.mark.parametrize("layout", ["inria", "compact"])
+def test_empty_round_trip(tmp_path, layout):
+    g = _gaussians(n=0, degree=0, opacity_sh=False)
+    back = read_ply(write_ply(tmp_path / "g.ply", g, layout=layout))
+    assert len(back) == 0 and back.sh.shape == (0, 1, 3)
+
+
+def test_inria_header_and_size(tmp_path):
+    n = 11
+    lines, body = _header(write_ply(tmp_path / "g.ply", _gaussians(n=n, opacity_sh=False)))
+    assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
+    assert f"element vertex {n}" in lines and sum(line.startswith("element") for line in lines) == 1
+    props = [line.split() for line in lines if line.startswith("property")]
+    assert all(p[1] == "float" for p in props)
+    assert [p[2] for p in props] == STANDARD and len(STANDARD) == 62
+    assert body == n * 62 * 4  # 248 bytes per splat
+
+
+def test_opacity_sh_after_standard_and_compact_layout(tmp_path):
+    lines, body = _header(write_ply(tmp_path / "v.ply", _gaussians(n=4, degree=1)))
+    names = [line.split()[2] for line in lines if line.startswith("property")]
+    assert names == STANDARD + [f"opacity_sh_{i}" for i in range(9)] and body == 4 * 71 * 4
+    lines, body = _header(write_ply(tmp_path / "c.ply", _gaussians(n=4, degree=1, opacity_sh=False), layout="compact"))
+    names = [line.split()[2] for line in lines if line.startswith("property")]
+    assert names == STANDARD[:9] + [f"f_rest_{i}" for i in range(9)] + STANDARD[-8:] and body == 4 * 26 * 4
+
+
+def test_values_channel_major_padded_as_inria_reads_them(tmp_path):
+    g = _gaussians(n=5, degree=1)
+    path = write_ply(tmp_path / "g.ply", g)
+    v = PlyData.read(str(path))["vertex"].data
+    # INRIA's loader: f_rest sorted by suffix, reshaped (N, 3, 15) -> coefficient k of channel c at [c, k-1].
+    rest = np.stack([v[f"f_rest_{i}"] for i in range(45)], 1).reshape(5, 3, 15)
+    expected = torch.zeros(5, 16, 3)
+    expected[:, :4] = g.sh
+    assert np.array_equal(rest, expected[:, 1:].permute(0, 2, 1).numpy())
+    assert np.array_equal(np.stack([v[f"f_dc_{i}"] for i in range(3)], 1), g.sh[:, 0].numpy())
+    assert np.all(np.stack([v[k] for k in ("nx", "ny", "nz")]) == 0)
+    assert np.array_equal(v["opacity"], g.opacity_logits.numpy())
+    assert np.array_equal(np.stack([v[f"rot_{i}"] for i in range(4)], 1), g.quats.numpy())  # wxyz
+    assert np.array_equal(np.stack([v[f"scale_{i}"] for i in range(3)], 1), g.log_scales.numpy())
+
+
+def test_trimesh_and_plyfile_read_it(tmp_path):
+    g = _gaussians(n=6, degree=3)
+    path = write_ply(tmp_path / "g.ply", g)
+    mesh = trimesh.load(path, process=False)
+    assert len(mesh.vertices) == 6 and np.allclose(mesh.vertices, g.means.numpy())
+    raw = mesh.metadata["_ply_raw"]["vertex"]["data"]
+    assert list(raw.dtype.names[:62]) == STANDARD
+    ply = PlyData.read(str(path))
+    assert ply["vertex"].count == 6 and ply.byte_order == "<"
+
+
+def test_float64_input_is_stored_as_float32(tmp_path):
+    g = _gaussians(degree=2, dtype=torch.float64)
+    back = read_ply(write_ply(tmp_path / "g.ply", g))
+    assert back.means.dtype == torch.float32 and torch.equal(back.sh, g.sh.float())
+
+
+def _foreign_ply(path, columns: dict[str, np.ndarray], dtype="<f4", comments=()):
+    n = len(next(iter(columns.values())))
+    data = np.empty(n, dtype=[(k, dtype) for k in columns])
+    for k, col in columns.items():
+        data[k] = col
+    PlyData([PlyElement.describe(data, "vertex")], byte_order="<", comments=list(comments)).write(str(path))
+    return path
+
+
+def _gsplat_columns(g: Gaussians, n_rest_coeffs: int):
+    n = len(g)
+    sh = torch.zeros(n, n_rest_coeffs + 1, 3)
+    sh[:, : g.sh.shape[1]] = g.sh
+    rest = sh[:, 1:].permute(0, 2, 1).reshape(n, -1).numpy()
+    cols = {f"f_rest_{i}": rest[:, i] for i in range(rest.shape[1])}
+    cols.update({f"rot_{i}": g.quats[:, i].numpy() for i in range(4)})
+    cols.update({f"scale_{i}": g.log_scales[:, i].numpy() for i in range(3)})
+    cols["opacity"] = g.opacity_logits.numpy()
+    cols.update({f"f_dc_{i}": g.sh[:, 0, i].numpy() for i in range(3)})
+    cols.update({k: g.means[:, i].numpy() for i, k in enumerate("xyz")})
+    return cols
+
+
+def test_reads_gsplat_59_float_export_in_any_order(tmp_path):
+    g = _gaussians(n=5, degree=3, opacity_sh=False)
+    cols = _gsplat_columns(g, 15)  # no normals, unusual property order (rest, rot, scale, opacity, dc, xyz)
+    cols = dict(sorted(cols.items(), key=lambda kv: -len(kv[0])))  # shuffle numbered names too
+    back = read_ply(_foreign_ply(tmp_path / "gsplat.ply", cols))
+    assert len(cols) == 59 and back.sh_degree == 3 and back.metadata == {}
+    _assert_same(Gaussians(g.means, g.quats, g.log_scales, g.opacity_logits, g.sh), back)
+
+
+def test_foreign_zero_padded_stays_degree_3_and_double_props(tmp_path):
+    g = _gaussians(n=4, degree=1, opacity_sh=False)
+    back = read_ply(_foreign_ply(tmp_path / "padded.ply", _gsplat_columns(g, 15)))
+    assert back.sh_degree == 3 and torch.equal(back.sh[:, :4], g.sh) and torch.all(back.sh[:, 4:] == 0)
+    back = read_ply(_foreign_ply(tmp_path / "d1.ply", _gsplat_columns(g, 3), dtype="<f8"))
+    assert back.sh_degree == 1 and back.sh.dtype == torch.float32 and torch.equal(back.sh, g.sh)
+
+
+def test_nonfinite_rows_rejected_or_dropped(tmp_path, capsys):
+    g = _gaussians(n=6)
+    g.means[1, 0] = float("nan")
+    g.sh[4, 2, 1] = float("inf")
+    with pytest.raises(ReconstructionError, match="2 of 6 Gaussians have NaN/Inf"):
+        write_ply(tmp_path / "g.ply", g)
+    assert not (tmp_path / "g.ply").exists()
+    back = read_ply(write_ply(tmp_path / "g.ply", g, drop_nonfinite=True))
+    assert "dropped 2 of 6" in capsys.readouterr().err
+    keep = torch.tensor([True, False, True, True, False, True])
+    _assert_same(g.subset(keep), back)
+
+
+def test_overwrite_and_metadata_errors(tmp_path):
+    g = _gaussians(n=2)
+    path = write_ply(tmp_path / "g.ply", g)
+    with pytest.raises(OutputExistsError):
+        write_ply(path, g)
+    write_ply(path, g, overwrite=True)
+    g.metadata["bad"] = object()
+    with pytest.raises(ValueError, match="not JSON-serialisable"):
+        write_ply(tmp_path / "m.ply", g)
+    with pytest.raises(ValueError, match="layout"):
+        write_ply(tmp_path / "l.ply", _gaussians(n=2), layout="supersplat")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.ply"]
+
+
+def test_read_errors_are_one_line_and_name_the_file(tmp_path):
+    cases = {}
+    cases["missing.ply"] = "PLY file not found"
+    (tmp_path / "text.ply").write_text("hello, I am not a ply\n")
+    cases["text.ply"] = "not a readable PLY file"
+    pts = {k: np.arange(3, dtype=np.float32) for k in ("x", "y", "z", "red", "green", "blue")}
+    _foreign_ply(tmp_path / "points.ply", pts)
+    cases["points.ply"] = "missing properties f_dc_0 f_dc_1 f_dc_2 opacity"
+    face = np.zeros(2, dtype=[("a", "<f4")])
+    PlyData([PlyElement.describe(face, "face")]).write(str(tmp_path / "face.ply"))
+    cases["face.ply"] = r"no 'vertex' element \(found: face\)"
+    chunk = np.zeros(1, dtype=[("min_x", "<f4")])
+    PlyData([PlyElement.describe(chunk, "chunk"), PlyElement.describe(face, "vertex")]).write(
+        str(tmp_path / "compressed.ply")
+    )
+    cases["compressed.ply"] = "compressed splat PLY"
+    cols = _gsplat_columns(_gaussians(n=2, opacity_sh=False), 3)
+    del cols["f_rest_8"]
+    _foreign_ply(tmp_path / "rest8.ply", cols)
+    cases["rest8.ply"] = "8 f_rest properties"
+    del cols["f_rest_2"]
+    _foreign_ply(tmp_path / "gap.ply", cols)
+    cases["gap.ply"] = r"f_rest_\* properties are not numbered"
+    good = _gsplat_columns(_gaussians(n=2, opacity_sh=False), 3)
+    _foreign_ply(tmp_path / "meta.ply", good, comments=["2xplat metadata {not json"])
+    cases["meta.ply"] = "malformed '2xplat metadata' header comment"
+    _foreign_ply(tmp_path / "deg.ply", good, comments=["2xplat sh_degree 3"])
+    cases["deg.ply"] = "header says SH degree 3 but only 9 f_rest"
+    truncated = write_ply(tmp_path / "trunc.ply", _gaussians(n=50))
+    truncated.write_bytes(truncated.read_bytes()[:-100])
+    cases["trunc.ply"] = "not a readable PLY file"
+    for name, message in cases.items():
+        with pytest.raises(BadInputError, match=message) as exc:
+            read_ply(tmp_path / name)
+        assert str(exc.value).startswith(str(tmp_path / name)) and "\n" not in str(exc.value), name

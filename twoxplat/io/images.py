@@ -1,0 +1,392 @@
+"""Image folders: listing, decoding, writing, and the paper's resize-and-crop preprocessing.
+
+Decoding conventions (the same for every stage):
+
+* Pixels are returned as float32 ``[H, W, 3]`` RGB in ``[0, 1]``, in the **stored pixel grid**: the EXIF
+  orientation tag is *not* applied, exactly like COLMAP, whose intrinsics refer to the raw grid (a warning says so
+  once per process when a non-identity orientation is seen).
+* Grayscale is replicated to three channels; palettes are expanded; alpha is composited on a **white** background
+  (NeRF convention), taking straight (PNG) or premultiplied (TIFF ``RGBa``/``La``, EXR) alpha into account.
+* 8-bit files are decoded with Pillow, the library the official 2Xplat loader uses, so 8-bit pixels are identical
+  to the official pipeline's. Files with more than 8 bits per channel, float files and EXR/HDR are decoded with
+  OpenImageIO, because Pillow silently truncates 16-bit RGB(A) PNGs to their high byte.
+
+Preprocessing (REFERENCE §2.5, conformance quirk 14) lives in :func:`plan_resize_crop` / :func:`resize_crop` only.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import OpenImageIO as oiio
+import torch
+from PIL import Image, UnidentifiedImageError
+from torch import Tensor
+
+from twoxplat.cameras import Cameras, scale_intrinsics
+from twoxplat.console import log, track, warn
+from twoxplat.errors import bad_input
+from twoxplat.io.atomic import atomic_path
+
+#: Extensions that list_images treats as images (case-insensitive).
+IMAGE_EXTENSIONS = frozenset(
+    {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".jp2", ".ppm", ".pgm", ".exr", ".hdr"}
+)
+#: Formats Pillow cannot decode; these always go through OpenImageIO.
+_OIIO_ONLY = frozenset({".exr", ".hdr"})
+_EXIF_ORIENTATION = 0x0112
+_PIL_ERRORS = (OSError, UnidentifiedImageError, SyntaxError, ValueError, Image.DecompressionBombError)
+_state = {"orientation_warned": False}
+
+
+# ------------------------------------------------------------------------------------------------- listing
+def list_images(folder: str | os.PathLike) -> list[str]:
+    """Image names under ``folder`` (recursive), as sorted POSIX paths relative to it (COLMAP ``NAME``).
+
+    Files are kept when their extension is in :data:`IMAGE_EXTENSIONS` and their header decodes; other files are
+    skipped and reported in one log line (hidden files and folders are ignored silently). A file that has an image
+    extension but does not decode raises :class:`BadInputError` naming it: a corrupt input should not silently
+    shrink the view set. Pixel data is fully decoded only by :func:`load_image`.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        raise bad_input(folder, "image folder not found")
+    if not folder.is_dir():
+        raise bad_input(folder, "expected a folder of images, got a file")
+    names, skipped = [], []
+    for root, dirs, files in os.walk(folder):
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        for f in files:
+            if f.startswith("."):
+                continue
+            rel = (Path(root) / f).relative_to(folder).as_posix()
+            if Path(f).suffix.lower() in IMAGE_EXTENSIONS:
+                _check_decodable(folder / rel)
+                names.append(rel)
+            else:
+                skipped.append(rel)
+    if skipped:
+        shown = ", ".join(sorted(skipped)[:5]) + (", ..." if len(skipped) > 5 else "")
+        log(f"{folder}: skipped {len(skipped)} non-image file(s): {shown}")
+    if not names:
+        raise bad_input(folder, f"no images found (extensions: {', '.join(sorted(IMAGE_EXTENSIONS))})")
+    return sorted(names)
+
+
+def _check_decodable(path: Path) -> None:
+    if path.suffix.lower() in _OIIO_ONLY:
+        inp = oiio.ImageInput.open(str(path))
+        if inp is None:
+            raise bad_input(path, f"corrupt or unreadable image ({_oiio_error()})")
+        inp.close()
+        return
+    try:
+        with Image.open(path) as im:
+            im.verify()
+    except _PIL_ERRORS as exc:
+        raise bad_input(path, f"corrupt or unreadable image ({_one_line(exc)})") from None
+
+
+# ------------------------------------------------------------------------------------------------ decoding
+def load_image(path: str | os.PathLike) -> np.ndarray:
+    """Decode one image to float32 ``[H, W, 3]`` RGB in ``[0, 1]`` (conventions in the module docstring).
+
+    Raises :class:`BadInputError` naming the file when it is missing or cannot be decoded.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise bad_input(path, "image file not found")
+    if path.suffix.lower() in _OIIO_ONLY or _stored_bits_above_8(path):
+        return _load_oiio(path)
+    try:
+        with Image.open(path) as im:
+            im.load()
+            _note_orientation(path, im.getexif().get(_EXIF_ORIENTATION, 1))
+            return _pil_to_rgb(im)
+    except _PIL_ERRORS as exc:
+        raise bad_input(path, f"cannot decode image ({_one_line(exc)})") from None
+
+
+def _stored_bits_above_8(path: Path) -> bool:
+    """True when the file stores more than 8 bits per channel (JPEGs are taken as 8-bit without a probe)."""
+    if path.suffix.lower() in (".jpg", ".jpeg"):
+        return False
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:  # let Pillow report the problem (or decode a format OpenImageIO lacks)
+        oiio.geterror()
+        return False
+    fmt = inp.spec().format
+    inp.close()
+    return fmt not in (oiio.UINT8, oiio.INT8)
+
+
+def _pil_to_rgb(im: Image.Image) -> np.ndarray:
+    mode = im.mode
+    if mode.startswith("I") or mode == "F":  # more than 8 bits: such files take the OpenImageIO route
+        raise ValueError(f"unexpected {mode} pixels")
+    if mode == "P":
+        im = im.convert("RGBA" if "transparency" in im.info else "RGB")
+    elif mode == "PA":
+        im = im.convert("RGBA")
+    elif mode == "1":
+        im = im.convert("L")
+    elif mode not in ("RGB", "RGBA", "RGBa", "L", "LA", "La"):
+        im = im.convert("RGB")  # CMYK, YCbCr, LAB, HSV, ...
+    arr = np.asarray(im, dtype=np.float32) / 255.0
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    return _to_rgb(arr, premultiplied=im.mode in ("RGBa", "La"))
+
+
+def _load_oiio(path: Path) -> np.ndarray:
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise bad_input(path, f"cannot decode image ({_oiio_error()})")
+    try:
+        spec = inp.spec()
+        _note_orientation(path, spec.get_int_attribute("Orientation", 1))
+        arr = inp.read_image(0, 0, 0, min(spec.nchannels, 4), oiio.FLOAT)
+        if arr is None:
+            raise bad_input(path, f"cannot decode image ({_oiio_error(inp.geterror())})")
+    finally:
+        inp.close()
+    arr = np.asarray(arr, dtype=np.float32).reshape(spec.height, spec.width, -1)
+    # OpenImageIO returns associated (premultiplied) alpha for every format, PNG included.
+    return np.clip(_to_rgb(arr, premultiplied=True), 0.0, 1.0)
+
+
+def _to_rgb(arr: np.ndarray, premultiplied: bool) -> np.ndarray:
+    """``[H, W, C]`` float (C = 1 gray, 2 gray+alpha, 3 RGB, 4 RGBA) -> ``[H, W, 3]`` composited on white."""
+    c = arr.shape[-1]
+    color, alpha = (arr[..., :1], arr[..., 1:2]) if c == 2 else (arr[..., :3], arr[..., 3:4] if c == 4 else None)
+    if alpha is not None:
+        color = color + (1.0 - alpha) if premultiplied else color * alpha + (1.0 - alpha)
+    if color.shape[-1] == 1:
+        color = np.repeat(color, 3, axis=-1)
+    return np.ascontiguousarray(color, dtype=np.float32)
+
+
+def _note_orientation(path: Path, orientation: int) -> None:
+    if orientation not in (0, 1) and not _state["orientation_warned"]:
+        _state["orientation_warned"] = True
+        warn(
+            f"{path}: EXIF orientation {orientation} is ignored; pixels are used as stored (as COLMAP does), so "
+            "the image may look rotated (further images with an orientation tag are not reported)"
+        )
+
+
+def load_images(folder: str | os.PathLike, names: Sequence[str]) -> list[np.ndarray]:
+    """Decode ``folder/name`` for every name (with a progress bar); each ``[H_i, W_i, 3]`` float32 in ``[0, 1]``."""
+    folder = Path(folder)
+    return [load_image(folder / name) for name in track(names, "loading images")]
+
+
+def check_same_size(
+    names: Sequence[str], images: Sequence[np.ndarray | Tensor], channels_first: bool = False
+) -> tuple[int, int]:
+    """Return the common ``(height, width)`` of ``images``; raise :class:`BadInputError` naming two that differ.
+
+    ``images`` are ``[H, W, C]`` (or ``[C, H, W]`` with ``channels_first``), one per name.
+    """
+    sizes = [tuple(im.shape[1:3]) if channels_first else tuple(im.shape[:2]) for im in images]
+    for name, size in zip(names, sizes):
+        if size != sizes[0]:
+            raise bad_input(
+                name,
+                f"image size {size[1]}x{size[0]} differs from {names[0]} ({sizes[0][1]}x{sizes[0][0]}); "
+                "all images must have the same size here",
+            )
+    return sizes[0]
+
+
+# ------------------------------------------------------------------------------------------------- writing
+def write_image(path: str | os.PathLike, array: np.ndarray | Tensor, *, overwrite: bool = False) -> Path:
+    """Write an image atomically, the format chosen by the extension.
+
+    * ``.png`` / ``.jpg``: 8-bit. ``array`` is ``[H, W, 3]`` RGB, or ``[H, W]`` / ``[H, W, 1]`` single channel
+      (e.g. an alpha mask), either uint8 or float in ``[0, 1]`` (clipped, rounded to the nearest level).
+    * ``.exr``: float32, any channel count (``[H, W]`` for depth); values are written unchanged.
+    """
+    path = Path(path)
+    arr = array.detach().cpu().numpy() if isinstance(array, Tensor) else np.asarray(array)
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    if arr.ndim != 3:
+        raise ValueError(f"write_image expects [H, W] or [H, W, C], got shape {arr.shape}")
+    ext = path.suffix.lower()
+    if ext == ".exr":
+        arr, fmt = np.ascontiguousarray(arr, dtype=np.float32), "float"
+    elif ext in (".png", ".jpg", ".jpeg"):
+        if arr.shape[-1] not in (1, 3):
+            raise ValueError(f"8-bit images are written as RGB or one channel, got {arr.shape[-1]} channels")
+        if arr.dtype != np.uint8:
+            arr = np.round(np.clip(arr.astype(np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
+        arr, fmt = np.ascontiguousarray(arr), "uint8"
+    else:
+        raise ValueError(f"{path}: unsupported image extension {ext!r} (use .png, .jpg or .exr)")
+    h, w, c = arr.shape
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None or not out.open(str(tmp), oiio.ImageSpec(w, h, c, fmt)):
+            raise OSError(f"{path}: cannot open for writing ({_oiio_error()})")
+        ok = out.write_image(arr)
+        out.close()
+        if not ok:
+            raise OSError(f"{path}: write failed ({_oiio_error()})")
+    return path
+
+
+# ----------------------------------------------------------------------------------------- preprocessing
+@dataclass(frozen=True)
+class ResizeCrop:
+    """How an image of ``in_height × in_width`` becomes a model input (REFERENCE §2.5, quirk 14).
+
+    Resize to ``resized_height × resized_width`` (Pillow LANCZOS), then keep rows ``top : top + out_height`` and
+    columns ``left : left + out_width``.
+    """
+
+    in_height: int
+    in_width: int
+    resized_height: int
+    resized_width: int
+    top: int
+    left: int
+    out_height: int
+    out_width: int
+
+    def apply_K(self, K: Tensor) -> Tensor:
+        """Intrinsics ``[..., 3, 3]`` of the original image -> of the model input (float64, official order)."""
+        K = scale_intrinsics(
+            torch.as_tensor(K, dtype=torch.float64),
+            self.resized_width / self.in_width, self.resized_height / self.in_height,
+        )
+        K[..., 0, 2] -= self.left
+        K[..., 1, 2] -= self.top
+        return K
+
+    def invert_K(self, K: Tensor) -> Tensor:
+        """Intrinsics ``[..., 3, 3]`` of the model input (e.g. predicted) -> of the original image (float64)."""
+        K = torch.as_tensor(K, dtype=torch.float64).clone()
+        K[..., 0, 2] += self.left
+        K[..., 1, 2] += self.top
+        return scale_intrinsics(K, self.in_width / self.resized_width, self.in_height / self.resized_height)
+
+
+def plan_resize_crop(
+    height: int, width: int, size: int | tuple[int, int], square_crop: bool = True
+) -> ResizeCrop:
+    """The official resize-to-cover and crop for a ``height × width`` image and target ``size`` (``S`` or ``(h, w)``).
+
+    s = max(h/H, w/W); the resized size is Python-``round`` of H·s and W·s. With ``square_crop`` a centred
+    **square** of side min(h, w) is kept, even for a rectangular target (quirk 14); without it nothing is cropped.
+    """
+    th, tw = (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
+    scale = max(th / height, tw / width)
+    new_h, new_w = round(height * scale), round(width * scale)
+    if not square_crop:
+        return ResizeCrop(height, width, new_h, new_w, 0, 0, new_h, new_w)
+    side = min(th, tw)
+    return ResizeCrop(height, width, new_h, new_w, (new_h - side) // 2, (new_w - side) // 2, side, side)
+
+
+def _as_uint8(image: np.ndarray) -> np.ndarray:
+    """uint8 pixels for Pillow. Float images are quantised to 8 bits: the official loader (and so the trained model)
+    only ever sees 8-bit images, and for images decoded from 8-bit files this recovers the stored values exactly."""
+    image = np.asarray(image)
+    if image.dtype == np.uint8:
+        return image
+    if not np.issubdtype(image.dtype, np.floating):
+        raise TypeError(f"resize_crop expects uint8 or float images in [0, 1], got {image.dtype}")
+    return np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def resize_crop(
+    image: np.ndarray, K: Tensor | None, size: int | tuple[int, int], square_crop: bool = True
+) -> tuple[Tensor, Tensor | None, ResizeCrop]:
+    """The paper's preprocessing of one image: resize to cover (Pillow LANCZOS), optional centre square crop, /255.
+
+    Args:
+        image: ``[H, W, 3]`` RGB, uint8 or float in ``[0, 1]`` (float is quantised to uint8 first, see ``_as_uint8``).
+        K: ``[3, 3]`` intrinsics in pixels of ``image``, or None.
+        size: target ``S`` or ``(h, w)``.
+    Returns:
+        ``[3, H', W']`` float32 in ``[0, 1]``; the matching ``[3, 3]`` float64 K (None if ``K`` is None); the plan.
+    Bit-exact with the official ``_load_frame_image_and_intrinsics`` for uint8 input.
+    """
+    pixels = _as_uint8(image)
+    if pixels.ndim != 3 or pixels.shape[-1] != 3:
+        raise ValueError(f"resize_crop expects [H, W, 3] RGB, got shape {pixels.shape}")
+    plan = plan_resize_crop(pixels.shape[0], pixels.shape[1], size, square_crop)
+    resized = Image.fromarray(pixels, mode="RGB").resize((plan.resized_width, plan.resized_height), Image.LANCZOS)
+    crop = np.asarray(resized)[plan.top : plan.top + plan.out_height, plan.left : plan.left + plan.out_width]
+    chw = torch.from_numpy(np.ascontiguousarray(crop.transpose(2, 0, 1))).to(torch.float32) / 255.0
+    return chw, None if K is None else plan.apply_K(K), plan
+
+
+@dataclass
+class ModelViews:
+    """Images prepared for an expert.
+
+    Attributes:
+        images: ``[V, 3, H', W']`` float32 RGB in ``[0, 1]`` (``H' = W' = S`` with the square crop).
+        K: ``[V, 3, 3]`` float64 intrinsics at ``H' × W'``, or None when no cameras were given.
+        plans: per view, the mapping from the original image (use ``plan.invert_K`` for predicted intrinsics).
+        names: the image names, in order.
+    """
+
+    images: Tensor
+    K: Tensor | None
+    plans: list[ResizeCrop]
+    names: list[str]
+
+
+def load_views(
+    image_dir: str | os.PathLike,
+    views: Cameras | Sequence[str],
+    size: int | tuple[int, int],
+    square_crop: bool = True,
+) -> ModelViews:
+    """Load and preprocess views for an expert: :func:`load_image` then :func:`resize_crop` per view.
+
+    ``views`` is a :class:`Cameras` (its intrinsics are carried along; each image must have the camera's size,
+    since COLMAP intrinsics refer to the stored size) or just a list of image names (no intrinsics).
+    """
+    image_dir = Path(image_dir)
+    cameras = views if isinstance(views, Cameras) else None
+    names = list(cameras.names if cameras is not None else views)
+    images, Ks, plans = [], [], []
+    for i, name in enumerate(track(names, "loading images")):
+        pixels = load_image(image_dir / name)
+        K = None
+        if cameras is not None:
+            expected = (int(cameras.height[i]), int(cameras.width[i]))
+            if pixels.shape[:2] != expected:
+                raise bad_input(
+                    image_dir / name,
+                    f"image is {pixels.shape[1]}x{pixels.shape[0]} but its camera is {expected[1]}x{expected[0]}",
+                )
+            K = cameras.K[i]
+        chw, K, plan = resize_crop(pixels, K, size, square_crop)
+        images.append(chw)
+        Ks.append(K)
+        plans.append(plan)
+    check_same_size(names, images, channels_first=True)
+    return ModelViews(
+        images=torch.stack(images), K=torch.stack(Ks) if cameras is not None else None, plans=plans, names=names
+    )
+
+
+# ------------------------------------------------------------------------------------------------- helpers
+def _oiio_error(message: str | None = None) -> str:
+    """First line of an OpenImageIO error (the global one unless ``message`` is given)."""
+    text = (oiio.geterror() if message is None else message).strip()
+    return text.splitlines()[0] if text else "unknown OpenImageIO error"
+
+
+def _one_line(exc: Exception) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
