@@ -1,0 +1,341 @@
+"""Eval stage: renders vs ground-truth images (PSNR, SSIM, LPIPS-VGG) and a COLMAP model vs a reference one
+(pose AUC in both protocols, relative-pose errors, Sim(3)-aligned camera-centre errors) -> metrics.json.
+
+The JSON records the protocol next to the numbers (REFERENCE.md §7.3-7.4, §12.3): SSIM form, LPIPS net (or
+why it is null), resolutions, image names, AUC variant labels, precision and library versions. Non-finite
+values (the infinite PSNR of identical images) are written as ``null``.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+import numpy as np
+import pycolmap
+import torch
+
+from twoxplat import __version__, console
+from twoxplat.cameras import invert_se3
+from twoxplat.errors import MissingWeightsError, UsageError, bad_input
+from twoxplat.io.atomic import atomic_path, check_writable
+from twoxplat.io.colmap import find_model_dir
+from twoxplat.io.images import list_images, load_image
+from twoxplat.metrics import image as image_metrics
+from twoxplat.metrics import pose as pose_metrics
+from twoxplat.metrics.lpips import load_lpips_vgg
+from twoxplat.runtime import resolve_device
+
+
+@dataclass
+class EvalConfig:
+    lpips_weights: Path | None = None  #: LPIPS v0.1 heads ``vgg.pth`` (file or folder)
+    vgg_weights: Path | None = None  #: torchvision ``vgg16-397923af.pth`` (file or folder)
+    lpips: bool = True  #: compute LPIPS when its weights are found
+    device: str = "auto"
+    overwrite: bool = False
+    seed: int = 0
+
+
+# ------------------------------------------------------------------------------------------------- images
+def match_images(renders: Path, images: Path) -> tuple[list[tuple[str, str]], list[str], list[str]]:
+    """Pair files of two folders by relative path without extension (``a.png`` matches ``a.jpg``).
+
+    Returns ``[(render_name, gt_name)]`` in ground-truth name order, unmatched render names, unmatched GT names.
+    """
+    def by_stem(folder: Path) -> dict[str, str]:
+        stems: dict[str, str] = {}
+        for name in list_images(folder):
+            stem = str(PurePosixPath(name).with_suffix(""))
+            if stem in stems:
+                raise bad_input(folder, f"{stems[stem]!r} and {name!r} have the same name; keep only one")
+            stems[stem] = name
+        return stems
+
+    pred, gt = by_stem(renders), by_stem(images)
+    pairs = [(pred[s], gt[s]) for s in sorted(gt, key=gt.get) if s in pred]
+    unmatched_pred = sorted(pred[s] for s in pred if s not in gt)
+    unmatched_gt = sorted(gt[s] for s in gt if s not in pred)
+    if not pairs:
+        raise bad_input(
+            renders, f"no render has the name of a ground-truth image in {images} "
+            f"(e.g. {next(iter(pred.values()))!r} vs {next(iter(gt.values()))!r})",
+        )
+    return pairs, unmatched_pred, unmatched_gt
+
+
+def _some(names: list[str], k: int = 3) -> str:
+    """``[a, b, c, ...]`` for a log line."""
+    return "[" + ", ".join(names[:k]) + (", ..." if len(names) > k else "") + "]"
+
+
+def _stats(values: list[float]) -> dict[str, float | None]:
+    arr = np.asarray(values, dtype=np.float64)
+    return {
+        "mean": image_metrics.finite_or_none(float(arr.mean())),
+        "std": image_metrics.finite_or_none(float(arr.std())) if np.isfinite(arr).all() else None,
+        "median": image_metrics.finite_or_none(float(np.median(arr))),
+    }
+
+
+def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str, Any]:
+    """Per-image and aggregate PSNR/SSIM/LPIPS of the renders against the ground truth (matched by name)."""
+    pairs, unmatched_pred, unmatched_gt = match_images(renders, images)
+    if unmatched_pred or unmatched_gt:
+        console.warn(
+            f"not evaluated, no counterpart: {len(unmatched_pred)} render(s) {_some(unmatched_pred)} and "
+            f"{len(unmatched_gt)} ground-truth image(s) {_some(unmatched_gt)} (all listed in the metrics JSON)"
+        )
+    device = resolve_device(config.device)
+    lpips_model, lpips_reason = None, None
+    if not config.lpips:
+        lpips_reason = "disabled (--no-lpips)"
+    else:
+        try:
+            lpips_model = load_lpips_vgg(config.vgg_weights, config.lpips_weights, device)
+        except MissingWeightsError as exc:
+            lpips_reason = str(exc)
+            console.warn(f"LPIPS is not computed: {lpips_reason}")
+    per_image, sizes = [], set()
+    with torch.no_grad():
+        for pred_name, gt_name in console.track(pairs, "image metrics"):
+            pred = torch.from_numpy(load_image(renders / pred_name)).permute(2, 0, 1)
+            gt = torch.from_numpy(load_image(images / gt_name)).permute(2, 0, 1)
+            if pred.shape != gt.shape:
+                raise bad_input(
+                    renders / pred_name,
+                    f"render is {pred.shape[2]}x{pred.shape[1]} but {gt_name} is {gt.shape[2]}x{gt.shape[1]}",
+                )
+            sizes.add((gt.shape[2], gt.shape[1]))
+            row = {
+                "name": gt_name, "render": pred_name,
+                "psnr": float(image_metrics.psnr(pred, gt)), "ssim": float(image_metrics.ssim(pred, gt)),
+                "lpips": None,
+            }
+            if lpips_model is not None:
+                row["lpips"] = float(lpips_model(pred[None].to(device), gt[None].to(device))[0])
+            per_image.append(row)
+    keys = ("psnr", "ssim") + (("lpips",) if lpips_model is not None else ())
+    summary = {k: _stats([r[k] for r in per_image]) for k in keys}
+    if lpips_model is None:
+        summary["lpips"] = {"mean": None, "std": None, "median": None}
+    for row in per_image:
+        row["psnr"] = image_metrics.finite_or_none(row["psnr"])
+    return {
+        "renders": str(renders), "ground_truth": str(images), "count": len(per_image),
+        "resolution": [list(s) for s in sorted(sizes)],
+        "unmatched_renders": unmatched_pred, "unmatched_ground_truth": unmatched_gt,
+        "protocol": {
+            "psnr": image_metrics.PSNR_PROTOCOL + "; null = identical images (infinite PSNR)",
+            "ssim": image_metrics.SSIM_PROTOCOL,
+            "lpips": None if lpips_model is None else {
+                "net": "vgg", "version": "0.1", "input": "[0,1] scaled to [-1,1]",
+                "weights": [p.name for p in lpips_model.weight_files],
+            },
+            "lpips_unavailable": lpips_reason,
+            "std": "population standard deviation over images",
+            "resolution": "[width, height] of the evaluated images",
+        },
+        "summary": summary,
+        "per_image": per_image,
+    }
+
+
+# -------------------------------------------------------------------------------------------------- poses
+def _err_stats(values: torch.Tensor) -> dict[str, float]:
+    v = values.double()
+    return {"mean": float(v.mean()), "median": float(v.median()), "max": float(v.max())}
+
+
+def read_poses(path: Path) -> dict[str, torch.Tensor]:
+    """``{image name: [4, 4] float64 w2c}`` of the registered images of a COLMAP model, any camera model.
+
+    Unlike :func:`twoxplat.io.colmap.read_model`, distorted camera models are accepted: pose metrics do not
+    use the intrinsics, and SfM baselines are usually SIMPLE_RADIAL.
+    """
+    model_dir = find_model_dir(path)
+    try:
+        rec = pycolmap.Reconstruction(str(model_dir))
+    except Exception as exc:  # noqa: BLE001 - pycolmap raises plain RuntimeErrors on malformed files
+        raise bad_input(model_dir, f"cannot read the COLMAP model ({str(exc).splitlines()[0] if str(exc) else exc})")
+    poses = {}
+    for im in rec.images.values():
+        if im.has_pose:
+            w2c = torch.eye(4, dtype=torch.float64)
+            w2c[:3] = torch.from_numpy(np.asarray(im.cam_from_world().matrix(), dtype=np.float64))
+            poses[im.name] = w2c
+    if not poses:
+        raise bad_input(model_dir, "the COLMAP model has no registered images")
+    return poses
+
+
+def evaluate_poses(poses: Path, reference: Path) -> dict[str, Any]:
+    """Compare a predicted COLMAP model with a reference one over their common image names."""
+    pred_all, ref_all = read_poses(poses), read_poses(reference)
+    common = sorted(set(pred_all) & set(ref_all))
+    if len(common) < 2:
+        found = "no image name" if not common else f"only one image name ({common[0]!r})"
+        raise bad_input(poses, f"{found} in common with the reference {reference}; pose metrics need at least 2")
+    pred_w2c = torch.stack([pred_all[n] for n in common])
+    ref_w2c = torch.stack([ref_all[n] for n in common])
+    pred_c2w, ref_c2w = invert_se3(pred_w2c), invert_se3(ref_w2c)
+    unmatched_pred = sorted(set(pred_all) - set(common))
+    unmatched_ref = sorted(set(ref_all) - set(common))
+    if unmatched_pred or unmatched_ref:
+        console.warn(
+            f"not evaluated, no counterpart: {len(unmatched_pred)} predicted view(s) {_some(unmatched_pred)} and "
+            f"{len(unmatched_ref)} reference view(s) {_some(unmatched_ref)}"
+        )
+
+    v1 = pose_metrics.yonosplat_pose_errors(pred_c2w, ref_c2w, dtype=torch.float64)
+    v2 = pose_metrics.relative_pose_errors(pred_c2w, ref_c2w)
+    auc_v1 = pose_metrics.auc_trapezoid([float(v1["scene_err"])], pose_metrics.V1_THRESHOLDS)
+    auc_v2 = pose_metrics.auc_histogram(v2["pair_err"], pose_metrics.V2_THRESHOLDS)
+    try:
+        centers = pose_metrics.aligned_center_errors(pred_c2w[:, :3, 3], ref_c2w[:, :3, 3])
+        center_reason = None
+    except ValueError as exc:
+        centers, center_reason = None, str(exc)
+
+    per_view = []
+    for k, name in enumerate(common):
+        row: dict[str, Any] = {"name": name}
+        row["v1_err_R_deg"] = None if k == 0 else float(v1["err_R"][k - 1])
+        row["v1_err_t_deg"] = None if k == 0 else float(v1["err_t"][k - 1])
+        if centers is not None:
+            row["center_error"] = float(centers["errors"][k])
+            row["center_error_rel"] = image_metrics.finite_or_none(float(centers["errors_rel"][k]))
+        per_view.append(row)
+
+    center_block: dict[str, Any] = {"unavailable": center_reason}
+    if centers is not None:
+        rel = centers["errors_rel"]
+        center_block = {
+            "method": "Umeyama Sim(3) least squares of predicted centres onto reference centres",
+            **_err_stats(centers["errors"]),
+            "mean_rel": image_metrics.finite_or_none(float(rel.mean())),
+            "median_rel": image_metrics.finite_or_none(float(rel.median())),
+            "reference_extent": float(centers["extent"]),
+            "extent_definition": "largest distance between two reference camera centres",
+            "alignment": {
+                "scale": float(centers["scale"]), "R": centers["R"].tolist(), "t": centers["t"].tolist(),
+            },
+        }
+    return {
+        "prediction": str(find_model_dir(poses)), "reference": str(find_model_dir(reference)),
+        "count": len(common), "unmatched_prediction": unmatched_pred, "unmatched_reference": unmatched_ref,
+        "auc_v1_yonosplat": {
+            "protocol": pose_metrics.V1_PROTOCOL, "anchor_view": common[0], "scenes": 1,
+            "precision": "float64 (the official float32 evaluator differs by up to ~1e-3 deg per view)",
+            "scene_error_deg": float(v1["scene_err"]),
+            **{f"auc@{t}": a for t, a in zip(pose_metrics.V1_THRESHOLDS, auc_v1)},
+        },
+        "auc_v2_vggt": {
+            "protocol": pose_metrics.V2_PROTOCOL, "pairs": int(v2["pair_err"].numel()), "precision": "float64",
+            **{f"auc@{t}": a for t, a in zip(pose_metrics.V2_THRESHOLDS, auc_v2)},
+        },
+        "relative_rotation_error_deg": _err_stats(v2["rot_err"]),
+        "relative_translation_error_deg": _err_stats(v2["trans_err"]),
+        "center_error": center_block,
+        "per_view": per_view,
+    }
+
+
+# --------------------------------------------------------------------------------------------------- main
+def _versions() -> dict[str, str]:
+    return {
+        "twoxplat": __version__, "python": platform.python_version(), "torch": torch.__version__,
+        "numpy": np.__version__, "pycolmap": pycolmap.__version__,
+    }
+
+
+def main(
+    renders: Path | None = None,
+    images: Path | None = None,
+    poses: Path | None = None,
+    reference: Path | None = None,
+    output: Path | None = None,
+    config: EvalConfig | None = None,
+) -> dict[str, Any]:
+    """Evaluate renders against images and/or a pose model against a reference; write ``output`` (JSON) if given.
+
+    Raises :class:`UsageError` when neither pair (or only half of one) is given, :class:`BadInputError` for
+    missing or unmatched inputs, :class:`OutputExistsError` when ``output`` exists without ``overwrite``.
+    Nothing is written when an error is raised.
+    """
+    config = config or EvalConfig()
+    if (renders is None) != (images is None):
+        raise UsageError("--renders and --images go together (renders are compared with ground-truth images)")
+    if (poses is None) != (reference is None):
+        raise UsageError("--poses and --reference go together (a predicted model is compared with a reference)")
+    if renders is None and poses is None:
+        raise UsageError("nothing to evaluate: give --renders DIR --images DIR and/or --poses MODEL --reference MODEL")
+    if output is not None:
+        check_writable(output, config.overwrite)
+    metrics: dict[str, Any] = {"seed": config.seed, "versions": _versions(), "timings": {}}
+    if renders is not None:
+        with console.stage("image metrics") as timing:
+            metrics["images"] = evaluate_images(Path(renders), Path(images), config)
+        metrics["timings"]["images_s"] = timing["seconds"]
+    if poses is not None:
+        with console.stage("pose metrics") as timing:
+            metrics["poses"] = evaluate_poses(Path(poses), Path(reference))
+        metrics["timings"]["poses_s"] = timing["seconds"]
+    if output is not None:
+        with atomic_path(output, overwrite=config.overwrite) as tmp:
+            tmp.write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+        console.log(f"wrote {output}")
+    return metrics
+
+
+def summary_rows(metrics: dict[str, Any]) -> list[tuple[str, str]]:
+    """(metric, value) lines for the terminal summary."""
+    def mean_std(stats: dict[str, float | None], digits: int) -> str:
+        if stats["mean"] is None:
+            return "n/a"
+        return f"{stats['mean']:.{digits}f}" + ("" if stats["std"] is None else f" ± {stats['std']:.{digits}f}")
+
+    rows = []
+    if "images" in metrics:
+        im = metrics["images"]
+        psnr = im["summary"]["psnr"]
+        rows.append(("images evaluated", str(im["count"])))
+        rows.append(("PSNR (dB)", "inf (a render equals its image)" if psnr["mean"] is None else mean_std(psnr, 2)))
+        rows.append(("SSIM", mean_std(im["summary"]["ssim"], 4)))
+        lpips = im["summary"]["lpips"]
+        rows.append(("LPIPS (vgg)", mean_std(lpips, 4) if lpips["mean"] is not None else "n/a (see lpips_unavailable)"))
+    if "poses" in metrics:
+        p = metrics["poses"]
+        rows.append(("views compared", str(p["count"])))
+        for key, label in (("auc_v1_yonosplat", "AUC V1 YoNoSplat"), ("auc_v2_vggt", "AUC V2 VGGT")):
+            rows.append((f"{label} @5/10/20", " / ".join(f"{p[key][f'auc@{t}']:.4f}" for t in (5, 10, 20))))
+        for kind in ("rotation", "translation"):
+            err = p[f"relative_{kind}_error_deg"]
+            rows.append((f"relative {kind} error (deg), mean / median", f"{err['mean']:.3f} / {err['median']:.3f}"))
+        c = p["center_error"]
+        if c.get("mean") is not None:
+            rel = "" if c["mean_rel"] is None else f" ({c['mean_rel']:.4f} of the extent)"
+            rows.append(("centre error after Sim(3), mean", f"{c['mean']:.4g}{rel}"))
+    return rows
+
+
+def print_summary(metrics: dict[str, Any]) -> None:
+    """The summary as a rich table on a terminal, plain ``metric: value`` lines otherwise (stdout)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    out = Console(highlight=False)
+    rows = summary_rows(metrics)
+    if out.is_terminal:
+        table = Table(title="2xplat eval")
+        table.add_column("metric")
+        table.add_column("value", justify="right")
+        for row in rows:
+            table.add_row(*row)
+        out.print(table)
+    else:
+        for name, value in rows:
+            print(f"{name}: {value}")
