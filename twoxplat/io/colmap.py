@@ -68,26 +68,48 @@ def _pinhole_K(cam: pycolmap.Camera, model_dir: Path, image_name: str) -> np.nda
     return np.asarray(cam.calibration_matrix(), dtype=np.float64)
 
 
+def _open(model_dir: Path) -> pycolmap.Reconstruction:
+    try:
+        return pycolmap.Reconstruction(str(model_dir))
+    except Exception as exc:  # pycolmap raises plain RuntimeErrors on malformed files
+        raise bad_input(model_dir, f"cannot read the COLMAP model ({str(exc).splitlines()[0] if str(exc) else exc})")
+
+
+def _registered(rec: pycolmap.Reconstruction, model_dir: Path) -> list:
+    images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    if not images:
+        raise bad_input(model_dir, "the COLMAP model has no registered images")
+    return images
+
+
+def _w2c(im) -> np.ndarray:
+    T = np.eye(4)
+    T[:3] = im.cam_from_world().matrix()
+    return T
+
+
+def read_poses(path: str | Path) -> dict[str, torch.Tensor]:
+    """``{image name: [4, 4] float64 w2c}`` of the registered images, for ANY camera model.
+
+    Pose metrics do not need intrinsics, and SfM baselines are usually SIMPLE_RADIAL, so nothing is refused here.
+    """
+    model_dir = find_model_dir(path)
+    return {im.name: torch.from_numpy(_w2c(im)) for im in _registered(_open(model_dir), model_dir)}
+
+
 def read_model(path: str | Path) -> SparseModel:
     """Read a COLMAP model folder (``.bin`` preferred over ``.txt``) into :class:`SparseModel`.
 
     Unregistered images are skipped. Raises :class:`BadInputError` on a missing, unreadable or unsupported model.
     """
     model_dir = find_model_dir(path)
-    try:
-        rec = pycolmap.Reconstruction(str(model_dir))
-    except Exception as exc:  # pycolmap raises plain RuntimeErrors on malformed files
-        raise bad_input(model_dir, f"cannot read the COLMAP model ({str(exc).splitlines()[0] if str(exc) else exc})")
-    images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
-    if not images:
-        raise bad_input(model_dir, "the COLMAP model has no registered images")
+    rec = _open(model_dir)
+    images = _registered(rec, model_dir)
     w2c, K, width, height, ids = [], [], [], [], []
     for im in images:
         cam = rec.cameras[im.camera_id]
         K.append(_pinhole_K(cam, model_dir, im.name))
-        T = np.eye(4)
-        T[:3] = im.cam_from_world().matrix()
-        w2c.append(T)
+        w2c.append(_w2c(im))
         width.append(cam.width)
         height.append(cam.height)
         ids.append(im.camera_id)

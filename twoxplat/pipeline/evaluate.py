@@ -22,7 +22,7 @@ from twoxplat import __version__, console
 from twoxplat.cameras import invert_se3
 from twoxplat.errors import MissingWeightsError, UsageError, bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
-from twoxplat.io.colmap import find_model_dir
+from twoxplat.io.colmap import find_model_dir, read_poses
 from twoxplat.io.images import list_images, load_image
 from twoxplat.metrics import image as image_metrics
 from twoxplat.metrics import pose as pose_metrics
@@ -148,28 +148,6 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str
 def _err_stats(values: torch.Tensor) -> dict[str, float]:
     v = values.double()
     return {"mean": float(v.mean()), "median": float(v.median()), "max": float(v.max())}
-
-
-def read_poses(path: Path) -> dict[str, torch.Tensor]:
-    """``{image name: [4, 4] float64 w2c}`` of the registered images of a COLMAP model, any camera model.
-
-    Unlike :func:`twoxplat.io.colmap.read_model`, distorted camera models are accepted: pose metrics do not
-    use the intrinsics, and SfM baselines are usually SIMPLE_RADIAL.
-    """
-    model_dir = find_model_dir(path)
-    try:
-        rec = pycolmap.Reconstruction(str(model_dir))
-    except Exception as exc:  # noqa: BLE001 - pycolmap raises plain RuntimeErrors on malformed files
-        raise bad_input(model_dir, f"cannot read the COLMAP model ({str(exc).splitlines()[0] if str(exc) else exc})")
-    poses = {}
-    for im in rec.images.values():
-        if im.has_pose:
-            w2c = torch.eye(4, dtype=torch.float64)
-            w2c[:3] = torch.from_numpy(np.asarray(im.cam_from_world().matrix(), dtype=np.float64))
-            poses[im.name] = w2c
-    if not poses:
-        raise bad_input(model_dir, "the COLMAP model has no registered images")
-    return poses
 
 
 def evaluate_poses(poses: Path, reference: Path) -> dict[str, Any]:
