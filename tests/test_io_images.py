@@ -319,3 +319,21 @@ def test_real_scene_images_match_their_cameras(data_dir):
     views = load_views(scene / "images", cams.select([0, 1]), 32)
     assert views.images.shape == (2, 3, 32, 32)
     assert 0.0 <= float(views.images.min()) and float(views.images.max()) <= 1.0
+
+
+def test_atomic_outputs_get_umask_permissions(tmp_path):
+    import os
+    import stat
+
+    from twoxplat.io.atomic import atomic_path
+
+    mask = os.umask(0o022)
+    try:
+        with atomic_path(tmp_path / "out", is_dir=True) as tmp:
+            (tmp / "a.txt").write_text("x")
+        with atomic_path(tmp_path / "file.txt") as tmp:
+            tmp.write_text("y")
+    finally:
+        os.umask(mask)
+    assert stat.S_IMODE((tmp_path / "out").stat().st_mode) == 0o755
+    assert stat.S_IMODE((tmp_path / "file.txt").stat().st_mode) == 0o644

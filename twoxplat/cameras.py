@@ -74,6 +74,55 @@ def opencv_to_llff_c2w(c2w: Tensor) -> Tensor:
     return torch.cat([R_llff, c2w[..., :3, 3:4]], dim=-1)
 
 
+def look_at_c2w(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
+    """OpenCV c2w ``[..., 4, 4]`` of cameras at ``eye`` ``[..., 3]`` looking at ``target`` ``[..., 3]``.
+
+    ``up`` ``[..., 3]`` is the world's up direction; the image's y axis (down) points against it.
+    Columns: right = fwd × up, down = fwd × right, fwd = normalise(target - eye).
+    """
+    fwd = torch.nn.functional.normalize(target - eye, dim=-1)
+    right = torch.nn.functional.normalize(torch.cross(fwd, up.expand_as(fwd), dim=-1), dim=-1)
+    down = torch.cross(fwd, right, dim=-1)
+    R = torch.stack([right, down, fwd], dim=-1)
+    return to_homogeneous(torch.cat([R, eye[..., None]], dim=-1))
+
+
+# ------------------------------------------------------------------------------------------ Lie algebra
+def skew(v: Tensor) -> Tensor:
+    """Cross-product matrices ``[..., 3, 3]`` of ``v`` ``[..., 3]``: ``skew(v) @ x == v × x``."""
+    x, y, z = v.unbind(-1)
+    zero = torch.zeros_like(x)
+    return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(v.shape[:-1] + (3, 3))
+
+
+def se3_exp(tau: Tensor) -> Tensor:
+    """Exponential map ``[..., 6] -> [..., 4, 4]`` of twists ``tau = [rho (translation), theta (rotation)]``.
+
+    ``R = exp(skew(theta))`` (Rodrigues) and ``t = V·rho`` with ``V = I + B·skew(theta) + C·skew(theta)²``,
+    ``B = (1 - cos θ)/θ²``, ``C = (θ - sin θ)/θ³``. Small angles use Taylor series, so the map and its gradient
+    are finite at ``tau = 0`` (where the Jacobian is the identity): left-perturbation pose updates
+    ``w2c <- se3_exp(tau) @ w2c`` (NoPoSplat/YoNoSplat EPA) differentiate at zero.
+    """
+    rho, theta = tau[..., :3], tau[..., 3:]
+    t2 = (theta * theta).sum(-1)[..., None, None]
+    small = t2 < 1e-6
+    safe = torch.where(small, torch.ones_like(t2), t2)
+    th = safe.sqrt()
+    A = torch.where(small, 1 - t2 / 6 + t2 * t2 / 120, torch.sin(th) / th)
+    B = torch.where(small, 0.5 - t2 / 24 + t2 * t2 / 720, (1 - torch.cos(th)) / safe)
+    C = torch.where(small, 1 / 6 - t2 / 120 + t2 * t2 / 5040, (th - torch.sin(th)) / (safe * th))
+    W = skew(theta)
+    W2 = W @ W
+    eye = torch.eye(3, dtype=tau.dtype, device=tau.device).expand_as(W)
+    R = eye + A * W + B * W2
+    V = eye + B * W + C * W2
+    T = torch.zeros(tau.shape[:-1] + (4, 4), dtype=tau.dtype, device=tau.device)
+    T[..., :3, :3] = R
+    T[..., :3, 3] = (V @ rho[..., None])[..., 0]
+    T[..., 3, 3] = 1.0
+    return T
+
+
 # ----------------------------------------------------------------------------------------------- quaternions
 def wxyz_to_xyzw(q: Tensor) -> Tensor:
     return torch.cat([q[..., 1:], q[..., :1]], dim=-1)
@@ -285,6 +334,14 @@ def scene_normalization(input_c2w: Tensor, scene_scale: float = 1.0) -> SceneNor
     t = (torch.linalg.inv(frame)[..., None, :, :] @ input_c2w)[..., :3, 3]
     scale = 1.0 / (scene_scale * t.abs().amax(dim=(-2, -1)))
     return SceneNormalization(frame=frame, scale=scale)
+
+
+def first_camera_normalization(input_c2w: Tensor) -> SceneNormalization:
+    """YoNoSplat's ``max_pairwise_d`` normalisation: the frame of input view 0, translations divided by the
+    largest distance between two input camera centres (``input_c2w`` ``[..., V, 4, 4]``, V >= 2)."""
+    centers = input_c2w[..., :3, 3]
+    scale = 1.0 / torch.cdist(centers, centers).amax(dim=(-2, -1))
+    return SceneNormalization(frame=input_c2w[..., 0, :, :], scale=scale)
 
 
 def normalize_scene(

@@ -20,6 +20,12 @@ def check_writable(path: str | os.PathLike, overwrite: bool) -> Path:
     return path
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _replace(tmp: Path, dest: Path) -> None:
     if dest.is_dir() and not dest.is_symlink():
         old = dest.with_name(f".{dest.name}.old-{os.getpid()}")
@@ -44,6 +50,8 @@ def atomic_path(dest: str | os.PathLike, overwrite: bool = False, is_dir: bool =
         fd, name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp" + dest.suffix, dir=dest.parent)
         os.close(fd)
         tmp = Path(name)
+    # mkstemp/mkdtemp create private (0600/0700) entries; outputs get the usual umask-based permissions.
+    tmp.chmod((0o777 if is_dir else 0o666) & ~_umask())
     try:
         yield tmp
         _replace(tmp, dest)
