@@ -1,0 +1,427 @@
+"""Classical structure from motion with pycolmap (COLMAP 4), run in-process on the CPU.
+
+The building blocks of ``2xplat poses --expert sfm`` and of the multi-view tracks the learned backend needs:
+
+* :func:`reconstruct`: SIFT -> exhaustive or sequential matching -> incremental (or, with a focal prior, global)
+  mapping; returns the largest model. REFERENCE.md §11: GLOMAP without a focal prior collapses camera centres,
+  so it is refused, and every model is checked for that collapse.
+* :func:`triangulate`: multi-view points (real tracks) for *given* cameras, e.g. predicted ones.
+* :func:`bundle_adjust`: refine a reconstruction with tracks (points only, poses, intrinsics).
+
+Every COLMAP database lives in a temporary folder that is removed afterwards; images are read from their folder by
+their relative names, which become the COLMAP ``NAME`` unchanged. Cameras are pinhole with the principal point
+fixed at the image centre unless intrinsics are given (COLMAP does not refine it by default: it is poorly
+constrained). Determinism: the same seed gives the same model, because every RANSAC and the mapper are seeded.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Iterator, Sequence
+
+import numpy as np
+import pycolmap
+
+from twoxplat.errors import ReconstructionError, UsageError, bad_input
+
+if TYPE_CHECKING:  # torch stays unimported for classical SfM
+    from twoxplat.cameras import Cameras
+
+#: Exhaustive matching up to this many images, sequential matching beyond (``matcher="auto"``).
+MAX_EXHAUSTIVE_IMAGES = 50
+#: Fewer registered images than this is a failed reconstruction.
+MIN_REGISTERED = 2
+#: A camera whose nearest other camera is closer than this fraction of the extent is "collapsed".
+COLLAPSE_DISTANCE_RATIO = 0.01
+
+MATCHERS = ("auto", "exhaustive", "sequential")
+MAPPERS = ("incremental", "global")
+CAMERA_MODES = ("auto", "single", "per-image")
+_LOG_LEVELS = {"info": 0, "warning": 1, "error": 2}
+
+
+@dataclass
+class SfMOptions:
+    """Options of the classical backend (COLMAP defaults unless stated).
+
+    Attributes:
+        camera_mode: ``single`` (one shared camera, the ``auto`` choice) or ``per-image``.
+        intrinsics: known ``(fx, fy, cx, cy)`` in pixels of the stored images, held fixed; None to estimate
+            a pinhole focal length with the principal point at the image centre.
+        focal_prior: trust EXIF focal lengths as priors (COLMAP's default). The global mapper needs one.
+        matcher: ``exhaustive``, ``sequential`` (names sorted in capture order) or ``auto`` (exhaustive up to
+            :data:`MAX_EXHAUSTIVE_IMAGES` images).
+        sequential_overlap: neighbours matched per image by the sequential matcher (plus quadratic ones).
+        vocab_tree: a COLMAP vocabulary-tree file; enables loop detection in sequential matching.
+        mapper: ``incremental`` or ``global`` (GLOMAP, only with a focal prior).
+        max_image_size: SIFT works at most at this image side (keypoints are mapped back); None: COLMAP default.
+        max_num_features: SIFT features per image.
+        seed: seeds every RANSAC and the mapper.
+        num_threads: CPU threads (-1: all).
+        log_level: pycolmap's own log, ``info``, ``warning`` or ``error``.
+    """
+
+    camera_mode: str = "auto"
+    intrinsics: tuple[float, float, float, float] | None = None
+    focal_prior: bool = True
+    matcher: str = "auto"
+    sequential_overlap: int = 10
+    vocab_tree: Path | None = None
+    mapper: str = "incremental"
+    max_image_size: int | None = None
+    max_num_features: int = 8192
+    seed: int = 0
+    num_threads: int = -1
+    log_level: str = "warning"
+
+    def __post_init__(self) -> None:
+        for name, value, allowed in (
+            ("camera_mode", self.camera_mode, CAMERA_MODES), ("matcher", self.matcher, MATCHERS),
+            ("mapper", self.mapper, MAPPERS), ("log_level", self.log_level, tuple(_LOG_LEVELS)),
+        ):
+            if value not in allowed:
+                raise UsageError(f"--{name.replace('_', '-')} {value}: expected one of {', '.join(allowed)}")
+        if self.intrinsics is not None and (len(self.intrinsics) != 4 or min(self.intrinsics[:2]) <= 0):
+            raise UsageError(f"--intrinsics {self.intrinsics}: expected fx,fy,cx,cy with positive focal lengths")
+
+
+@dataclass
+class SfMResult:
+    """The largest model of a classical reconstruction.
+
+    Attributes:
+        reconstruction: registered images with PINHOLE cameras, 3D points with multi-view tracks, in COLMAP's
+            arbitrary world frame and scale.
+        names: the input image names, in input order; ``registered``: those with a pose, in input order.
+        num_models: how many separate models the mapper produced (only the largest is kept).
+        matcher, mapper: what actually ran; ``num_pairs``: geometrically verified image pairs.
+        timings: seconds per step (``extract``, ``match``, ``map``).
+    """
+
+    reconstruction: pycolmap.Reconstruction
+    names: list[str]
+    registered: list[str]
+    num_models: int
+    matcher: str
+    mapper: str
+    num_pairs: int
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def mean_reprojection_error(self) -> float:
+        """Mean reprojection error in pixels over all track observations."""
+        return float(self.reconstruction.compute_mean_reprojection_error())
+
+
+# ------------------------------------------------------------------------------------------------ plumbing
+@contextlib.contextmanager
+def pycolmap_log(level: str) -> Iterator[None]:
+    """Show pycolmap's (glog) messages from ``level`` up inside the block, then restore the previous level."""
+    previous = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = _LOG_LEVELS[level]
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = previous
+
+
+def _num_threads(requested: int) -> int:
+    # An explicit count also keeps COLMAP from warning about using every core for SIFT.
+    return requested if requested > 0 else max(1, os.cpu_count() or 1)
+
+
+def _camera_mode(options: SfMOptions) -> pycolmap.CameraMode:
+    return pycolmap.CameraMode.PER_IMAGE if options.camera_mode == "per-image" else pycolmap.CameraMode.SINGLE
+
+
+def _verification_options(seed: int) -> pycolmap.TwoViewGeometryOptions:
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = seed
+    return verification
+
+
+def _db_images(database: Path) -> list[pycolmap.Image]:
+    with pycolmap.Database.open(database) as db:
+        return list(db.read_all_images())
+
+
+# -------------------------------------------------------------------------------------------- the steps
+def extract_features(database: Path, image_dir: Path, names: Sequence[str], options: SfMOptions) -> None:
+    """SIFT keypoints of ``image_dir/name`` for every name into ``database``, with their cameras.
+
+    Known intrinsics give fixed PINHOLE cameras; otherwise SIMPLE_PINHOLE (one focal length, principal point at
+    the centre), initialised from EXIF or COLMAP's 1.2 × max(W, H). Raises :class:`BadInputError` naming an image
+    that pycolmap could not read.
+    """
+    reader = pycolmap.ImageReaderOptions()
+    if options.intrinsics is not None:
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = ",".join(repr(float(v)) for v in options.intrinsics)
+    else:
+        reader.camera_model = "SIMPLE_PINHOLE"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = _num_threads(options.num_threads)
+    extraction.sift.max_num_features = options.max_num_features
+    if options.max_image_size:
+        extraction.max_image_size = options.max_image_size
+    pycolmap.extract_features(
+        database, image_dir, image_names=list(names), camera_mode=_camera_mode(options), reader_options=reader,
+        extraction_options=extraction, device=pycolmap.Device.cpu,
+    )
+    read = {im.name for im in _db_images(database)}
+    for name in names:
+        if name not in read:
+            raise bad_input(image_dir / name, "pycolmap could not read this image (corrupt or unsupported format)")
+    if not options.focal_prior:
+        with pycolmap.Database.open(database) as db:
+            for cam in db.read_all_cameras():
+                if cam.has_prior_focal_length:
+                    cam.has_prior_focal_length = False
+                    db.update_camera(cam)
+
+
+def has_focal_priors(database: Path) -> bool:
+    """True when every camera in ``database`` has a prior focal length (given intrinsics or EXIF)."""
+    with pycolmap.Database.open(database) as db:
+        return all(cam.has_prior_focal_length for cam in db.read_all_cameras())
+
+
+def match_features(database: Path, num_images: int, options: SfMOptions) -> tuple[str, int]:
+    """Match and geometrically verify image pairs; returns ``(matcher used, number of verified pairs)``."""
+    matcher = options.matcher
+    if matcher == "auto":
+        matcher = "exhaustive" if num_images <= MAX_EXHAUSTIVE_IMAGES else "sequential"
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = _num_threads(options.num_threads)
+    common = dict(matching_options=matching, verification_options=_verification_options(options.seed),
+                  device=pycolmap.Device.cpu)
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(database, **common)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = options.sequential_overlap
+        pairing.num_threads = matching.num_threads
+        if options.vocab_tree is not None:
+            if not Path(options.vocab_tree).is_file():
+                raise bad_input(options.vocab_tree, "vocabulary tree file not found")
+            pairing.loop_detection = True
+            pairing.vocab_tree_path = str(options.vocab_tree)
+        pycolmap.match_sequential(database, pairing_options=pairing, **common)
+    with pycolmap.Database.open(database) as db:
+        num_pairs = int(db.num_verified_image_pairs())
+    return matcher, num_pairs
+
+
+def _incremental_options(options: SfMOptions) -> pycolmap.IncrementalPipelineOptions:
+    mapping = pycolmap.IncrementalPipelineOptions()
+    mapping.random_seed = options.seed
+    mapping.num_threads = _num_threads(options.num_threads)
+    mapping.min_model_size = MIN_REGISTERED  # keep small models: the caller decides what is enough
+    if options.intrinsics is not None:
+        mapping.ba_refine_focal_length = False
+        mapping.ba_refine_extra_params = False
+        mapping.mapper.abs_pose_refine_focal_length = False
+        mapping.mapper.abs_pose_refine_extra_params = False
+    return mapping
+
+
+def _global_options(options: SfMOptions) -> pycolmap.GlobalPipelineOptions:
+    mapping = pycolmap.GlobalPipelineOptions()
+    mapping.random_seed = options.seed
+    mapping.num_threads = _num_threads(options.num_threads)
+    mapping.min_model_size = MIN_REGISTERED
+    mapping.mapper.global_positioning.use_gpu = False  # the pycolmap wheel is CPU-only; avoids a warning
+    mapping.mapper.bundle_adjustment.ceres.use_gpu = False
+    if options.intrinsics is not None:
+        mapping.mapper.bundle_adjustment.refine_focal_length = False
+        mapping.mapper.bundle_adjustment.refine_extra_params = False
+    return mapping
+
+
+def map_largest(
+    database: Path, image_dir: Path, work_dir: Path, options: SfMOptions
+) -> tuple[pycolmap.Reconstruction, int]:
+    """Run the mapper on ``database``; return the model with the most registered images and the model count.
+
+    Raises :class:`ReconstructionError` when no model could be started (no well-matched initial pair).
+    """
+    out = Path(work_dir) / "models"
+    out.mkdir(parents=True, exist_ok=True)
+    if options.mapper == "global":
+        models = pycolmap.global_mapping(database, image_dir, out, options=_global_options(options))
+    else:
+        models = pycolmap.incremental_mapping(database, image_dir, out, options=_incremental_options(options))
+    models = [m for m in models.values() if m.num_reg_images() > 0]
+    if not models:
+        raise ReconstructionError(
+            f"{image_dir}: SfM found no initial image pair (the images may not overlap, be too blurry or "
+            "textureless; try more images or --expert da3)"
+        )
+    largest = max(models, key=lambda m: (m.num_reg_images(), m.num_points3D()))
+    return largest, len(models)
+
+
+def to_pinhole(rec: pycolmap.Reconstruction) -> None:
+    """Turn every SIMPLE_PINHOLE camera of ``rec`` into the equivalent PINHOLE camera (in place)."""
+    for cam in rec.cameras.values():
+        if cam.model_name == "SIMPLE_PINHOLE":
+            f, cx, cy = cam.params
+            cam.model = pycolmap.CameraModelId.PINHOLE
+            cam.params = [f, f, cx, cy]
+        elif cam.model_name != "PINHOLE":
+            raise ValueError(f"camera {cam.camera_id} is {cam.model_name}; expected a pinhole camera")
+
+
+def registered_names(rec: pycolmap.Reconstruction) -> set[str]:
+    return {im.name for im in rec.images.values() if im.has_pose}
+
+
+def camera_centers(rec: pycolmap.Reconstruction, names: Sequence[str]) -> np.ndarray:
+    """``[N, 3]`` camera centres of the images ``names`` of ``rec`` (world frame of ``rec``)."""
+    by_name = {im.name: im for im in rec.images.values()}
+    return np.stack([by_name[n].projection_center() for n in names])
+
+
+def check_camera_spread(rec: pycolmap.Reconstruction, names: Sequence[str]) -> None:
+    """Raise :class:`ReconstructionError` when most cameras sit on top of another one (a collapsed model).
+
+    A camera is collapsed when its nearest other camera is closer than :data:`COLLAPSE_DISTANCE_RATIO` of the
+    largest distance between two cameras (REFERENCE.md §11: GLOMAP without a focal prior does this while its
+    reprojection error still looks fine).
+    """
+    if len(names) < 3:
+        return
+    c = camera_centers(rec, names)
+    d = np.linalg.norm(c[:, None] - c[None], axis=-1)
+    extent = d.max()
+    np.fill_diagonal(d, np.inf)
+    collapsed = d.min(axis=1) < COLLAPSE_DISTANCE_RATIO * extent if extent > 0 else np.ones(len(c), bool)
+    if collapsed.mean() > 0.5:
+        raise ReconstructionError(
+            f"SfM model is degenerate: {int(collapsed.sum())}/{len(c)} camera centres coincide (a known failure "
+            "of global mapping without a focal prior; use the incremental mapper or give --intrinsics)"
+        )
+
+
+# ----------------------------------------------------------------------------------------------- entries
+def reconstruct(image_dir: str | Path, names: Sequence[str], options: SfMOptions | None = None) -> SfMResult:
+    """Classical SfM of ``image_dir/name`` for ``names`` (all of one size); keeps the largest model.
+
+    Returns an :class:`SfMResult` whose reconstruction has PINHOLE cameras. Raises :class:`ReconstructionError`
+    when fewer than :data:`MIN_REGISTERED` images register or the model is degenerate, :class:`UsageError` for
+    ``mapper="global"`` without focal priors.
+    """
+    options = options or SfMOptions()
+    image_dir, names = Path(image_dir), list(names)
+    timings: dict[str, float] = {}
+    pycolmap.set_random_seed(options.seed)
+    with pycolmap_log(options.log_level), tempfile.TemporaryDirectory(prefix="2xplat-sfm-") as tmp:
+        database = Path(tmp) / "database.db"
+        start = time.perf_counter()
+        extract_features(database, image_dir, names, options)
+        timings["extract"] = time.perf_counter() - start
+        if options.mapper == "global" and not has_focal_priors(database):
+            raise UsageError(
+                "--mapper global needs a focal prior (--intrinsics, or EXIF focal lengths with --focal-prior): "
+                "without one GLOMAP collapses the camera centres; use --mapper incremental"
+            )
+        start = time.perf_counter()
+        matcher, num_pairs = match_features(database, len(names), options)
+        timings["match"] = time.perf_counter() - start
+        start = time.perf_counter()
+        rec, num_models = map_largest(database, image_dir, Path(tmp), options)
+        timings["map"] = time.perf_counter() - start
+    registered = [n for n in names if n in registered_names(rec)]
+    if len(registered) < MIN_REGISTERED:
+        raise ReconstructionError(
+            f"{image_dir}: only {len(registered)} of {len(names)} images registered (need {MIN_REGISTERED})"
+        )
+    check_camera_spread(rec, registered)
+    to_pinhole(rec)
+    return SfMResult(
+        reconstruction=rec, names=names, registered=registered, num_models=num_models, matcher=matcher,
+        mapper=options.mapper, num_pairs=num_pairs, timings=timings,
+    )
+
+
+def _set_database_cameras(database: Path, cameras: Cameras) -> dict[str, pycolmap.Image]:
+    """Give each database image the PINHOLE intrinsics of its view in ``cameras``; returns the images by name."""
+    images = {im.name: im for im in _db_images(database)}
+    with pycolmap.Database.open(database) as db:
+        for i, name in enumerate(cameras.names):
+            cam = db.read_camera(images[name].camera_id)
+            if (cam.width, cam.height) != (int(cameras.width[i]), int(cameras.height[i])):
+                raise bad_input(
+                    name, f"image is {cam.width}x{cam.height} but its camera is "
+                    f"{int(cameras.width[i])}x{int(cameras.height[i])}",
+                )
+            K = cameras.K[i].numpy()
+            cam.model = pycolmap.CameraModelId.PINHOLE
+            cam.params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
+            cam.has_prior_focal_length = True
+            db.update_camera(cam)
+    return images
+
+
+def triangulate(
+    cameras: Cameras, image_dir: str | Path, options: SfMOptions | None = None
+) -> pycolmap.Reconstruction:
+    """Multi-view 3D points for fixed, given cameras (e.g. predicted ones), with real SIFT tracks.
+
+    Args:
+        cameras: the views; ``names`` are paths relative to ``image_dir``, ``K`` at the stored image size,
+            ``w2c`` ``[N, 4, 4]`` OpenCV world-to-camera in any world frame.
+        options: matcher, threads, seed and log level are used (``camera_mode`` is per-image here: each view
+            keeps its own intrinsics).
+    Returns:
+        A reconstruction with the given poses and PINHOLE intrinsics (unchanged), points in the same world
+        frame, each seen by at least two images, so that COLMAP's bundle adjuster can refine them.
+    """
+    options = options or SfMOptions()
+    image_dir = Path(image_dir)
+    per_image = replace(options, camera_mode="per-image", intrinsics=None)
+    pycolmap.set_random_seed(options.seed)
+    with pycolmap_log(options.log_level), tempfile.TemporaryDirectory(prefix="2xplat-tri-") as tmp:
+        database = Path(tmp) / "database.db"
+        extract_features(database, image_dir, cameras.names, per_image)
+        db_images = _set_database_cameras(database, cameras)
+        match_features(database, len(cameras), per_image)
+        rec = pycolmap.Reconstruction()
+        with pycolmap.Database.open(database) as db:
+            for i, name in enumerate(cameras.names):
+                im = db_images[name]
+                rec.add_camera_with_trivial_rig(db.read_camera(im.camera_id))
+                pose = pycolmap.Rigid3d(np.ascontiguousarray(cameras.w2c[i, :3, :].numpy(), dtype=np.float64))
+                rec.add_image_with_trivial_frame(
+                    pycolmap.Image(name=name, camera_id=im.camera_id, image_id=im.image_id), pose
+                )
+        mapping = _incremental_options(per_image)
+        out = Path(tmp) / "triangulated"
+        out.mkdir()
+        rec = pycolmap.triangulate_points(rec, database, image_dir, out, options=mapping)
+    return rec
+
+
+def bundle_adjust(
+    rec: pycolmap.Reconstruction, *, refine_poses: bool = True, refine_focal_length: bool = False,
+    refine_principal_point: bool = False, log_level: str = "warning",
+) -> float:
+    """Bundle-adjust ``rec`` in place (points always; poses and intrinsics on request).
+
+    Refining poses leaves the gauge (frame and scale) to COLMAP; re-anchor the model afterwards. Returns the
+    mean reprojection error in pixels afterwards.
+    """
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_rig_from_world = refine_poses
+    ba.refine_focal_length = refine_focal_length
+    ba.refine_principal_point = refine_principal_point
+    ba.refine_extra_params = False
+    ba.print_summary = False
+    with pycolmap_log(log_level):
+        pycolmap.bundle_adjustment(rec, ba)
+    return float(rec.compute_mean_reprojection_error())
