@@ -13,7 +13,7 @@ from typing import Annotated, Any, Callable
 import typer
 
 from twoxplat import console
-from twoxplat.errors import EXIT_INTERNAL, EXIT_OUT_OF_MEMORY, TwoxplatError
+from twoxplat.errors import EXIT_INTERNAL, EXIT_OUT_OF_MEMORY, TwoxplatError, UsageError
 from twoxplat.runtime import seed_everything
 
 Seed = Annotated[int, typer.Option("--seed", help="Random seed; the same seed gives the same outputs on CPU.")]
@@ -22,6 +22,17 @@ Device = Annotated[str, typer.Option("--device", help="auto | cpu | cuda | cuda:
 Debug = Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors.")]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors on stderr.")]
 Json = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")]
+
+
+def parse_floats(text: str, count: int, option: str, meaning: str) -> tuple[float, ...]:
+    """``"1,0.5,0"`` -> ``(1.0, 0.5, 0.0)``; a :class:`UsageError` naming ``option`` unless ``count`` numbers."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != count:
+        raise UsageError(f"{option} {text!r}: expected {count} comma-separated numbers ({meaning})")
+    return values
 
 
 def execute(fn: Callable[..., Any], *, seed: int, debug: bool, quiet: bool, **kwargs: Any) -> Any:

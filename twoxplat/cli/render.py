@@ -1,27 +1,40 @@
-"""``2xplat render``: images -> poses -> splat -> preview renders."""
+"""``2xplat render``: .ply Gaussians + COLMAP cameras -> images."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute
-from twoxplat.errors import NotAvailableError
-
-
-def _not_yet(**_: object) -> None:
-    raise NotAvailableError("`2xplat render` is not available yet in this version")
+from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, print_json
 
 
 def register(app: typer.Typer) -> None:
     @app.command("render")
     def render(
-        images: Annotated[Path, typer.Argument(help="Folder of input images.")],
-        output: Annotated[Path, typer.Option("-o", "--output", help="Workspace folder.")],
+        ply: Annotated[Path, typer.Argument(help="Gaussians (.ply, INRIA layout).")],
+        poses: Annotated[Path, typer.Option("--poses", help="COLMAP model whose cameras are rendered.")],
+        output: Annotated[Path, typer.Option("-o", "--output", help="Output folder (PNG per camera).")],
+        names: Annotated[Optional[str], typer.Option(help="Comma-separated image names to render (default: all).")] = None,
+        depth: Annotated[bool, typer.Option("--depth", help="Also write expected depth (camera z) to depth/*.exr.")] = False,
+        alpha: Annotated[bool, typer.Option("--alpha", help="Also write alpha masks to alpha/*.png.")] = False,
+        background: Annotated[str, typer.Option(help="Background RGB in [0, 1].")] = "1,1,1",
+        backend: Annotated[str, typer.Option(help="Rasterizer: auto | cpu | gsplat.")] = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
-        """Run the whole chain on a folder of photos (not available yet: exit 7)."""
-        execute(_not_yet, seed=seed, debug=debug, quiet=quiet)
+        """Render every camera of a COLMAP model (or a subset) at the model's resolution."""
+
+        def go() -> dict:
+            from twoxplat.pipeline import render as stage  # lazy: keeps --help fast
+
+            config = stage.RenderConfig(
+                names=[n for n in names.split(",") if n] if names else None, depth=depth, alpha=alpha,
+                background=parse_floats(background, 3, "--background", "RGB in [0, 1], e.g. 1,1,1"), backend=backend, device=device, overwrite=overwrite,
+            )
+            return stage.main(ply, poses, output, config)
+
+        result = execute(go, seed=seed, debug=debug, quiet=quiet)
+        if json_out:
+            print_json(result)

@@ -1,0 +1,66 @@
+"""Render stage: a Gaussian .ply seen from every camera of a COLMAP model -> PNG (+ depth EXR, alpha PNG)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+import torch
+
+from twoxplat import console
+from twoxplat.errors import bad_input
+from twoxplat.io.atomic import atomic_path
+from twoxplat.io.colmap import read_cameras
+from twoxplat.io.images import write_image
+from twoxplat.io.ply import read_ply
+from twoxplat.render.scene import render_gaussians
+from twoxplat.runtime import resolve_device
+
+
+@dataclass
+class RenderConfig:
+    names: list[str] | None = None  #: subset of image names (default: every camera)
+    depth: bool = False  #: also write expected camera-z depth as EXR in depth/
+    alpha: bool = False  #: also write the alpha mask as PNG in alpha/
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    backend: str = "auto"  #: auto | cpu | gsplat
+    device: str = "auto"
+    overwrite: bool = False
+
+
+def output_name(image_name: str, suffix: str = ".png") -> str:
+    """``sub/IMG_01.JPG`` -> ``sub/IMG_01.png``: renders keep the image's relative path and stem."""
+    return str(PurePosixPath(image_name).with_suffix(suffix))
+
+
+def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = None) -> dict:
+    """Render ``ply`` at the cameras of the COLMAP model ``poses`` into the folder ``output``.
+
+    Returns a summary dict (``images``, ``gaussians``, ``seconds``, ``output``).
+    """
+    config = config or RenderConfig()
+    gaussians = read_ply(ply)
+    cameras = read_cameras(poses)
+    if config.names:
+        missing = [n for n in config.names if n not in cameras.names]
+        if missing:
+            raise bad_input(poses, f"no camera named {missing[0]!r} in the model ({len(missing)} names not found)")
+        cameras = cameras.select_names(config.names)
+    device = resolve_device(config.device)
+    gaussians = gaussians.to(device, torch.float32)
+    with console.stage("render") as timing, atomic_path(output, overwrite=config.overwrite, is_dir=True) as tmp:
+        for i in console.track(range(len(cameras)), "render", total=len(cameras)):
+            view = cameras.select([i])
+            out = render_gaussians(
+                gaussians, view, background=config.background,
+                render_mode="RGB+ED" if config.depth else "RGB", backend=config.backend, device=device,
+            )
+            name = view.names[0]
+            write_image(tmp / output_name(name), out["rgb"][0].clamp(0, 1).cpu().numpy())
+            if config.depth:
+                write_image(tmp / "depth" / output_name(name, ".exr"), out["depth"][0].cpu().numpy().astype(np.float32))
+            if config.alpha:
+                write_image(tmp / "alpha" / output_name(name), out["alpha"][0].clamp(0, 1).cpu().numpy())
+    console.log(f"rendered {len(cameras)} views of {len(gaussians)} Gaussians into {output}")
+    return {"output": str(output), "images": len(cameras), "gaussians": len(gaussians), "seconds": timing["seconds"]}

@@ -1,0 +1,739 @@
+"""CPU backend: numba projection, binning and exact alpha compositing, each with its backward pass.
+
+Design (REFERENCE.md §8.2, "B2/C"): one stable depth sort per view (Gaussians are relabelled by depth rank and
+packed into one cache-line record each), a counting sort into 16×16 tiles (so every tile list stays front to
+back), then per tile a Gaussian-outer loop over the rows of its footprint box ∩ tile with per-pixel state in
+tile-local buffers; each row is processed as 16 vectorised lanes. Tiles are split into one contiguous band per
+thread slot, and the backward pass accumulates per-Gaussian gradients into per-slot buffers that are summed at the
+end: no atomics, deterministic for a fixed thread count. Memory is O(Gaussians + intersections + pixels); nothing
+is stored per (pixel, Gaussian) pair.
+
+:func:`project_gaussians_cpu` is the numba twin of :func:`twoxplat.render.projection.project_gaussians` (same
+maths, hand-written backward to means, quats, scales, viewmats and Ks); :func:`rasterize_to_pixels` composites
+projected Gaussians with gradients to ``means2d``, ``conics``, ``opacities``, ``features`` and ``backgrounds``.
+Both are ``torch.autograd.Function``s over zero-copy numpy views.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from twoxplat.render.projection import ALPHA_THRESHOLD, MAX_ALPHA, TRANSMITTANCE_EPS, Projected
+
+
+def _default_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "twoxplat" / "numba"
+
+
+# numba reads NUMBA_CACHE_DIR when it is imported; the source tree may be read-only when installed.
+if not os.environ.get("NUMBA_CACHE_DIR"):
+    os.environ["NUMBA_CACHE_DIR"] = str(_default_cache_dir())
+
+import numba  # noqa: E402
+from numba import njit, prange  # noqa: E402
+
+if not numba.config.CACHE_DIR:  # numba was imported before the variable was set
+    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+
+TILE = 16
+# No 'nnan'/'ninf' (they would let LLVM drop the σ < 0 / threshold tests on NaN) and no 'reassoc' (forward and
+# backward must round σ and α identically so that the backward pass replays the forward decisions).
+_FASTMATH = {"nsz", "arcp", "contract", "afn"}
+
+_F32 = np.float32
+_HALF = _F32(0.5)
+_ONE = _F32(1.0)
+_ZERO = _F32(0.0)
+_MAX_ALPHA = _F32(MAX_ALPHA)
+_ALPHA_MIN = _F32(ALPHA_THRESHOLD)
+_T_EPS = _F32(TRANSMITTANCE_EPS)
+
+
+# ------------------------------------------------------------------------------------------------ binning
+@njit(parallel=True, cache=True)
+def _bin_tiles(means2d, conics, opacities, radii, width, height):
+    """Footprint boxes ``[C·N, 4]`` (x0, x1, y0, y1; pixel indices, exclusive ends), tile offsets
+    ``[C·T + 1]`` and the flattened ids ``c·N + n`` of every (tile, Gaussian) intersection. The Gaussians of each
+    view must already be sorted front to back; every tile list keeps that order (counting sort).
+
+    The box is the exact extent of ``{σ ≤ ln(255·o)}`` (where α ≥ 1/255), ``√(2·ln(255·o)·Σ_ii)`` plus a rounding
+    margin, clipped to gsplat's integer radius: up to a pixel tighter per side than the radius alone."""
+    C, N = radii.shape[:2]
+    tiles_x = (width + TILE - 1) // TILE
+    tiles_y = (height + TILE - 1) // TILE
+    n_tiles = tiles_x * tiles_y
+    bbox = np.zeros((C * N, 4), np.int32)
+    counts = np.zeros(C * n_tiles + 1, np.int64)
+    for c in prange(C):
+        for n in range(N):
+            rx = radii[c, n, 0]
+            ry = radii[c, n, 1]
+            if rx <= 0 or ry <= 0:
+                continue
+            mx = np.float64(means2d[c, n, 0])
+            my = np.float64(means2d[c, n, 1])
+            a, b, cc = np.float64(conics[c, n, 0]), np.float64(conics[c, n, 1]), np.float64(conics[c, n, 2])
+            det = a * cc - b * b
+            s_max = 2.0 * math.log(max(255.0 * np.float64(opacities[c, n]), 1.0))
+            ex, ey = float(rx), float(ry)
+            if det > 0:  # Σ = conic⁻¹: Σxx = c / det, Σyy = a / det
+                ex = min(ex, math.sqrt(s_max * cc / det) * (1.0 + 1e-4) + 1e-3)
+                ey = min(ey, math.sqrt(s_max * a / det) * (1.0 + 1e-4) + 1e-3)
+            # Pixels whose centre (i + 0.5) lies within mean ± extent.
+            x0 = max(0, int(math.ceil(mx - ex - 0.5)))
+            x1 = min(width, int(math.floor(mx + ex - 0.5)) + 1)
+            y0 = max(0, int(math.ceil(my - ey - 0.5)))
+            y1 = min(height, int(math.floor(my + ey - 0.5)) + 1)
+            if x0 >= x1 or y0 >= y1:
+                continue
+            g = c * N + n
+            bbox[g, 0] = x0
+            bbox[g, 1] = x1
+            bbox[g, 2] = y0
+            bbox[g, 3] = y1
+            for ty in range(y0 // TILE, (y1 - 1) // TILE + 1):
+                for tx in range(x0 // TILE, (x1 - 1) // TILE + 1):
+                    counts[1 + c * n_tiles + ty * tiles_x + tx] += 1
+    offsets = np.cumsum(counts)
+    ids = np.empty(offsets[-1], np.int32)
+    cursor = offsets[:-1].copy()
+    for c in prange(C):
+        for n in range(N):
+            g = c * N + n
+            x0, x1, y0, y1 = bbox[g, 0], bbox[g, 1], bbox[g, 2], bbox[g, 3]
+            if x0 >= x1:
+                continue
+            for ty in range(y0 // TILE, (y1 - 1) // TILE + 1):
+                for tx in range(x0 // TILE, (x1 - 1) // TILE + 1):
+                    t = c * n_tiles + ty * tiles_x + tx
+                    ids[cursor[t]] = g
+                    cursor[t] += 1
+    return bbox, offsets, ids
+
+
+@njit(cache=True)
+def _schedule(offsets, n_slots):
+    """Split the non-empty tiles, in raster order, into ``n_slots`` contiguous bands of about equal cost
+    (intersections). Contiguous bands keep neighbouring tiles, which share Gaussians, on the same core's cache."""
+    cost = offsets[1:] - offsets[:-1]
+    items = np.nonzero(cost)[0].astype(np.int64)
+    cum = np.cumsum(cost[items])
+    total = cum[-1] if cum.shape[0] > 0 else 0
+    slot_offsets = np.zeros(n_slots + 1, np.int64)
+    j = 0
+    for s in range(1, n_slots):
+        while j < items.shape[0] and cum[j] * n_slots <= total * s:
+            j += 1
+        slot_offsets[s] = j
+    slot_offsets[n_slots] = items.shape[0]
+    return slot_offsets, items
+
+
+# ----------------------------------------------------------------------------------------------- kernels
+# Compositing works on whole 16-pixel tile rows: the lane loops below have a fixed trip count, no data-dependent
+# branches and no integer reductions, so LLVM vectorises them (8 float32 lanes); exp() is a polynomial because
+# libm calls would block vectorisation. error_model="numpy" removes the division-by-zero checks for the same reason.
+_LOG2E = _F32(1.4426950408889634)
+_LN2_HI = _F32(0.693359375)
+_LN2_LO = _F32(-2.12194440e-4)
+_EXP_ARG_MAX = _F32(30.0)
+_INV_FACT = tuple(_F32(1.0 / math.factorial(k)) for k in range(8))
+_LANE = np.arange(TILE).astype(np.float32)
+_EXIT_CHECK = 8  # test for a finished tile every this many Gaussians
+_NL = np.uint64(TILE)  # unsigned lane/offset arithmetic: no negative-index wraparound, so accesses stay contiguous
+_NP = np.uint64(TILE * TILE)
+
+
+@njit(inline="always", fastmath=_FASTMATH)
+def _exp_neg(s):
+    """float32 ``exp(-s)`` for ``s >= 0`` (arguments are clamped to [0, 30]), relative error below 1e-7."""
+    s = min(max(s, _ZERO), _EXP_ARG_MAX)
+    n = np.floor(s * _LOG2E + _HALF)
+    x = n * _LN2_HI - s + n * _LN2_LO  # -s = -n·ln2 + x, |x| ≤ ln2/2
+    p = _INV_FACT[7]
+    p = p * x + _INV_FACT[6]
+    p = p * x + _INV_FACT[5]
+    p = p * x + _INV_FACT[4]
+    p = p * x + _INV_FACT[3]
+    p = p * x + _INV_FACT[2]
+    p = p * x + _INV_FACT[1]
+    p = p * x + _INV_FACT[0]
+    k = np.int32(n)  # 0 ≤ k ≤ 44: 2^-k from its bits, exact and branch-free
+    p *= _F32(0.5) if k & 1 else _ONE
+    p *= _F32(0.25) if k & 2 else _ONE
+    p *= _F32(2.0**-4) if k & 4 else _ONE
+    p *= _F32(2.0**-8) if k & 8 else _ONE
+    p *= _F32(2.0**-16) if k & 16 else _ONE
+    p *= _F32(2.0**-32) if k & 32 else _ONE
+    return p
+
+
+_REC_FEAT = 10  # record layout: mx, my, a, b, c, o, x0, x1, y0, y1, features...
+
+
+def _pack(means2d: Tensor, conics: Tensor, opacities: Tensor, bbox: np.ndarray, features: Tensor) -> np.ndarray:
+    """One float32 record per (view, Gaussian), padded to whole 64-byte cache lines: the kernels touch a single
+    line per intersection instead of one per array."""
+    G, D = bbox.shape[0], features.shape[-1]
+    width = -(-(_REC_FEAT + D) // 16) * 16
+    rec = np.zeros((G, width), np.float32)
+    rec[:, 0:2] = _np32(means2d.reshape(G, 2))
+    rec[:, 2:5] = _np32(conics.reshape(G, 3))
+    rec[:, 5] = _np32(opacities.reshape(G))
+    rec[:, 6:10] = bbox  # pixel indices: exact in float32
+    rec[:, _REC_FEAT:_REC_FEAT + D] = _np32(features.reshape(G, D))
+    return rec
+
+
+@njit(inline="always", fastmath=_FASTMATH)
+def _tile_box(item, tiles_x, n_tiles, width, height):
+    cam = item // n_tiles
+    tile = item % n_tiles
+    px0 = (tile % tiles_x) * TILE
+    py0 = (tile // tiles_x) * TILE
+    return cam, px0, py0, min(px0 + TILE, width), min(py0 + TILE, height)
+
+
+@njit(parallel=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
+def _forward(rec, D, offsets, ids, slot_offsets, items, width, height, acc_out, t_out, last_out):
+    """Front-to-back compositing of packed records ``[G, R]`` (:func:`_pack`).
+    Writes accumulated features ``[C, H, W, D]``, final transmittance ``[C, H, W]`` and the intersection index
+    of the last contributing Gaussian per pixel ``[C, H, W]`` (-1 if none)."""
+    tiles_x = (width + TILE - 1) // TILE
+    n_tiles = tiles_x * ((height + TILE - 1) // TILE)
+    for s in prange(slot_offsets.shape[0] - 1):
+        T = np.empty(TILE * TILE, np.float32)  # tile-local per-pixel state, row-major with stride TILE
+        live = np.empty(TILE * TILE, np.uint8)
+        last = np.empty(TILE * TILE, np.int32)
+        # w (one row of compositing weights) then the channel-major accumulators, in one buffer: LLVM then sees
+        # constant distances between the reads and writes of the channel loop instead of two unrelated pointers.
+        acc = np.empty(TILE + D * TILE * TILE, np.float32)
+        for j in range(slot_offsets[s], slot_offsets[s + 1]):
+            cam, px0, py0, px1, py1 = _tile_box(items[j], tiles_x, n_tiles, width, height)
+            T[:] = _ONE
+            last[:] = -1
+            acc[:] = _ZERO
+            for p in range(TILE * TILE):
+                live[p] = 1 if (p // TILE < py1 - py0 and p % TILE < px1 - px0) else 0
+            fx0 = _F32(px0) + _HALF
+            start = offsets[items[j]]
+            for k in range(start, offsets[items[j] + 1]):
+                if (k - start) % _EXIT_CHECK == 0 and live.sum() == 0:
+                    break
+                g = ids[k]
+                mx, my, a, b, c, o = rec[g, 0], rec[g, 1], rec[g, 2], rec[g, 3], rec[g, 4], rec[g, 5]
+                lx0 = max(rec[g, 6] - _F32(px0), _ZERO)
+                lx1 = min(rec[g, 7], _F32(px1)) - _F32(px0)
+                kk = np.int32(k)
+                for py in range(max(int(rec[g, 8]), py0), min(int(rec[g, 9]), py1)):
+                    base = np.uint64(py - py0) * _NL
+                    dy = my - (_F32(py) + _HALF)
+                    for i in range(_NL):
+                        p = base + i
+                        li = _LANE[i]
+                        dx = mx - (fx0 + li)
+                        sigma = _HALF * (a * dx * dx + c * dy * dy) + b * dx * dy
+                        alpha = min(_MAX_ALPHA, o * _exp_neg(sigma))
+                        ok = (li >= lx0) & (li < lx1) & (sigma >= _ZERO) & (alpha >= _ALPHA_MIN) & (live[p] != 0)
+                        t = T[p]
+                        next_t = t * (_ONE - alpha)
+                        hit = ok & (next_t > _T_EPS)
+                        acc[i] = alpha * t if hit else _ZERO
+                        T[p] = next_t if hit else t
+                        live[p] = np.uint8(0) if ok & (next_t <= _T_EPS) else live[p]
+                        last[p] = kk if hit else last[p]
+                    for d in range(D):
+                        f = rec[g, _REC_FEAT + d]
+                        off = _NL + np.uint64(d) * _NP + base
+                        for i in range(_NL):
+                            acc[off + i] += acc[i] * f
+            for py in range(py0, py1):
+                for px in range(px0, px1):
+                    p = (py - py0) * TILE + px - px0
+                    t_out[cam, py, px] = T[p]
+                    last_out[cam, py, px] = last[p]
+                    for d in range(D):
+                        acc_out[cam, py, px, d] = acc[TILE + d * TILE * TILE + p]
+
+
+_B_INV, _B_W, _B_M = _NL, np.uint64(2) * _NL, np.uint64(3) * _NL  # backward buffer layout (after t at 0)
+_B_VA, _B_GS, _B_G6 = np.uint64(4) * _NL, np.uint64(5) * _NL, np.uint64(6) * _NL
+_B_GF = np.uint64(12) * _NL
+
+
+@njit(parallel=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
+def _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final, last_in, v_acc, v_t, grads):
+    """Back-to-front replay of :func:`_forward`. ``v_acc`` ``[C, H, W, D]`` is ∂L/∂(accumulated features),
+    ``v_t`` ``[C, H, W]`` is ∂L/∂(final transmittance). Adds (∂mx, ∂my, ∂a, ∂b, ∂c, ∂o, ∂feats...) of every
+    Gaussian into ``grads[slot, g]``."""
+    tiles_x = (width + TILE - 1) // TILE
+    n_tiles = tiles_x * ((height + TILE - 1) // TILE)
+    for s in prange(slot_offsets.shape[0] - 1):
+        T = np.empty(TILE * TILE, np.float32)
+        vt = np.empty(TILE * TILE, np.float32)  # ∂L/∂T_final · T_final
+        last = np.empty(TILE * TILE, np.int32)
+        # One buffer (see _forward): per-row lane scratch (t, 1/(1-α), weight, gradient mask, ∂L/∂α, G = exp(-σ)),
+        # per-lane gradient sums of one Gaussian in one tile (6 parameters, D features), then per pixel ∂L/∂acc and
+        # "behind" (Σ weight·feature of the Gaussians behind).
+        vo0 = _B_GF + np.uint64(D) * _NL
+        be0 = vo0 + np.uint64(D) * _NP
+        buf = np.empty(int(be0 + np.uint64(D) * _NP), np.float32)
+        for j in range(slot_offsets[s], slot_offsets[s + 1]):
+            cam, px0, py0, px1, py1 = _tile_box(items[j], tiles_x, n_tiles, width, height)
+            last[:] = -1
+            T[:] = _ONE
+            vt[:] = _ZERO
+            buf[:] = _ZERO
+            k_max = -1
+            for py in range(py0, py1):
+                for px in range(px0, px1):
+                    p = (py - py0) * TILE + px - px0
+                    T[p] = t_final[cam, py, px]
+                    vt[p] = v_t[cam, py, px] * t_final[cam, py, px]
+                    last[p] = last_in[cam, py, px]
+                    k_max = max(k_max, last_in[cam, py, px])
+                    for d in range(D):
+                        buf[int(vo0) + d * TILE * TILE + p] = v_acc[cam, py, px, d]
+            fx0 = _F32(px0) + _HALF
+            for k in range(k_max, offsets[items[j]] - 1, -1):
+                g = ids[k]
+                mx, my, a, b, c, o = rec[g, 0], rec[g, 1], rec[g, 2], rec[g, 3], rec[g, 4], rec[g, 5]
+                lx0 = max(rec[g, 6] - _F32(px0), _ZERO)
+                lx1 = min(rec[g, 7], _F32(px1)) - _F32(px0)
+                kk = np.int32(k)
+                buf[_B_G6:vo0] = _ZERO
+                for py in range(max(int(rec[g, 8]), py0), min(int(rec[g, 9]), py1)):
+                    base = np.uint64(py - py0) * _NL
+                    dy = my - (_F32(py) + _HALF)
+                    for i in range(_NL):
+                        p = base + i
+                        li = _LANE[i]
+                        dx = mx - (fx0 + li)
+                        sigma = _HALF * (a * dx * dx + c * dy * dy) + b * dx * dy
+                        gauss = _exp_neg(sigma)
+                        raw = o * gauss
+                        alpha = min(_MAX_ALPHA, raw)
+                        ok = (li >= lx0) & (li < lx1) & (sigma >= _ZERO) & (alpha >= _ALPHA_MIN) & (kk <= last[p])
+                        inv = _ONE / (_ONE - alpha)
+                        t = T[p] * inv  # transmittance in front of this Gaussian
+                        T[p] = t if ok else T[p]
+                        okf = _ONE if ok else _ZERO
+                        buf[i] = t
+                        buf[_B_INV + i] = inv
+                        buf[_B_W + i] = alpha * t * okf
+                        buf[_B_M + i] = okf if raw <= _MAX_ALPHA else _ZERO  # a clamped α has no σ/o gradient
+                        buf[_B_VA + i] = -vt[p] * inv
+                        buf[_B_GS + i] = gauss
+                    for d in range(D):
+                        f = rec[g, _REC_FEAT + d]
+                        off = np.uint64(d) * _NP + base
+                        goff = np.uint64(d) * _NL
+                        for i in range(_NL):
+                            vod = buf[vo0 + off + i]
+                            buf[_B_VA + i] += vod * (f * buf[i] - buf[be0 + off + i] * buf[_B_INV + i])
+                            buf[be0 + off + i] += f * buf[_B_W + i]
+                            buf[_B_GF + goff + i] += buf[_B_W + i] * vod
+                    for i in range(_NL):
+                        dx = mx - (fx0 + _LANE[i])
+                        v_alpha = buf[_B_VA + i] * buf[_B_M + i]
+                        v_sigma = -o * buf[_B_GS + i] * v_alpha
+                        buf[_B_G6 + i] += (a * dx + b * dy) * v_sigma
+                        buf[_B_G6 + _NL + i] += (b * dx + c * dy) * v_sigma
+                        buf[_B_G6 + 2 * _NL + i] += _HALF * dx * dx * v_sigma
+                        buf[_B_G6 + 3 * _NL + i] += dx * dy * v_sigma
+                        buf[_B_G6 + 4 * _NL + i] += _HALF * dy * dy * v_sigma
+                        buf[_B_G6 + 5 * _NL + i] += buf[_B_GS + i] * v_alpha
+                for q in range(6):
+                    grads[s, g, q] += buf[int(_B_G6) + q * TILE:int(_B_G6) + (q + 1) * TILE].sum()
+                for d in range(D):
+                    grads[s, g, 6 + d] += buf[int(_B_GF) + d * TILE:int(_B_GF) + (d + 1) * TILE].sum()
+
+
+# -------------------------------------------------------------------------------------------- projection
+# The same maths as :func:`twoxplat.render.projection.project_gaussians` (float64, one (view, Gaussian) pair at a
+# time) with a hand-written backward pass: torch autograd of the elementwise version costs ~50 ms at 50k Gaussians.
+_PROJ_CHUNKS = 64  # fixed reduction chunks for per-view gradients: deterministic for any thread count
+
+
+@njit(inline="always")
+def _rotation(quats, n, R):
+    """Unit-normalised wxyz quaternion ``n`` -> rotation R (in place); returns the normalised q and 1/|q|."""
+    qw, qx, qy, qz = quats[n, 0], quats[n, 1], quats[n, 2], quats[n, 3]
+    inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw * inv, qx * inv, qy * inv, qz * inv
+    R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+    R[0, 1] = 2 * (qx * qy - qw * qz)
+    R[0, 2] = 2 * (qx * qz + qw * qy)
+    R[1, 0] = 2 * (qx * qy + qw * qz)
+    R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+    R[1, 2] = 2 * (qy * qz - qw * qx)
+    R[2, 0] = 2 * (qx * qz - qw * qy)
+    R[2, 1] = 2 * (qy * qz + qw * qx)
+    R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+    return qw, qx, qy, qz, inv
+
+
+@njit(parallel=True, fastmath=_FASTMATH, cache=True)
+def _project_fwd(means, quats, scales, viewmats, Ks, width, height, near, far, eps2d, means2d, conics, depths,
+                 cov2d, valid):
+    C = viewmats.shape[0]
+    N = means.shape[0]
+    chunk = (N + _PROJ_CHUNKS - 1) // _PROJ_CHUNKS
+    for ch in prange(_PROJ_CHUNKS):
+        R = np.empty((3, 3))
+        M = np.empty((3, 3))
+        Mc = np.empty((3, 3))
+        for n in range(ch * chunk, min(N, (ch + 1) * chunk)):
+            _rotation(quats, n, R)
+            for i in range(3):
+                for j in range(3):
+                    M[i, j] = R[i, j] * scales[n, j]
+            for c in range(C):
+                V = viewmats[c]
+                X = V[0, 0] * means[n, 0] + V[0, 1] * means[n, 1] + V[0, 2] * means[n, 2] + V[0, 3]
+                Y = V[1, 0] * means[n, 0] + V[1, 1] * means[n, 1] + V[1, 2] * means[n, 2] + V[1, 3]
+                Z = V[2, 0] * means[n, 0] + V[2, 1] * means[n, 1] + V[2, 2] * means[n, 2] + V[2, 3]
+                depths[c, n] = Z
+                valid[c, n] = False
+                if not (Z > near and Z < far):
+                    continue
+                for i in range(3):
+                    for j in range(3):
+                        Mc[i, j] = V[i, 0] * M[0, j] + V[i, 1] * M[1, j] + V[i, 2] * M[2, j]
+                fx, fy, cx, cy = Ks[c, 0, 0], Ks[c, 1, 1], Ks[c, 0, 2], Ks[c, 1, 2]
+                txc = min(max(X / Z, -(cx + 0.15 * width) / fx), (1.15 * width - cx) / fx)
+                tyc = min(max(Y / Z, -(cy + 0.15 * height) / fy), (1.15 * height - cy) / fy)
+                A = fx / Z
+                B = fy / Z
+                cxx = eps2d
+                cxy = 0.0
+                cyy = eps2d
+                for j in range(3):
+                    u = A * (Mc[0, j] - txc * Mc[2, j])
+                    w = B * (Mc[1, j] - tyc * Mc[2, j])
+                    cxx += u * u
+                    cxy += u * w
+                    cyy += w * w
+                det = cxx * cyy - cxy * cxy
+                if not (det > 0 and math.isfinite(det) and math.isfinite(X) and math.isfinite(Y)):
+                    continue
+                valid[c, n] = True
+                means2d[c, n, 0] = fx * X / Z + cx
+                means2d[c, n, 1] = fy * Y / Z + cy
+                conics[c, n, 0] = cyy / det
+                conics[c, n, 1] = -cxy / det
+                conics[c, n, 2] = cxx / det
+                cov2d[c, n, 0] = cxx
+                cov2d[c, n, 1] = cxy
+                cov2d[c, n, 2] = cyy
+
+
+@njit(parallel=True, fastmath=_FASTMATH, cache=True)
+def _project_bwd(means, quats, scales, viewmats, Ks, width, height, eps2d, valid, v_means2d, v_conics, v_depths,
+                 v_means, v_quats, v_scales, v_view_parts, v_K_parts):
+    """Backward of :func:`_project_fwd`. Per-Gaussian gradients are written directly; per-view gradients
+    (``v_view_parts [chunks, C, 3, 4]``, ``v_K_parts [chunks, C, 4]`` = fx, fy, cx, cy) per fixed chunk."""
+    C = viewmats.shape[0]
+    N = means.shape[0]
+    chunk = (N + _PROJ_CHUNKS - 1) // _PROJ_CHUNKS
+    for ch in prange(_PROJ_CHUNKS):
+        R = np.empty((3, 3))
+        M = np.empty((3, 3))
+        Mc = np.empty((3, 3))
+        v_Mc = np.empty((3, 3))
+        v_M = np.empty((3, 3))
+        for n in range(ch * chunk, min(N, (ch + 1) * chunk)):
+            qw, qx, qy, qz, inv = _rotation(quats, n, R)
+            for i in range(3):
+                for j in range(3):
+                    M[i, j] = R[i, j] * scales[n, j]
+            v_M[:, :] = 0.0
+            vmx = vmy = vmz = 0.0
+            for c in range(C):
+                if not valid[c, n]:
+                    continue
+                V = viewmats[c]
+                X = V[0, 0] * means[n, 0] + V[0, 1] * means[n, 1] + V[0, 2] * means[n, 2] + V[0, 3]
+                Y = V[1, 0] * means[n, 0] + V[1, 1] * means[n, 1] + V[1, 2] * means[n, 2] + V[1, 3]
+                Z = V[2, 0] * means[n, 0] + V[2, 1] * means[n, 1] + V[2, 2] * means[n, 2] + V[2, 3]
+                for i in range(3):
+                    for j in range(3):
+                        Mc[i, j] = V[i, 0] * M[0, j] + V[i, 1] * M[1, j] + V[i, 2] * M[2, j]
+                fx, fy, cx, cy = Ks[c, 0, 0], Ks[c, 1, 1], Ks[c, 0, 2], Ks[c, 1, 2]
+                lxp = (1.15 * width - cx) / fx
+                lxn = (cx + 0.15 * width) / fx
+                lyp = (1.15 * height - cy) / fy
+                lyn = (cy + 0.15 * height) / fy
+                rx, ry = X / Z, Y / Z
+                txc = min(max(rx, -lxn), lxp)
+                tyc = min(max(ry, -lyn), lyp)
+                A, B = fx / Z, fy / Z
+                u0 = A * (Mc[0, 0] - txc * Mc[2, 0])
+                u1 = A * (Mc[0, 1] - txc * Mc[2, 1])
+                u2 = A * (Mc[0, 2] - txc * Mc[2, 2])
+                w0 = B * (Mc[1, 0] - tyc * Mc[2, 0])
+                w1 = B * (Mc[1, 1] - tyc * Mc[2, 1])
+                w2 = B * (Mc[1, 2] - tyc * Mc[2, 2])
+                cxx = eps2d + u0 * u0 + u1 * u1 + u2 * u2
+                cxy = u0 * w0 + u1 * w1 + u2 * w2
+                cyy = eps2d + w0 * w0 + w1 * w1 + w2 * w2
+                det = cxx * cyy - cxy * cxy
+                id2 = 1.0 / (det * det)
+                va, vb, vc = v_conics[c, n, 0], v_conics[c, n, 1], v_conics[c, n, 2]
+                # conic (a, b, c) = (cyy, -cxy, cxx) / det
+                v_cxx = -va * cyy * cyy * id2 + vb * cxy * cyy * id2 + vc * (1.0 / det - cxx * cyy * id2)
+                v_cyy = va * (1.0 / det - cyy * cxx * id2) + vb * cxy * cxx * id2 - vc * cxx * cxx * id2
+                v_cxy = 2.0 * cxy * id2 * (va * cyy + vc * cxx) - vb * (1.0 / det + 2.0 * cxy * cxy * id2)
+                vu0 = 2.0 * v_cxx * u0 + v_cxy * w0
+                vu1 = 2.0 * v_cxx * u1 + v_cxy * w1
+                vu2 = 2.0 * v_cxx * u2 + v_cxy * w2
+                vw0 = 2.0 * v_cyy * w0 + v_cxy * u0
+                vw1 = 2.0 * v_cyy * w1 + v_cxy * u1
+                vw2 = 2.0 * v_cyy * w2 + v_cxy * u2
+                # u_j = A (Mc0j - txc Mc2j), w_j = B (Mc1j - tyc Mc2j)
+                v_Mc[0, 0], v_Mc[0, 1], v_Mc[0, 2] = A * vu0, A * vu1, A * vu2
+                v_Mc[1, 0], v_Mc[1, 1], v_Mc[1, 2] = B * vw0, B * vw1, B * vw2
+                v_Mc[2, 0] = -A * txc * vu0 - B * tyc * vw0
+                v_Mc[2, 1] = -A * txc * vu1 - B * tyc * vw1
+                v_Mc[2, 2] = -A * txc * vu2 - B * tyc * vw2
+                v_txc = -A * (Mc[2, 0] * vu0 + Mc[2, 1] * vu1 + Mc[2, 2] * vu2)
+                v_tyc = -B * (Mc[2, 0] * vw0 + Mc[2, 1] * vw1 + Mc[2, 2] * vw2)
+                v_A = (u0 * vu0 + u1 * vu1 + u2 * vu2) / A
+                v_B = (w0 * vw0 + w1 * vw1 + w2 * vw2) / B
+                v_fx = v_A / Z
+                v_fy = v_B / Z
+                v_Z = -(v_A * fx + v_B * fy) / (Z * Z)
+                v_cx = 0.0
+                v_cy = 0.0
+                v_rx = 0.0
+                v_ry = 0.0
+                if rx < -lxn:  # clamped: the gradient goes to the limit (cx + 0.15 W) / fx
+                    v_cx -= v_txc / fx
+                    v_fx += v_txc * (cx + 0.15 * width) / (fx * fx)
+                elif rx > lxp:  # limit (1.15 W - cx) / fx
+                    v_cx -= v_txc / fx
+                    v_fx -= v_txc * (1.15 * width - cx) / (fx * fx)
+                else:
+                    v_rx = v_txc
+                if ry < -lyn:
+                    v_cy -= v_tyc / fy
+                    v_fy += v_tyc * (cy + 0.15 * height) / (fy * fy)
+                elif ry > lyp:
+                    v_cy -= v_tyc / fy
+                    v_fy -= v_tyc * (1.15 * height - cy) / (fy * fy)
+                else:
+                    v_ry = v_tyc
+                # means2d = (fx X / Z + cx, fy Y / Z + cy)
+                vm0, vm1 = v_means2d[c, n, 0], v_means2d[c, n, 1]
+                v_fx += vm0 * rx
+                v_fy += vm1 * ry
+                v_cx += vm0
+                v_cy += vm1
+                v_rx += vm0 * fx
+                v_ry += vm1 * fy
+                v_X = v_rx / Z
+                v_Y = v_ry / Z
+                v_Z += -(v_rx * X + v_ry * Y) / (Z * Z) + v_depths[c, n]
+                # p = V mean + t ; Mc = V M
+                for i in range(3):
+                    vp = v_X if i == 0 else (v_Y if i == 1 else v_Z)
+                    for j in range(3):
+                        v_view_parts[ch, c, i, j] += vp * means[n, j] + \
+                            v_Mc[i, 0] * M[j, 0] + v_Mc[i, 1] * M[j, 1] + v_Mc[i, 2] * M[j, 2]
+                    v_view_parts[ch, c, i, 3] += vp
+                vmx += V[0, 0] * v_X + V[1, 0] * v_Y + V[2, 0] * v_Z
+                vmy += V[0, 1] * v_X + V[1, 1] * v_Y + V[2, 1] * v_Z
+                vmz += V[0, 2] * v_X + V[1, 2] * v_Y + V[2, 2] * v_Z
+                for i in range(3):
+                    for j in range(3):
+                        v_M[i, j] += V[0, i] * v_Mc[0, j] + V[1, i] * v_Mc[1, j] + V[2, i] * v_Mc[2, j]
+                v_K_parts[ch, c, 0] += v_fx
+                v_K_parts[ch, c, 1] += v_fy
+                v_K_parts[ch, c, 2] += v_cx
+                v_K_parts[ch, c, 3] += v_cy
+            v_means[n, 0] = vmx
+            v_means[n, 1] = vmy
+            v_means[n, 2] = vmz
+            # M_ij = R_ij s_j
+            for j in range(3):
+                v_scales[n, j] = v_M[0, j] * R[0, j] + v_M[1, j] * R[1, j] + v_M[2, j] * R[2, j]
+            g00, g01, g02 = v_M[0, 0] * scales[n, 0], v_M[0, 1] * scales[n, 1], v_M[0, 2] * scales[n, 2]
+            g10, g11, g12 = v_M[1, 0] * scales[n, 0], v_M[1, 1] * scales[n, 1], v_M[1, 2] * scales[n, 2]
+            g20, g21, g22 = v_M[2, 0] * scales[n, 0], v_M[2, 1] * scales[n, 1], v_M[2, 2] * scales[n, 2]
+            vw = 2.0 * (-qz * g01 + qy * g02 + qz * g10 - qx * g12 - qy * g20 + qx * g21)
+            vx = 2.0 * (qy * g01 + qz * g02 + qy * g10 - 2 * qx * g11 - qw * g12 + qz * g20 + qw * g21 - 2 * qx * g22)
+            vy = 2.0 * (-2 * qy * g00 + qx * g01 + qw * g02 + qx * g10 + qz * g12 - qw * g20 + qz * g21 - 2 * qy * g22)
+            vz = 2.0 * (-2 * qz * g00 - qw * g01 + qx * g02 + qw * g10 - 2 * qz * g11 + qy * g12 + qx * g20 + qy * g21)
+            # q̂ = q / |q|
+            dot = qw * vw + qx * vx + qy * vy + qz * vz
+            v_quats[n, 0] = (vw - qw * dot) * inv
+            v_quats[n, 1] = (vx - qx * dot) * inv
+            v_quats[n, 2] = (vy - qy * dot) * inv
+            v_quats[n, 3] = (vz - qz * dot) * inv
+
+
+# ------------------------------------------------------------------------------------------ torch wrapper
+def _np32(t: Tensor) -> np.ndarray:
+    return t.detach().to(torch.float32).contiguous().numpy()
+
+
+def _np64(t: Tensor) -> np.ndarray:
+    return t.detach().to(torch.float64).contiguous().numpy()
+
+
+class _Project(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means, quats, scales, viewmats, Ks, width, height, near, far, eps2d):
+        C, N = viewmats.shape[0], means.shape[0]
+        arrays = (_np64(means), _np64(quats), _np64(scales), _np64(viewmats), _np64(Ks))
+        means2d = np.zeros((C, N, 2))
+        conics = np.zeros((C, N, 3))
+        depths = np.zeros((C, N))
+        cov2d = np.zeros((C, N, 3))
+        valid = np.zeros((C, N), np.bool_)
+        if N > 0:
+            _project_fwd(*arrays, width, height, near, far, eps2d, means2d, conics, depths, cov2d, valid)
+        ctx.arrays = arrays
+        ctx.consts = (width, height, eps2d)
+        ctx.valid = valid
+        ctx.dtypes = [t.dtype for t in (means, quats, scales, viewmats, Ks)]
+        dt = means.dtype
+        cov2d_t, valid_t = torch.from_numpy(cov2d).to(dt), torch.from_numpy(valid)
+        ctx.mark_non_differentiable(cov2d_t, valid_t)  # only used for culling (radii)
+        return (torch.from_numpy(means2d).to(dt), torch.from_numpy(conics).to(dt), torch.from_numpy(depths).to(dt),
+                cov2d_t, valid_t)
+
+    @staticmethod
+    def backward(ctx, v_means2d, v_conics, v_depths, _v_cov2d, _v_valid):
+        means, quats, scales, viewmats, Ks = ctx.arrays
+        width, height, eps2d = ctx.consts
+        C, N = viewmats.shape[0], means.shape[0]
+        v_means, v_quats, v_scales = np.zeros((N, 3)), np.zeros((N, 4)), np.zeros((N, 3))
+        v_view = np.zeros((_PROJ_CHUNKS, C, 3, 4))
+        v_K = np.zeros((_PROJ_CHUNKS, C, 4))
+        zeros = torch.zeros(C, N, 3, dtype=torch.float64)
+        if N > 0:
+            _project_bwd(means, quats, scales, viewmats, Ks, width, height, eps2d, ctx.valid,
+                         _np64(v_means2d if v_means2d is not None else zeros[..., :2]),
+                         _np64(v_conics if v_conics is not None else zeros),
+                         _np64(v_depths if v_depths is not None else zeros[..., 0]),
+                         v_means, v_quats, v_scales, v_view, v_K)
+        g_view = torch.zeros(C, 4, 4, dtype=torch.float64)
+        g_view[:, :3, :] = torch.from_numpy(v_view.sum(0))
+        vk = v_K.sum(0)
+        g_K = torch.zeros(C, 3, 3, dtype=torch.float64)
+        g_K[:, 0, 0], g_K[:, 1, 1], g_K[:, 0, 2], g_K[:, 1, 2] = [torch.from_numpy(vk[:, i]) for i in range(4)]
+        grads = [torch.from_numpy(v_means), torch.from_numpy(v_quats), torch.from_numpy(v_scales), g_view, g_K]
+        return (*(g.to(dt) for g, dt in zip(grads, ctx.dtypes)), None, None, None, None, None)
+
+
+def project_gaussians_cpu(
+    means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int,
+    near_plane: float = 0.01, far_plane: float = 1e10, eps2d: float = 0.3,
+) -> Projected:
+    """numba version of :func:`twoxplat.render.projection.project_gaussians` (same arguments and result, float64
+    inside) with a hand-written backward to means, quats, scales, viewmats and Ks."""
+    means2d, conics, depths, cov2d, valid = _Project.apply(
+        means, quats, scales, viewmats, Ks, int(width), int(height), float(near_plane), float(far_plane),
+        float(eps2d),
+    )
+    return Projected(means2d=means2d, conics=conics, depths=depths, cov2d=cov2d, valid=valid)
+
+
+class _Rasterize(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means2d, conics, opacities, features, backgrounds, radii, depths, width, height):
+        C, N = depths.shape
+        D = features.shape[-1]
+        visible = (radii > 0).all(-1)
+        # Relabel every view's Gaussians by depth rank (culled ones last): tile lists then walk memory forwards.
+        order = torch.sort(depths.detach().masked_fill(~visible, float("inf")), dim=1, stable=True).indices
+        flat = (order + torch.arange(C)[:, None] * N).reshape(-1)
+
+        def ranked(t: Tensor) -> Tensor:
+            return t.detach().reshape(C * N, t.numel() // max(C * N, 1))[flat]
+
+        bbox, offsets, ids = _bin_tiles(
+            _np32(ranked(means2d).reshape(C, N, 2)), _np32(ranked(conics).reshape(C, N, 3)),
+            _np32(ranked(opacities).reshape(C, N)), ranked(radii).to(torch.int32).reshape(C, N, 2).numpy(),
+            width, height,
+        )
+        slot_offsets, items = _schedule(offsets, numba.get_num_threads())
+        rec = _pack(ranked(means2d), ranked(conics), ranked(opacities), bbox, ranked(features))
+
+        acc = np.zeros((C, height, width, D), np.float32)
+        t_final = np.ones((C, height, width), np.float32)
+        last = np.full((C, height, width), -1, np.int32)
+        if ids.shape[0] > 0:
+            _forward(rec, D, offsets, ids, slot_offsets, items, width, height, acc, t_final, last)
+
+        acc_t = torch.from_numpy(acc).to(features.dtype)
+        t_final_t = torch.from_numpy(t_final).to(features.dtype)
+        colors = acc_t + t_final_t[..., None] * backgrounds[:, None, None, :]
+        alphas = (1.0 - t_final_t)[..., None]
+        ctx.kernel_inputs = (rec, offsets, ids, slot_offsets, items, t_final, last)
+        ctx.size = (C, N, D, width, height)
+        ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, features.dtype)
+        ctx.save_for_backward(backgrounds, t_final_t, flat)
+        return colors, alphas
+
+    @staticmethod
+    def backward(ctx, v_colors, v_alphas):
+        backgrounds, t_final_t, flat = ctx.saved_tensors
+        rec, offsets, ids, slot_offsets, items, t_final, last = ctx.kernel_inputs
+        C, N, D, width, height = ctx.size
+        v_colors = v_colors.to(t_final_t.dtype)
+        v_bg = (v_colors * t_final_t[..., None]).sum(dim=(1, 2))
+        v_t = (v_colors * backgrounds[:, None, None, :]).sum(-1) - v_alphas[..., 0].to(t_final_t.dtype)
+        grads = np.zeros((slot_offsets.shape[0] - 1, C * N, 6 + D), np.float32)
+        if ids.shape[0] > 0:
+            _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final, last, _np32(v_colors),
+                      _np32(v_t), grads)
+        g = torch.empty(C * N, 6 + D)
+        g[flat] = torch.from_numpy(grads.sum(axis=0))  # fixed slot order: deterministic; back to input order
+        m_dt, c_dt, o_dt, f_dt = ctx.dtypes
+        v_means2d = g[:, 0:2].reshape(C, N, 2).to(m_dt)
+        v_conics = g[:, 2:5].reshape(C, N, 3).to(c_dt)
+        v_opac = g[:, 5].reshape(C, N).to(o_dt)
+        v_feat = g[:, 6:].reshape(C, N, D).to(f_dt)
+        return v_means2d, v_conics, v_opac, v_feat, v_bg, None, None, None, None
+
+
+def rasterize_to_pixels(
+    means2d: Tensor,
+    conics: Tensor,
+    opacities: Tensor,
+    features: Tensor,
+    radii: Tensor,
+    depths: Tensor,
+    width: int,
+    height: int,
+    backgrounds: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Composite projected Gaussians front to back on the CPU (exact, gsplat "classic" semantics).
+
+    Args:
+        means2d: ``[C, N, 2]`` pixel positions; conics ``[C, N, 3]`` (a, b, c) of the inverse 2D covariance.
+        opacities: ``[C, N]`` activated per-view opacities.
+        features: ``[C, N, D]`` per-view features (RGB, depth, ...).
+        radii: ``[C, N, 2]`` int footprint radii, 0 = culled (:func:`~twoxplat.render.projection.compute_radii`).
+        depths: ``[C, N]`` camera z used for the front-to-back order (ties keep the Gaussian order).
+        backgrounds: ``[C, D]`` or None (zeros).
+    Returns:
+        ``colors [C, H, W, D]`` (accumulated features + T·background) and ``alphas [C, H, W, 1]`` = 1 − T.
+        Differentiable w.r.t. means2d, conics, opacities, features and backgrounds; computed in float32.
+    """
+    C, N = depths.shape
+    if backgrounds is None:
+        backgrounds = features.new_zeros(C, features.shape[-1])
+    return _Rasterize.apply(
+        means2d, conics, opacities.expand(C, N), features, backgrounds.to(features.dtype), radii, depths,
+        int(width), int(height),
+    )
