@@ -28,6 +28,42 @@ def register(app: typer.Typer) -> None:
             "--vgg-weights", help="torchvision vgg16-397923af.pth (file or folder; default "
             "$TORCH_HOME/hub/checkpoints; env TWOXPLAT_VGG16_WEIGHTS).")] = None,
         lpips: Annotated[bool, typer.Option("--lpips/--no-lpips", help="Compute LPIPS-VGG when weights exist.")] = True,
+        protocol: Annotated[Optional[str], typer.Option(
+            "--protocol", help="Run a paper benchmark instead: dl3dv-6v | dl3dv-12v | dl3dv-24v | re10k-6v "
+            "(needs --data-root, --index, --checkpoint).", rich_help_panel="Benchmark protocols")] = None,
+        data_root: Annotated[Optional[Path], typer.Option(
+            "--data-root", help="Dataset root: <root>/<scene>/opencv_cameras.json (DL3DV, Long-LRM format) or a "
+            "pixelSplat RE10K folder with index.json + *.torch chunks.", rich_help_panel="Benchmark protocols")] = None,
+        index: Annotated[Optional[Path], typer.Option(
+            "--index", help="Context/target index JSON of the protocol (or the folder holding the official file).",
+            rich_help_panel="Benchmark protocols")] = None,
+        checkpoint: Annotated[Optional[str], typer.Option(
+            "--checkpoint", help="2Xplat checkpoint (both experts), or an MVP checkpoint.",
+            rich_help_panel="Benchmark protocols")] = None,
+        geometry_checkpoint: Annotated[Optional[str], typer.Option(
+            "--geometry-checkpoint", help="DA3 weights when --checkpoint holds only MVP.",
+            rich_help_panel="Benchmark protocols")] = None,
+        settings: Annotated[str, typer.Option(
+            "--settings", help="Comma-separated subset of posed, pose-free, pose-free+epa.",
+            rich_help_panel="Benchmark protocols")] = "posed,pose-free,pose-free+epa",
+        epa: Annotated[str, typer.Option(
+            "--epa", help="EPA variant of the pose-free + EPA row: 2xplat | yonosplat.",
+            rich_help_panel="Benchmark protocols")] = "2xplat",
+        epa_iters: Annotated[int, typer.Option(
+            "--epa-iters", help="EPA steps.", rich_help_panel="Benchmark protocols")] = 100,
+        pose_free_intrinsics: Annotated[str, typer.Option(
+            "--pose-free-intrinsics", help="pred (paper default) | gt.", rich_help_panel="Benchmark protocols")] = "pred",
+        max_scenes: Annotated[Optional[int], typer.Option(
+            "--max-scenes", help="Only the first N scenes of the index.", show_default="all",
+            rich_help_panel="Benchmark protocols")] = None,
+        resolution: Annotated[Optional[int], typer.Option(
+            "--resolution", help="Override the protocol's 224 (multiples of 112 work for both experts).",
+            show_default="224", rich_help_panel="Benchmark protocols")] = None,
+        precision: Annotated[str, typer.Option(
+            "--precision", help="MVP autocast on CUDA: bf16 (official inference) | fp32.",
+            rich_help_panel="Benchmark protocols")] = "bf16",
+        backend: Annotated[str, typer.Option(
+            "--backend", help="Rasterizer: auto | cpu | gsplat.", rich_help_panel="Benchmark protocols")] = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
@@ -37,12 +73,19 @@ def register(app: typer.Typer) -> None:
 
         Without LPIPS weights on disk, LPIPS is reported as null with the reason (nothing is downloaded).
 
+        With --protocol it runs a paper benchmark on a dataset you provide (fixed context/target index file,
+        224x224 resize + centre crop, GT-pose / pose-free / pose-free + EPA settings, pose AUC) and prints the
+        paper's table; the JSON (-o / --json) holds every setting and per-scene numbers.
+
         Examples:
           2xplat eval --renders out/renders --images scene/images -o out/metrics.json
           2xplat eval --poses out/sparse/0 --reference scene/sparse/0 --json
+          2xplat eval --protocol dl3dv-6v --data-root DL3DV-Benchmark --index dl3dv_start_0_distance_50_ctx_6v_tgt_8v.json --checkpoint 2xplat_dl3dv_lr.pt -o dl3dv6.json
         """
 
         def go() -> dict:
+            if protocol is not None:
+                return _protocol()
             from twoxplat.pipeline import evaluate as stage  # lazy: keeps --help fast
 
             config = stage.EvalConfig(
@@ -52,6 +95,26 @@ def register(app: typer.Typer) -> None:
             result = stage.main(renders, images, poses, reference, output, config)
             if not json_out:
                 stage.print_summary(result)
+            return result
+
+        def _protocol() -> dict:
+            from twoxplat.errors import UsageError
+            from twoxplat.pipeline import protocols
+
+            if renders or images or poses or reference:
+                raise UsageError("--protocol runs a whole benchmark; it does not take --renders/--images/--poses")
+            if data_root is None or index is None:
+                raise UsageError("--protocol needs --data-root DIR and --index FILE (the protocol's index JSON)")
+            config = protocols.ProtocolConfig(
+                settings=tuple(s for s in settings.split(",") if s), epa=epa, epa_iterations=epa_iters,
+                pose_free_intrinsics=pose_free_intrinsics, max_scenes=max_scenes, resolution=resolution,
+                precision=precision, lpips=lpips, lpips_weights=lpips_weights, vgg_weights=vgg_weights,
+                checkpoint=checkpoint, geometry_checkpoint=geometry_checkpoint, backend=backend, device=device,
+                overwrite=overwrite, seed=seed,
+            )
+            result = protocols.run_protocol(protocol, data_root, index, output, config)
+            if not json_out:
+                protocols.print_table(result)
             return result
 
         result = execute(go, seed=seed, debug=debug, quiet=quiet)

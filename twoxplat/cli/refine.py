@@ -1,30 +1,90 @@
-"""``2xplat refine``: pose alignment (EPA) or Gaussian optimisation."""
+"""``2xplat refine``: evaluation-time pose alignment (EPA) of target cameras, or Gaussian post-optimisation."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute
-from twoxplat.errors import NotAvailableError
+from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, print_json
 
-
-def _not_yet(**_: object) -> None:
-    raise NotAvailableError("`2xplat refine` is not available yet in this version")
+_EPILOG = (
+    "Output workspace: OUT/sparse/0 (every camera of SPARSE, the optimised ones replaced), OUT/renders/*.png "
+    "(final renders of the optimised views, re-rendered from the final parameters), OUT/scene.ply (gaussians "
+    "mode; INRIA layout, metadata kept) and OUT/2xplat.json (every setting and per-view results).\n\n"
+    "EPA variants: 2xplat = c2w quaternion + camera centre, Adam lr 1e-4, 100 steps, MSE; yonosplat = left se(3) "
+    "twist reset every step, Adam lr 5e-3, 100 steps, MSE + 0.05 LPIPS-VGG (MSE alone, with a warning, when the "
+    "LPIPS weights are absent). Both optimise in the official normalised frame of the context cameras (--frame "
+    "context), with the Gaussians and intrinsics frozen and view-dependent opacity re-evaluated every step. "
+    "Unlike the official 2Xplat code, which returns the render from before the last step, the final renders and "
+    "metrics here come from the final poses.\n\n"
+    "Examples:  2xplat refine scene.ply --poses ws/sparse/0 --images photos -o aligned   |   "
+    "2xplat refine scene.ply --poses ws --images photos -o post --mode gaussians --iters 500 --with-poses"
+)
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("refine")
+    @app.command("refine", epilog=_EPILOG)
     def refine(
-        ply: Annotated[Path, typer.Argument(help="Input .ply Gaussians.")],
-        poses: Annotated[Path, typer.Option("--poses", help="COLMAP model of the cameras.")],
-        images: Annotated[Path, typer.Option("--images", help="Folder of images.")],
-        output: Annotated[Path, typer.Option("-o", "--output", help="Output folder.")],
-        mode: Annotated[str, typer.Option(help="epa | gaussians.")] = "epa",
+        ply: Annotated[Path, typer.Argument(help="Input .ply Gaussians (INRIA layout).")],
+        poses: Annotated[Path, typer.Option("--poses", help="COLMAP model of the cameras (sparse/0 or a workspace).")],
+        images: Annotated[Path, typer.Option("--images", help="Folder of the images named in the model.")],
+        output: Annotated[Path, typer.Option("-o", "--output", help="Output workspace folder.")],
+        mode: Annotated[str, typer.Option(
+            help="epa: align target cameras, Gaussians frozen | gaussians: post-optimise the Gaussians.")] = "epa",
+        targets: Annotated[Optional[str], typer.Option(
+            help="Comma-separated image names to optimise.",
+            show_default="epa: every camera that is not a context view of the .ply; gaussians: every camera")] = None,
+        epa: Annotated[str, typer.Option(help="EPA parametrisation and defaults: 2xplat | yonosplat.")] = "2xplat",
+        iters: Annotated[Optional[int], typer.Option(
+            "--iters", help="Optimisation steps.", show_default="epa 100, gaussians 300")] = None,
+        lr: Annotated[Optional[float], typer.Option(
+            help="EPA Adam learning rate.", show_default="2xplat 1e-4, yonosplat 5e-3")] = None,
+        loss: Annotated[Optional[str], typer.Option(
+            help="mse | mse+lpips | l1+ssim.", show_default="2xplat mse, yonosplat mse+lpips, gaussians l1+ssim")] = None,
+        lpips_weight: Annotated[Optional[float], typer.Option(
+            help="Weight of LPIPS in mse+lpips.", show_default="0.05")] = None,
+        size: Annotated[int, typer.Option(
+            help="Work on the paper's resize + centre crop to SIZE x SIZE (the pixels the Gaussians were predicted "
+            "from); 0 = the stored images.")] = 224,
+        frame: Annotated[str, typer.Option(
+            help="EPA parameter frame: context (the variant's official normalisation of the context cameras, so "
+            "the learning rates mean what they do in the paper) | world.")] = "context",
+        budget_s: Annotated[Optional[float], typer.Option(
+            "--budget-s", help="gaussians: stop after this many seconds (or --iters steps, whichever first).",
+            show_default="no limit")] = None,
+        with_poses: Annotated[bool, typer.Option(
+            "--with-poses", help="gaussians: optimise every camera jointly with the Gaussians.")] = False,
+        pose_lr: Annotated[float, typer.Option(
+            help="gaussians --with-poses: Adam lr of the per-step camera twists (rad; camera-extent units).")] = 1e-3,
+        background: Annotated[str, typer.Option(help="Background RGB in [0, 1].")] = "1,1,1",
+        lpips_weights: Annotated[Optional[Path], typer.Option(
+            "--lpips-weights", help="LPIPS v0.1 VGG heads vgg.pth (file or folder; env TWOXPLAT_LPIPS_WEIGHTS).",
+        )] = None,
+        vgg_weights: Annotated[Optional[Path], typer.Option(
+            "--vgg-weights", help="torchvision vgg16-397923af.pth (file or folder; env TWOXPLAT_VGG16_WEIGHTS).",
+        )] = None,
+        renders: Annotated[bool, typer.Option("--renders/--no-renders", help="Write OUT/renders/*.png.")] = True,
+        backend: Annotated[str, typer.Option(help="Rasterizer: auto | cpu | gsplat.")] = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
-        """Align target cameras or optimise Gaussians against images (not available yet: exit 7)."""
-        execute(_not_yet, seed=seed, debug=debug, quiet=quiet)
+        """Align target cameras to their images with the Gaussians frozen (EPA), or post-optimise the Gaussians
+        (optionally with every camera) against the views."""
+
+        def go() -> dict:
+            from twoxplat.pipeline import refine as stage  # lazy: keeps --help fast
+
+            config = stage.RefineConfig(
+                mode=mode, targets=[n for n in targets.split(",") if n] if targets else None, epa=epa,
+                iterations=iters, lr=lr, loss=loss, lpips_weight=lpips_weight, size=size or None, frame=frame,
+                budget_s=budget_s, with_poses=with_poses, pose_lr=pose_lr, background=parse_floats(background, 3, "--background", "RGB in [0, 1], e.g. 1,1,1"),
+                lpips_weights=lpips_weights, vgg_weights=vgg_weights, write_renders=renders, backend=backend,
+                device=device, overwrite=overwrite, seed=seed,
+            )
+            return stage.main(ply, poses, images, output, config)
+
+        result = execute(go, seed=seed, debug=debug, quiet=quiet)
+        if json_out:
+            print_json(result)
