@@ -14,10 +14,22 @@ and CPU seconds (all threads; children for the CLI). The overhead is ``ours / ba
 time and on CPU time (the latter barely moves when other jobs share the cores), plus the time our stage spends
 outside the three pycolmap calls (``ours_outside_sfm_s``: listing, header checks, re-anchoring, writing).
 
-The learned-backend part (:func:`bench_learned`) is separate; it reports nothing until the DA3 backend is wired.
+Learned part (:func:`bench_learned`): the forward pass ``2xplat poses --expert da3`` runs for the 2Xplat geometry
+expert (pruned DA3: backbone + camera decoder, fp32, reference view ``middle``, ``torch.inference_mode``) on
+V random 224×224 images, for da3-small and da3-large at 4, 12 and 24 views, with random weights: the network is
+built on the ``meta`` device (no init cost) and materialised on the CPU with seeded random values. Each row runs
+in a fresh process, so one row's allocator caches do not hide the next row's memory. Per row: build time, the
+first (cold) forward, the median of ``--learned-repeats`` further (warm) forwards (wall and process CPU seconds,
+all threads; CPU time moves less than wall time when other jobs share the cores), and the peak memory of the
+forward passes measured as the **peak-RSS delta**: ``/proc/self/status`` VmHWM after the passes minus VmRSS just
+before them, the high-water mark reset through ``/proc/self/clear_refs`` (falls back to ``ru_maxrss`` where that
+is not writable); the weights are resident before, so this is activations plus temporaries. Next to it: the
+stage's own estimate (:func:`twoxplat.experts.da3.estimate_peak_memory` without the weights), which is what the
+memory guard of ``2xplat poses`` compares with the available memory.
 
-    python benchmarks/poses.py                 # 12 and 24 images, 3 repeats
+    python benchmarks/poses.py                 # both parts: SfM 12 and 24 images, 3 repeats; learned as above
     python benchmarks/poses.py --views 12 --repeats 1
+    python benchmarks/poses.py --part learned --presets da3-small --learned-views 4 12
 """
 
 from __future__ import annotations
@@ -40,6 +52,8 @@ from twoxplat import console
 from twoxplat.io.images import list_images
 from twoxplat.pipeline.evaluate import evaluate_poses
 from twoxplat.pipeline.poses import PosesConfig, main as poses_main, select_views
+
+LEARNED_SIZE = 224  # the 2Xplat geometry expert's square input
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "poses.json"
@@ -141,9 +155,98 @@ def bench_sfm(data: Path, views: list[int], repeats: int) -> list[dict]:
     return rows
 
 
-def bench_learned(data: Path, views: list[int], repeats: int) -> list[dict]:
-    """Learned (DA3) backend timings and AUCs: to be added with the DA3 poses backend (no rows until then)."""
-    return []
+def random_geometry(preset: str, seed: int = 0):
+    """A pruned :class:`~twoxplat.experts.da3.DepthAnything3` with seeded random weights, built on ``meta``.
+
+    Matrices and tokens ~ N(0, 0.02²), LayerNorm weights 1, LayerScale 0.1, biases 0: activations stay in a
+    normal float range (no denormals that would distort CPU timings)."""
+    import torch
+
+    from twoxplat.experts.da3 import DepthAnything3
+
+    with torch.device("meta"):
+        geometry = DepthAnything3(preset, prune=True, ref_view_strategy="middle")
+    geometry.to_empty(device="cpu")
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in geometry.named_parameters():
+            if name.endswith("gamma"):
+                p.fill_(0.1)
+            elif p.ndim == 1:
+                p.fill_(1.0) if "norm" in name and name.endswith("weight") else p.zero_()
+            else:
+                p.normal_(0.0, 0.02, generator=generator)
+    return geometry.eval()
+
+
+def _rss_kib() -> dict[str, int]:
+    fields = {}
+    for line in Path("/proc/self/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            fields[key] = int(value.split()[0])
+    return fields
+
+
+def measure_learned(preset: str, views: int, repeats: int) -> dict:
+    """One row of the learned part, in this process (call it in a fresh one): timings and peak-RSS delta."""
+    import torch
+
+    from twoxplat.experts.da3 import estimate_peak_memory, parameter_count
+
+    start = time.perf_counter()
+    geometry = random_geometry(preset)
+    build = time.perf_counter() - start
+    images = torch.rand(1, views, 3, LEARNED_SIZE, LEARNED_SIZE, generator=torch.Generator().manual_seed(1))
+    try:
+        Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
+        method = "VmHWM - VmRSS (reset via /proc/self/clear_refs)"
+    except OSError:
+        method = "ru_maxrss - VmRSS (fresh process)"
+    before = _rss_kib()["VmRSS"]
+    times, cpu = [], []
+    with torch.inference_mode():
+        for _ in range(1 + repeats):
+            start, start_cpu = time.perf_counter(), time.process_time()
+            geometry(images)
+            times.append(time.perf_counter() - start)
+            cpu.append(time.process_time() - start_cpu)
+    peak = _rss_kib()["VmHWM"] if method.startswith("VmHWM") else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    params = parameter_count(preset)
+    estimate = estimate_peak_memory(preset, views, LEARNED_SIZE, LEARNED_SIZE) - 4 * params
+    return {
+        "preset": preset, "views": views, "size": LEARNED_SIZE, "params": params, "threads": torch.get_num_threads(),
+        "build_s": build, "cold_forward_s": times[0],
+        "warm_forward_s": statistics.median(times[1:]) if repeats else None,
+        "warm_runs_s": times[1:], "cold_forward_cpu_s": cpu[0],
+        "warm_forward_cpu_s": statistics.median(cpu[1:]) if repeats else None, "peak_rss_delta_bytes": (peak - before) * 1024, "weights_bytes": 4 * params,
+        "estimated_activation_bytes": estimate, "memory_method": method,
+    }
+
+
+def bench_learned(presets: list[str], views: list[int], repeats: int) -> list[dict]:
+    """Forward time and peak memory of the pruned DA3 geometry expert on the CPU, one fresh process per row."""
+    rows = []
+    for preset in presets:
+        for n in views:
+            cmd = [sys.executable, __file__, "--measure-learned", preset, str(n), str(repeats)]
+            out = subprocess.run(cmd, check=True, cwd=REPO, capture_output=True, text=True).stdout
+            rows.append(json.loads(out.strip().splitlines()[-1]))
+    return rows
+
+
+def print_learned_table(rows: list[dict]) -> None:
+    head = (f"{'preset':>10} {'views':>5} {'build s':>8} {'cold fwd wall/cpu s':>19} {'warm fwd wall/cpu s':>19} "
+            f"{'cpu s/view':>10} {'peak RSS delta':>14} {'estimate':>9} {'weights':>8}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        warm = "cold" if r["warm_forward_s"] is None else "warm"
+        wall, cpu = r[f"{warm}_forward_s"], r[f"{warm}_forward_cpu_s"]
+        print(f"{r['preset']:>10} {r['views']:>5} {r['build_s']:>8.2f} "
+              f"{r['cold_forward_s']:>10.2f}/{r['cold_forward_cpu_s']:<8.2f} {wall:>10.2f}/{cpu:<8.2f} "
+              f"{cpu / r['views']:>10.2f} {r['peak_rss_delta_bytes'] / 2**30:>10.2f} GiB "
+              f"{r['estimated_activation_bytes'] / 2**30:>5.2f} GiB {r['weights_bytes'] / 2**30:>4.2f} GiB")
 
 
 def print_table(rows: list[dict]) -> None:
@@ -167,22 +270,37 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder with the fox scene")
     parser.add_argument("--views", type=int, nargs="+", default=[12, 24])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--part", choices=("all", "sfm", "learned"), default="all")
+    parser.add_argument("--presets", nargs="+", default=["da3-small", "da3-large"])
+    parser.add_argument("--learned-views", type=int, nargs="+", default=[4, 12, 24])
+    parser.add_argument("--learned-repeats", type=int, default=1, help="warm forwards after the cold one")
+    parser.add_argument("--measure-learned", nargs=3, metavar=("PRESET", "VIEWS", "REPEATS"), help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if not (args.data / "fox" / "images").is_dir():
+    if args.measure_learned:  # one row of the learned part, in this fresh process
+        preset, views, repeats = args.measure_learned
+        print(json.dumps(measure_learned(preset, int(views), int(repeats))))
+        return
+    if args.part != "learned" and not (args.data / "fox" / "images").is_dir():
         raise SystemExit(f"{args.data / 'fox' / 'images'}: not found (pass --data)")
     info = {
         "python": platform.python_version(), "pycolmap": pycolmap.__version__, "cpu_count": os.cpu_count(),
         "load_average": os.getloadavg(), "machine": platform.machine(),
         "note": "medians over alternating repeats; 'ours' is the in-process stage, 'cli' a fresh process; "
-                "CPU seconds include every thread (and child processes for 'cli')",
+                "CPU seconds include every thread (and child processes for 'cli'). Learned part: random weights, "
+                "fp32 CPU forward of the pruned geometry expert, one fresh process per row, peak-RSS delta",
     }
     console.set_quiet(True)
-    rows = bench_sfm(args.data, args.views, args.repeats)
-    learned = bench_learned(args.data, args.views, args.repeats)
-    print_table(rows)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"info": info, "sfm": rows, "learned": learned}, indent=2))
-    print(f"wrote {RESULTS}")
+    rows = bench_sfm(args.data, args.views, args.repeats) if args.part != "learned" else []
+    learned = bench_learned(args.presets, args.learned_views, args.learned_repeats) if args.part != "sfm" else []
+    if rows:
+        print_table(rows)
+    if learned:
+        print_learned_table(learned)
+    info["load_average_after"] = os.getloadavg()
+    results = RESULTS if args.part == "all" else RESULTS.with_name(f"poses_{args.part}.json")
+    results.parent.mkdir(parents=True, exist_ok=True)
+    results.write_text(json.dumps({"info": info, "sfm": rows, "learned": learned}, indent=2))
+    print(f"wrote {results}")
 
 
 if __name__ == "__main__":

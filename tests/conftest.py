@@ -43,3 +43,12 @@ def data_dir() -> Path:
 @pytest.fixture(scope="session")
 def protocols_dir() -> Path:
     return _require(SHARED / "protocols")
+
+
+@pytest.fixture(autouse=True)
+def _loud_console():
+    """CLI tests run with --quiet in-process; restore normal console output for the next test."""
+    yield
+    from twoxplat import console
+
+    console.set_quiet(False)

@@ -92,13 +92,13 @@ def test_option_errors(tmp_path):
         assert not workspace.exists()
 
 
-def test_da3_branch_is_reported_as_not_available_when_a_checkpoint_exists(tmp_path, monkeypatch):
+def test_auto_picks_da3_when_a_checkpoint_exists_and_names_an_unreadable_one(tmp_path, monkeypatch):
     images = _write_images(tmp_path / "images", [(64, 48)] * 2)
     checkpoint = tmp_path / "da3.safetensors"
     checkpoint.write_bytes(b"")
     monkeypatch.setenv(ENV_DA3_CHECKPOINT, str(checkpoint))
     result = _poses(images, "-o", tmp_path / "ws")  # auto picks da3 when a checkpoint is found
-    assert result.exit_code == 7 and "not wired in yet" in _error_line(result)
+    assert result.exit_code == 3 and "da3.safetensors" in _error_line(result)
     assert not (tmp_path / "ws").exists()
 
 

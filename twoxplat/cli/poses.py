@@ -13,9 +13,14 @@ from twoxplat.errors import UsageError
 _EPILOG = (
     "Output: WORKSPACE/sparse/0 with PINHOLE cameras at the images' stored resolution, w2c with OpenCV axes "
     "(COLMAP cam_from_world); world = the reference image's camera, scale: farthest camera centre at distance 1. "
-    "WORKSPACE/2xplat.json records the expert, options, seed, frame and timings.\n\n"
-    "Examples:  2xplat poses photos/ -o ws   |   2xplat poses photos/ -o ws --expert sfm --intrinsics "
-    "1200,1200,960,540 --text"
+    "WORKSPACE/2xplat.json records the expert, options, seed, frame and timings. "
+    "da3: one forward pass of the Depth Anything 3 geometry expert (fp32 on the CPU, bf16 autocast on CUDA); its "
+    "peak memory is estimated and printed first, and a run that cannot fit is refused (exit 6). Upstream DA3 files "
+    "(with the depth head) get the DA3 API's upper-bound resize, aspect kept; the pruned 2Xplat expert gets the "
+    "paper's resize-to-cover and centre crop. Predicted intrinsics are mapped back to the stored image size.\n\n"
+    "Examples:  2xplat poses photos/ -o ws   |   2xplat poses photos/ -o ws --expert da3 --checkpoint "
+    "depth-anything/DA3-SMALL --triangulate --ba --depth   |   2xplat poses photos/ -o ws --expert sfm "
+    "--intrinsics 1200,1200,960,540 --text"
 )
 
 
@@ -39,25 +44,36 @@ def register(app: typer.Typer) -> None:
         expert: Annotated[str, typer.Option(
             help="da3 | sfm | auto (da3 when a checkpoint is found, else sfm; the choice is announced).")] = "auto",
         checkpoint: Annotated[Optional[str], typer.Option(
-            help="DA3 checkpoint path or hub id.", show_default="$TWOXPLAT_DA3_CHECKPOINT")] = None,
+            help="DA3 checkpoint: a file or folder (model.safetensors + config.json, or a 2Xplat .pt), or a hub id "
+                 "in the local Hugging Face cache (never downloaded).",
+            show_default="$TWOXPLAT_DA3_CHECKPOINT")] = None,
         camera_mode: Annotated[str, typer.Option(
-            help="single | per-image | auto (sfm: one shared camera; da3: per-image predictions).")] = "auto",
+            help="single | per-image | auto (sfm: one shared camera; da3: per-image predictions, one shared camera "
+                 "with --intrinsics). da3 single: the predicted intrinsics averaged over the images.")] = "auto",
         intrinsics: Annotated[Optional[str], typer.Option(
-            help="Known fx,fy,cx,cy in pixels of the stored images, held fixed.", show_default="estimated")] = None,
+            help="Known fx,fy,cx,cy in pixels of the stored images, held fixed. da3: they replace the predicted "
+                 "intrinsics after prediction (the poses are still predicted without them).",
+            show_default="estimated")] = None,
         focal_prior: Annotated[bool, typer.Option(
             help="Use EXIF focal lengths as priors when the images have them.")] = True,
         max_views: Annotated[Optional[int], typer.Option(
             help="Use at most this many images, evenly spaced over the sorted names.", show_default="all")] = None,
         resolution: Annotated[Optional[int], typer.Option(
-            help="da3: network input side; sfm: largest image side SIFT works at.",
-            show_default="da3: the network's; sfm: COLMAP's default")] = None,
+            help="da3: network input side (upstream DA3 files: the long side, sides rounded to multiples of 14; "
+                 "2Xplat expert: the square crop side); sfm: largest image side SIFT works at.",
+            show_default="da3: 504 upstream, 224 2Xplat; sfm: COLMAP's default")] = None,
         ref_view: Annotated[str, typer.Option(
-            help="first | middle: the image whose camera is the world frame.")] = "first",
+            help="first | middle: the image whose camera is the world frame (da3 re-anchors its prediction).",
+        )] = "first",
         triangulate: Annotated[bool, typer.Option(
             "--triangulate", help="Add multi-view points3D (SIFT tracks) for the predicted cameras (sfm: always).",
         )] = False,
         ba: Annotated[bool, typer.Option(
-            "--ba", help="Bundle-adjust the predicted cameras on SIFT tracks (sfm: always).")] = False,
+            "--ba", help="Bundle-adjust the predicted poses and the points on SIFT tracks (the intrinsics stay as "
+                         "predicted or given); implies --triangulate (sfm: always).")] = False,
+        depth: Annotated[bool, typer.Option(
+            "--depth", help="da3: write WORKSPACE/depth/<name>.exr z-depth maps at the stored size, in the model's "
+                            "units (needs an upstream DA3 checkpoint with the depth head).")] = False,
         matcher: Annotated[str, typer.Option(
             help="sfm: exhaustive | sequential | auto (exhaustive up to 50 images).")] = "auto",
         mapper: Annotated[str, typer.Option(
@@ -78,8 +94,8 @@ def register(app: typer.Typer) -> None:
             config = stage.PosesConfig(
                 expert=expert, checkpoint=checkpoint, camera_mode=camera_mode, intrinsics=_intrinsics(intrinsics),
                 focal_prior=focal_prior, max_views=max_views, resolution=resolution, ref_view=ref_view,
-                triangulate=triangulate, ba=ba, matcher=matcher, mapper=mapper, vocab_tree=vocab_tree, text=text,
-                overwrite=overwrite, seed=seed, device=device,
+                triangulate=triangulate, ba=ba, depth=depth, matcher=matcher, mapper=mapper, vocab_tree=vocab_tree,
+                text=text, overwrite=overwrite, seed=seed, device=device,
                 backend_log="info" if debug else "error" if quiet else "warning",
             )
             return stage.main(images, output, config)

@@ -11,7 +11,10 @@ Decoding conventions (the same for every stage):
   to the official pipeline's. Files with more than 8 bits per channel, float files and EXR/HDR are decoded with
   OpenImageIO, because Pillow silently truncates 16-bit RGB(A) PNGs to their high byte.
 
-Preprocessing (REFERENCE §2.5, conformance quirk 14) lives in :func:`plan_resize_crop` / :func:`resize_crop` only.
+Preprocessing lives here only: the paper's resize-to-cover and centre crop (REFERENCE §2.5, conformance quirk 14)
+in :func:`plan_resize_crop` / :func:`resize_crop`, and the upstream DA3 API's upper-bound resize (REFERENCE §3.3)
+in :func:`plan_upper_bound_resize` / :func:`upper_bound_resize`. Both return a :class:`ResizeCrop` plan whose
+:meth:`ResizeCrop.invert_K` maps predicted intrinsics back to the stored image.
 """
 
 from __future__ import annotations
@@ -327,6 +330,61 @@ def resize_crop(
     return chw, None if K is None else plan.apply_K(K), plan
 
 
+def plan_upper_bound_resize(height: int, width: int, long_side: int, multiple: int = 14) -> ResizeCrop:
+    """The upstream DA3 ``upper_bound_resize`` geometry for a ``height × width`` image (REFERENCE §3.3).
+
+    The long side is scaled to ``long_side`` (each side Python-``round``-ed), then each side goes to its nearest
+    multiple of ``multiple`` (a tie goes up). Nothing is cropped, so the aspect ratio changes by at most half a
+    patch per side. 1600×1200 -> 504×378; a 640 px side at ``long_side=640`` -> 644.
+    """
+    h, w = _long_side_size(height, width, long_side)
+
+    def nearest(x: int) -> int:
+        down = x // multiple * multiple
+        return max(multiple, down + multiple if x - down >= multiple - (x - down) else down)
+
+    new_h, new_w = nearest(h), nearest(w)
+    return ResizeCrop(height, width, new_h, new_w, 0, 0, new_h, new_w)
+
+
+def _long_side_size(height: int, width: int, long_side: int) -> tuple[int, int]:
+    """``(h, w)`` after scaling the long side to ``long_side`` (the first step of the upper-bound resize)."""
+    longest = max(height, width)
+    if longest == long_side:
+        return height, width
+    scale = long_side / longest
+    return max(1, round(height * scale)), max(1, round(width * scale))
+
+
+def upper_bound_resize(
+    image: np.ndarray, K: Tensor | None, long_side: int, multiple: int = 14
+) -> tuple[Tensor, Tensor | None, ResizeCrop]:
+    """The upstream DA3 API's preprocessing of one image (:func:`plan_upper_bound_resize`), /255.
+
+    Like upstream, two OpenCV resizes: the long side to ``long_side``, then each side to its multiple of
+    ``multiple``; each step uses ``INTER_CUBIC`` when it enlarges a side and ``INTER_AREA`` otherwise.
+
+    Args:
+        image: ``[H, W, 3]`` RGB, uint8 or float in ``[0, 1]`` (float is quantised to uint8 first).
+        K: ``[3, 3]`` intrinsics in pixels of ``image``, or None.
+    Returns:
+        ``[3, H', W']`` float32 in ``[0, 1]``; the matching ``[3, 3]`` float64 K (None if ``K`` is None); the plan.
+    """
+    import cv2  # only this preprocessing needs OpenCV
+
+    pixels = _as_uint8(image)
+    if pixels.ndim != 3 or pixels.shape[-1] != 3:
+        raise ValueError(f"upper_bound_resize expects [H, W, 3] RGB, got shape {pixels.shape}")
+    H, W = pixels.shape[:2]
+    plan = plan_upper_bound_resize(H, W, long_side, multiple)
+    for h, w in (_long_side_size(H, W, long_side), (plan.out_height, plan.out_width)):
+        if (h, w) != pixels.shape[:2]:
+            enlarge = w > pixels.shape[1] or h > pixels.shape[0]
+            pixels = cv2.resize(pixels, (w, h), interpolation=cv2.INTER_CUBIC if enlarge else cv2.INTER_AREA)
+    chw = torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1))).to(torch.float32) / 255.0
+    return chw, None if K is None else plan.apply_K(K), plan
+
+
 @dataclass
 class ModelViews:
     """Images prepared for an expert.
@@ -349,12 +407,17 @@ def load_views(
     views: Cameras | Sequence[str],
     size: int | tuple[int, int],
     square_crop: bool = True,
+    resize: str = "cover",
 ) -> ModelViews:
-    """Load and preprocess views for an expert: :func:`load_image` then :func:`resize_crop` per view.
+    """Load and preprocess views for an expert: :func:`load_image`, then per view either :func:`resize_crop`
+    (``resize="cover"``, the paper's) or :func:`upper_bound_resize` (``resize="upper-bound"``, the upstream DA3
+    API's: ``size`` is the long side and ``square_crop`` is not used).
 
     ``views`` is a :class:`Cameras` (its intrinsics are carried along; each image must have the camera's size,
     since COLMAP intrinsics refer to the stored size) or just a list of image names (no intrinsics).
     """
+    if resize not in ("cover", "upper-bound"):
+        raise ValueError(f"resize must be 'cover' or 'upper-bound', got {resize!r}")
     image_dir = Path(image_dir)
     cameras = views if isinstance(views, Cameras) else None
     names = list(cameras.names if cameras is not None else views)
@@ -370,7 +433,10 @@ def load_views(
                     f"image is {pixels.shape[1]}x{pixels.shape[0]} but its camera is {expected[1]}x{expected[0]}",
                 )
             K = cameras.K[i]
-        chw, K, plan = resize_crop(pixels, K, size, square_crop)
+        if resize == "cover":
+            chw, K, plan = resize_crop(pixels, K, size, square_crop)
+        else:
+            chw, K, plan = upper_bound_resize(pixels, K, int(size))
         images.append(chw)
         Ks.append(K)
         plans.append(plan)

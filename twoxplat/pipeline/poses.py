@@ -9,8 +9,20 @@ Output contract (the same for every backend):
   farthest from it is at distance 1. SfM's own frame and scale are arbitrary, so nothing is lost.
 * ``sparse/0`` appears complete or not at all (existing outputs are refused unless ``overwrite``); a
   ``2xplat.json`` sidecar in the workspace records the expert, options, seed, frame convention, counts, timings.
+* da3 with ``depth``: ``WORKSPACE/depth/<name>.exr``, one float32 z-depth map per image at its stored size, in
+  the units of the written model (scaled with it).
 
-Backends: ``sfm`` (:mod:`twoxplat.sfm`, classical pycolmap SfM) and ``da3`` (the learned geometry expert).
+Backends: ``sfm`` (:mod:`twoxplat.sfm`, classical pycolmap SfM) and ``da3`` (:func:`run_da3`, the learned
+geometry expert).
+
+How da3 feeds images (one preprocessing module, :mod:`twoxplat.io.images`): a checkpoint that carries the DualDPT
+head (``head.*``) is an upstream DA3 file and gets the upstream API's upper-bound resize (long side
+``resolution``, default 504, each side to a multiple of 14, aspect kept, nothing cropped); a pruned checkpoint
+(the 2Xplat geometry expert: backbone + camera decoder) gets the paper's resize-to-cover and centre crop to a
+``resolution``² square (default 224). Either way the predicted intrinsics go back to the stored image through
+``ResizeCrop.invert_K``, so the crop offset shifts cx, cy. The network runs pruned unless depth is asked for, in
+fp32 on the CPU and with bf16 autocast on CUDA; its reference view follows the checkpoint's training convention
+(``middle`` for 2Xplat, ``saddle_balanced`` upstream), and :func:`main` then re-anchors to ``ref_view``.
 """
 
 from __future__ import annotations
@@ -21,23 +33,32 @@ import re
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import OpenImageIO as oiio
 import pycolmap
 
 from twoxplat import __version__, console
-from twoxplat.errors import MissingWeightsError, NotAvailableError, UsageError, bad_input
+from twoxplat.errors import BadInputError, MissingWeightsError, OutOfMemoryError, UsageError, bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
-from twoxplat.io.images import list_images
+from twoxplat.io.images import list_images, write_image
 from twoxplat.sfm import CAMERA_MODES, MAPPERS, MATCHERS, SfMOptions, camera_centers, reconstruct
+
+if TYPE_CHECKING:  # torch is imported only when the learned backend runs
+    import torch
+
+    from twoxplat.cameras import Cameras
 
 EXPERTS = ("auto", "da3", "sfm")
 REF_VIEWS = ("first", "middle")
 #: Environment variable naming the DA3 checkpoint used when ``--checkpoint`` is not given.
 ENV_DA3_CHECKPOINT = "TWOXPLAT_DA3_CHECKPOINT"
 SIDECAR = "2xplat.json"
+DEPTH_DIR = "depth"
+#: da3 network input side when ``resolution`` is not given (REFERENCE.md §3.3, §3.4).
+DA3_UPSTREAM_RESOLUTION = 504  # upstream DA3 files: the API's upper-bound resize of the long side
+DA3_TWOXPLAT_RESOLUTION = 224  # the 2Xplat geometry expert: the training square (cover + centre crop)
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
 
@@ -49,12 +70,14 @@ class PosesConfig:
     checkpoint: str | None = None  #: DA3 checkpoint path or hub id (default: $TWOXPLAT_DA3_CHECKPOINT)
     camera_mode: str = "auto"  #: auto | single | per-image
     intrinsics: tuple[float, float, float, float] | None = None  #: known fx, fy, cx, cy at the stored size
+    #: (da3: they replace the predicted intrinsics after prediction; the poses are predicted without them)
     focal_prior: bool = True  #: use EXIF focal lengths as priors when the images have them
     max_views: int | None = None  #: evenly subsample the sorted images to at most this many
-    resolution: int | None = None  #: da3: network input side; sfm: the largest side SIFT works at
+    resolution: int | None = None  #: da3: network input side (long side or square side); sfm: largest SIFT side
     ref_view: str = "first"  #: first | middle: the image whose camera becomes the world frame
     triangulate: bool = False  #: multi-view points3D with tracks from the predicted cameras (sfm: always)
-    ba: bool = False  #: bundle-adjust the predicted cameras on SIFT tracks (sfm: always)
+    ba: bool = False  #: bundle-adjust the predicted cameras on SIFT tracks (implies triangulate; sfm: always)
+    depth: bool = False  #: da3: write WORKSPACE/depth/<name>.exr (needs a checkpoint with the DualDPT head)
     matcher: str = "auto"  #: sfm: auto | exhaustive | sequential
     mapper: str = "incremental"  #: sfm: incremental | global (global needs a focal prior)
     vocab_tree: Path | None = None  #: sfm: vocabulary tree enabling loop detection in sequential matching
@@ -75,12 +98,15 @@ class BackendOutput:
         registered: registered image names, in input order.
         stats: JSON-able facts for the summary (``mean_reprojection_error_px``, ``timings`` in s, ...).
         unit_scale: whether the backend's scale is arbitrary, so :func:`main` may normalise it.
+        depth: optional ``{name: [H, W] float32}`` z-depth at the stored image size, in the units of
+            ``reconstruction``; :func:`main` scales it with the model and writes it.
     """
 
     reconstruction: pycolmap.Reconstruction
     registered: list[str]
     stats: dict = field(default_factory=dict)
     unit_scale: bool = True
+    depth: dict[str, np.ndarray] | None = None
 
 
 # --------------------------------------------------------------------------------------------- inputs
@@ -208,20 +234,234 @@ def run_sfm(image_dir: Path, names: list[str], size: tuple[int, int], config: Po
     return BackendOutput(result.reconstruction, result.registered, stats, unit_scale=True)
 
 
+def available_memory(device: "torch.device") -> int | None:
+    """Bytes still free for this process on ``device``: ``torch.cuda.mem_get_info`` on CUDA, ``MemAvailable``
+    of ``/proc/meminfo`` on a Linux CPU; None when unknown (the memory guard is then skipped)."""
+    if device.type == "cuda":
+        import torch
+
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _gib(num_bytes: float) -> str:
+    return f"{num_bytes / 2**30:.2f} GiB" if num_bytes >= 2**30 else f"{num_bytes / 2**20:.1f} MiB"
+
+
+def check_da3_memory(preset: str, views: int, height: int, width: int, device: "torch.device",
+                     with_head: bool) -> dict:
+    """Log the peak-memory estimate of one DA3 forward pass and refuse it when it cannot fit.
+
+    The estimate is :func:`twoxplat.experts.da3.estimate_peak_memory` with fp32 weights and fp32 (CPU) or bf16
+    (CUDA autocast) activations. The weights are already loaded on the CPU, so there only the activations must
+    fit into ``MemAvailable``; on CUDA the weights move too. Raises :class:`OutOfMemoryError` (exit 6) naming the
+    estimate, the available memory and the remedies. Returns the numbers (bytes) for the sidecar.
+    """
+    import torch
+
+    from twoxplat.experts.da3 import estimate_peak_memory, parameter_count
+
+    act_dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    params = parameter_count(preset, with_head)
+    weights = params * 4
+    activations = (estimate_peak_memory(preset, views, height, width, act_dtype, with_head=with_head)
+                   - params * act_dtype.itemsize)
+    need = activations + (weights if device.type == "cuda" else 0)
+    available = available_memory(device)
+    precision = "bf16 autocast" if device.type == "cuda" else "fp32"
+    console.log(f"da3: estimated peak memory {_gib(weights + activations)} ({_gib(weights)} weights + "
+                f"{_gib(activations)} activations, {precision}) for {views} views at {width}x{height}; "
+                f"{_gib(available) if available is not None else 'unknown'} available on {device}")
+    if available is not None and need > available:
+        raise OutOfMemoryError(
+            f"da3: {views} views at {width}x{height} need about {_gib(need)} more on {device} ({preset}, "
+            f"{precision}; estimate {_gib(weights + activations)} in all) but only {_gib(available)} is available; "
+            "use fewer views (--max-views) or a lower --resolution"
+        )
+    return {"estimate_bytes": weights + activations, "weights_bytes": weights, "available_bytes": available}
+
+
+def _load_geometry(checkpoint: str, depth: bool):
+    """``(DepthAnything3 on the CPU, preset name, upstream)``: pruned unless ``depth``; ``upstream`` is whether
+    the file carries the DualDPT head (an upstream DA3 file) rather than being the pruned 2Xplat expert."""
+    from twoxplat.experts.da3 import PRESETS, load_da3
+
+    try:
+        geometry, report = load_da3(checkpoint, prune=not depth)
+    except BadInputError as err:
+        missing = getattr(err, "report", None)
+        missing = missing.missing if missing is not None else []
+        if depth and missing and all(k.startswith(("head.", "cam_enc.")) for k in missing):
+            raise UsageError(
+                f"--depth: {checkpoint} has no DualDPT depth head (a pruned 2Xplat geometry expert: backbone + "
+                "camera decoder only); drop --depth, or pass an upstream DA3 checkpoint (model.safetensors with "
+                "model.head.*)"
+            ) from None
+        raise
+    upstream = depth or any(k.startswith("head.") for k in report.ignored)
+    preset = next(name for name, cfg in PRESETS.items() if cfg == geometry.cfg)
+    return geometry, preset, upstream
+
+
+def _da3_input(upstream: bool, resolution: int | None) -> tuple[str, int, str]:
+    """``(resize mode for load_views, side, description)`` of the network input."""
+    from twoxplat.experts.da3 import PATCH_SIZE
+
+    if upstream:
+        side = resolution or DA3_UPSTREAM_RESOLUTION
+        return "upper-bound", side, f"upstream DA3: long side to {side}, sides to multiples of {PATCH_SIZE}"
+    side = resolution or DA3_TWOXPLAT_RESOLUTION
+    rounded = max(PATCH_SIZE, (side + PATCH_SIZE // 2) // PATCH_SIZE * PATCH_SIZE)
+    if rounded != side:
+        console.log(f"da3: --resolution {side} -> {rounded} (the network needs multiples of {PATCH_SIZE})")
+    return "cover", rounded, f"2Xplat: resize to cover, centre crop to {rounded}x{rounded}"
+
+
+def _centre_spread(centers: np.ndarray) -> float:
+    """RMS distance ``[N, 3]`` camera centres have from their mean (a scale that a similarity multiplies)."""
+    return float(np.sqrt(((centers - centers.mean(0)) ** 2).sum(-1).mean()))
+
+
+def _predicted_cameras(pred: dict, plans: list, names: list[str], size: tuple[int, int],
+                       config: PosesConfig) -> tuple["Cameras", str, str]:
+    """``(cameras at the stored size, camera mode, how K was obtained)`` from one scene's DA3 outputs.
+
+    w2c = inverse of the predicted c2w (OpenCV axes, DA3's world frame); K goes back through each view's
+    preprocessing plan, then is replaced by ``config.intrinsics`` or averaged (``camera_mode="single"``).
+    """
+    import torch
+
+    from twoxplat.cameras import Cameras, intrinsics_matrix, invert_se3
+
+    n = len(names)
+    w2c = invert_se3(pred["c2w"][0].double().cpu())
+    K = torch.stack([plan.invert_K(k) for plan, k in zip(plans, pred["K"][0].double().cpu())])
+    camera_mode = "per-image" if config.camera_mode == "auto" else config.camera_mode
+    if config.intrinsics is not None:
+        console.log("da3: --intrinsics replace the predicted intrinsics of every image (the poses are predicted "
+                    "without them)")
+        K = intrinsics_matrix(torch.tensor(config.intrinsics, dtype=torch.float64)).expand(n, 3, 3).clone()
+        camera_mode = "single" if config.camera_mode == "auto" else config.camera_mode
+        how = "given (replaced the predicted K after prediction)"
+    elif camera_mode == "single":
+        K = K.mean(dim=0).expand(n, 3, 3).clone()
+        how = "predicted, averaged over the images (principal point at the network input's centre)"
+    else:
+        how = "predicted per image (principal point at the network input's centre)"
+    cameras = Cameras(names=list(names), w2c=w2c, K=K, width=torch.full((n,), size[0]),
+                      height=torch.full((n,), size[1]))
+    return cameras, camera_mode, how
+
+
+def _tracks_for(cameras: "Cameras", image_dir: Path, config: PosesConfig, timings: dict
+                ) -> tuple[pycolmap.Reconstruction, float | None, float]:
+    """Triangulate SIFT tracks for the predicted ``cameras`` and, with ``config.ba``, bundle-adjust them.
+
+    Returns the reconstruction, its mean reprojection error (None without points) and the factor by which BA
+    changed the scale of the camera centres (1 without BA), so that depth maps can follow the model.
+    """
+    from twoxplat.sfm import bundle_adjust, triangulate
+
+    if config.ba and not config.triangulate:
+        console.log("da3: --ba needs tracks: triangulating SIFT matches first")
+    start = time.perf_counter()
+    options = SfMOptions(matcher=config.matcher, vocab_tree=config.vocab_tree, seed=config.seed,
+                         log_level=config.backend_log)
+    rec = triangulate(cameras, image_dir, options)
+    timings["triangulate"] = time.perf_counter() - start
+    if rec.num_points3D() == 0:
+        console.warn("da3: no SIFT match could be triangulated with the predicted cameras"
+                     + ("; bundle adjustment skipped" if config.ba else ""))
+        return rec, None, 1.0
+    error = float(rec.compute_mean_reprojection_error())
+    console.log(f"da3: triangulated {rec.num_points3D()} points, mean track length "
+                f"{rec.compute_mean_track_length():.2f}, mean reprojection error {error:.3f} px")
+    if not config.ba:
+        return rec, error, 1.0
+    start = time.perf_counter()
+    before = _centre_spread(camera_centers(rec, cameras.names))
+    # Intrinsics stay fixed: each image has its own camera here, and per-image focal lengths over a few views
+    # trade off against depth (measured on exact cameras: focal +25%, rotations drifting by 5°).
+    error = bundle_adjust(rec, refine_poses=True, log_level=config.backend_log)
+    timings["bundle_adjust"] = time.perf_counter() - start
+    console.log(f"da3: bundle adjustment (poses and points) -> mean reprojection error {error:.3f} px")
+    after = _centre_spread(camera_centers(rec, cameras.names))
+    return rec, error, after / before if before > 0 else 1.0
+
+
 def run_da3(
     image_dir: Path, names: list[str], size: tuple[int, int], config: PosesConfig, checkpoint: str
 ) -> BackendOutput:
-    """The learned backend (DA3 geometry expert); its wiring into this stage is not there yet.
+    """The learned backend: the DA3 geometry expert predicts every camera in one forward pass.
 
-    Contract for the wiring: predict cameras at ``config.resolution``, map the intrinsics back to the stored
-    ``size`` (``ResizeCrop.invert_K``), and return a :class:`BackendOutput` whose reconstruction is
-    ``io.colmap.build_reconstruction(cameras, camera_mode=...)``, or ``sfm.triangulate(cameras, image_dir)`` with
-    ``config.triangulate``, followed by ``sfm.bundle_adjust(rec, ...)`` with ``config.ba``. :func:`main` then
-    re-anchors, writes and records it like the SfM output.
+    Steps: load the checkpoint (pruned unless ``config.depth``), preprocess (module docstring), check the memory
+    estimate (:func:`check_da3_memory`), predict c2w and pixel intrinsics at the network size and map them to
+    the stored ``size`` (:func:`_predicted_cameras`). The reconstruction is
+    :func:`twoxplat.io.colmap.build_reconstruction` of those cameras (no points), or with ``triangulate``/``ba``
+    :func:`twoxplat.sfm.triangulate` (SIFT tracks) and then :func:`twoxplat.sfm.bundle_adjust` (poses and points;
+    the intrinsics stay as predicted or given). The world frame is DA3's (its reference view); :func:`main`
+    re-anchors it.
     """
-    raise NotAvailableError(
-        f"--expert da3 (checkpoint {checkpoint}): the DA3 poses backend is not wired in yet; use --expert sfm"
-    )
+    import torch
+    import torch.nn.functional as F
+
+    from twoxplat.io.colmap import build_reconstruction
+    from twoxplat.io.images import load_views
+    from twoxplat.runtime import resolve_device
+
+    device = resolve_device(config.device)
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    geometry, preset, upstream = _load_geometry(checkpoint, config.depth)
+    geometry.ref_view_strategy = "saddle_balanced" if upstream else "middle"
+    geometry.autocast_dtype = torch.bfloat16 if device.type == "cuda" else None
+    timings["load"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    resize, side, preprocessing = _da3_input(upstream, config.resolution)
+    views = load_views(image_dir, names, side, resize=resize)
+    timings["preprocess"] = time.perf_counter() - start
+    H, W = views.images.shape[-2:]
+    kind = "upstream DA3 file" if upstream else "2Xplat geometry expert (pruned)"
+    console.log(f"da3: {preset} ({kind}), {len(names)} images of {size[0]}x{size[1]} -> {W}x{H} ({preprocessing})")
+    memory = check_da3_memory(preset, len(names), H, W, device, with_head=config.depth)
+
+    start = time.perf_counter()
+    geometry.to(device)
+    with torch.inference_mode():
+        pred = geometry(views.images[None].to(device))
+    timings["forward"] = time.perf_counter() - start
+    console.log(f"da3: forward pass {timings['forward']:.1f} s on {device}")
+    cameras, camera_mode, intrinsics = _predicted_cameras(pred, views.plans, names, size, config)
+
+    error, points, depth_scale = None, "none", 1.0
+    if config.triangulate or config.ba:
+        rec, error, depth_scale = _tracks_for(cameras, image_dir, config, timings)
+        points = "SIFT tracks triangulated with the predicted cameras" + (", bundle-adjusted" if config.ba else "")
+    else:
+        rec = build_reconstruction(cameras, camera_mode=camera_mode)
+    depth = None
+    if config.depth:  # z-depth at the stored size, in the units of ``rec``
+        maps = F.interpolate(pred["depth"][0, :, None].float().cpu(), size=(size[1], size[0]), mode="bilinear",
+                             align_corners=False)[:, 0] * depth_scale
+        depth = {name: maps[i].numpy() for i, name in enumerate(names)}
+
+    ref_view = pred["ref_view"]
+    stats = {
+        "preset": preset, "checkpoint_kind": kind, "preprocessing": preprocessing, "network_size": [W, H],
+        "device": str(device), "precision": "bf16 autocast" if device.type == "cuda" else "fp32",
+        "network_reference_view": None if ref_view is None else names[int(ref_view[0])],
+        "network_reference_strategy": geometry.ref_view_strategy, "camera_mode": camera_mode,
+        "intrinsics": intrinsics, "points3D": points, "mean_reprojection_error_px": error, "memory": memory,
+        "timings": timings,
+    }
+    return BackendOutput(rec, list(names), stats, unit_scale=True, depth=depth)
 
 
 # ------------------------------------------------------------------------------------------- the frame
@@ -269,13 +509,23 @@ def _write_sidecar(workspace: Path, record: dict) -> Path:
     return path
 
 
+def _write_depth(depth_dir: Path, depth: dict[str, np.ndarray], scale: float, overwrite: bool) -> None:
+    """``depth_dir/<name>.exr`` for every map, multiplied by ``scale`` (the model's), written as one folder."""
+    with atomic_path(depth_dir, overwrite=overwrite, is_dir=True) as tmp:
+        for name, z in depth.items():
+            path = tmp / f"{name}.exr"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_image(path, (z * scale).astype(np.float32))
+
+
 def main(images: str | Path, workspace: str | Path, config: PosesConfig | None = None) -> dict:
     """Estimate the cameras of the images in ``images`` and write ``workspace/sparse/0``.
 
     Returns a summary dict: ``model`` (folder), ``expert``, ``images`` (used), ``registered``, ``unregistered``
-    (names), ``mean_reprojection_error_px``, ``points3D``, ``reference_view``, ``frame``, ``timings`` (s).
-    Raises BadInputError (unusable image folder), UsageError, OutputExistsError, MissingWeightsError,
-    NotAvailableError or ReconstructionError; nothing is written then.
+    (names), ``mean_reprojection_error_px``, ``points3D``, ``reference_view``, ``frame``, ``depth`` (the depth
+    folder or None), ``timings`` (s). Raises BadInputError (unusable image folder or checkpoint), UsageError,
+    OutputExistsError, MissingWeightsError, NotAvailableError, OutOfMemoryError or ReconstructionError; nothing is
+    written then.
     """
     config = config or PosesConfig()
     start = time.perf_counter()
@@ -283,6 +533,9 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
     model_dir = workspace / "sparse" / "0"
     _validate(config)
     check_writable(model_dir, config.overwrite)  # fail before minutes of work
+    depth_dir = workspace / DEPTH_DIR
+    if config.depth:
+        check_writable(depth_dir, config.overwrite)
     names = list_images(image_dir)
     if len(names) < 2:
         raise bad_input(image_dir, f"found {len(names)} image ({names[0]}); poses need at least 2 images")
@@ -294,6 +547,9 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
     if config.intrinsics is not None:
         _check_intrinsics(config.intrinsics, size)
     expert, checkpoint = choose_expert(config)
+    if config.depth and expert == "sfm":
+        raise UsageError("--depth needs the DA3 expert with its depth head (--expert da3 --checkpoint with an "
+                         "upstream DA3 file); classical SfM gives no depth maps")
     if expert == "sfm":
         out = run_sfm(image_dir, names, size, config)
     else:
@@ -312,6 +568,8 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
             rec.write_text(str(tmp))
         else:
             rec.write_binary(str(tmp))
+    if out.depth is not None:
+        _write_depth(depth_dir, out.depth, scale, config.overwrite)
     timings = {**out.stats.get("timings", {}), "write": time.perf_counter() - write_start}
     timings["total"] = time.perf_counter() - start
     unregistered = [n for n in names if n not in set(registered)]
@@ -325,6 +583,7 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         "points3D": int(rec.num_points3D()),
         "reference_view": ref,
         "frame": frame,
+        "depth": str(depth_dir) if out.depth is not None else None,
         "timings": timings,
     }
     options = asdict(config)
