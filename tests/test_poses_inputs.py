@@ -77,7 +77,7 @@ def test_option_errors(tmp_path):
     images = _write_images(tmp_path / "images", [(64, 48)] * 2)
     workspace = tmp_path / "ws"
     for args, code, expected in [
-        (["--intrinsics", "1,2,3"], 2, "four comma-separated numbers"),
+        (["--intrinsics", "1,2,3"], 2, "expected 4 comma-separated numbers"),
         (["--intrinsics", "50,50,100,24"], 2, "principal point inside the 64x48 images"),
         (["--mapper", "glomap"], 2, "--mapper glomap: expected one of incremental, global"),
         (["--camera-mode", "shared"], 2, "--camera-mode shared"),

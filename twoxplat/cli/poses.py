@@ -7,8 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, print_json
-from twoxplat.errors import UsageError
+from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, print_json
 
 _EPILOG = (
     "Output: WORKSPACE/sparse/0 with PINHOLE cameras at the images' stored resolution, w2c with OpenCV axes "
@@ -22,18 +21,6 @@ _EPILOG = (
     "depth-anything/DA3-SMALL --triangulate --ba --depth   |   2xplat poses photos/ -o ws --expert sfm "
     "--intrinsics 1200,1200,960,540 --text"
 )
-
-
-def _intrinsics(text: str | None) -> tuple[float, float, float, float] | None:
-    if text is None:
-        return None
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 4:
-        raise UsageError(f"--intrinsics {text!r}: expected four comma-separated numbers fx,fy,cx,cy (pixels)")
-    return values  # type: ignore[return-value]
 
 
 def register(app: typer.Typer) -> None:
@@ -92,7 +79,8 @@ def register(app: typer.Typer) -> None:
             from twoxplat.pipeline import poses as stage  # lazy: keeps --help fast
 
             config = stage.PosesConfig(
-                expert=expert, checkpoint=checkpoint, camera_mode=camera_mode, intrinsics=_intrinsics(intrinsics),
+                expert=expert, checkpoint=checkpoint, camera_mode=camera_mode, intrinsics=None if intrinsics is None else parse_floats(
+                    intrinsics, 4, "--intrinsics", "fx,fy,cx,cy in pixels"),
                 focal_prior=focal_prior, max_views=max_views, resolution=resolution, ref_view=ref_view,
                 triangulate=triangulate, ba=ba, depth=depth, matcher=matcher, mapper=mapper, vocab_tree=vocab_tree,
                 text=text, overwrite=overwrite, seed=seed, device=device,
