@@ -1,0 +1,90 @@
+"""The classical appearance expert: no learned weights, posed images in, Gaussians out.
+
+1. Plane-sweep MVS (:mod:`.mvs`) over the context views at ``mvs_scale`` × the working resolution: a depth map
+   per view with confidence and cross-view consistency filtering; holes are filled by push-pull interpolation.
+2. Pixel-aligned Gaussians (:mod:`.init`): confident pixels first, then filled pixels where nothing covers them.
+3. Unless disabled, a short photometric optimisation (:mod:`.optimise`) against the context images at the working
+   resolution, within a wall-clock budget.
+
+Everything runs in the world frame of the input cameras, so the Gaussians need no transform on export.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from twoxplat.cameras import Cameras, camera_centers, scale_intrinsics
+from twoxplat.experts.classical.init import gaussians_from_depths
+from twoxplat.experts.classical.mvs import MVSConfig, fill_depth, plane_sweep_mvs, textured, to_gray
+from twoxplat.experts.classical.optimise import OptimiseConfig, optimise_gaussians
+from twoxplat.gaussians import Gaussians
+
+
+@dataclass
+class ClassicalConfig:
+    mvs_scale: float = 0.5  #: MVS (and Gaussian-grid) resolution relative to the working images
+    fill_holes: bool = True  #: give unmatched textured pixels a Gaussian at a push-pull interpolated depth
+    footprint_scale: float = 0.8  #: Gaussian std in pixel footprints of the MVS grid
+    opacity: float = 0.8  #: initial opacity
+    optimise: bool = True  #: run the photometric optimisation after the initialisation
+    mvs: MVSConfig = field(default_factory=MVSConfig)
+    optimiser: OptimiseConfig = field(default_factory=OptimiseConfig)
+
+
+def contribution_order(cameras: Cameras) -> list[int]:
+    """Views ordered centre-out: the camera nearest the mean centre first, so that shared surface is taken
+    from central views (which see it least obliquely on average)."""
+    centers = camera_centers(cameras.w2c)
+    return torch.argsort((centers - centers.mean(0)).norm(dim=-1), stable=True).tolist()
+
+
+def classical_gaussians(
+    images: Tensor,
+    cameras: Cameras,
+    points: Tensor | None = None,
+    config: ClassicalConfig | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[Gaussians, dict]:
+    """Gaussians for the context views ``images`` ``[V, 3, H, W]`` in ``[0, 1]`` seen by ``cameras`` (K at H × W).
+
+    ``points`` ``[P, 3]`` (optional sparse world points) bound the MVS depth range. Returns the Gaussians (SH degree
+    0, the cameras' world frame) and stats: ``mvs_seconds``, ``init_seconds``, ``optimise`` (see
+    :func:`~twoxplat.experts.classical.optimise.optimise_gaussians`), ``matched_fraction``, ``initial_gaussians``.
+    """
+    config = config or ClassicalConfig()
+    H, W = images.shape[-2:]
+    start = time.perf_counter()
+    if config.mvs_scale != 1.0:
+        small = F.interpolate(images.float(), scale_factor=config.mvs_scale, mode="area")
+    else:
+        small = images.float()
+    h, w = small.shape[-2:]
+    K_small = scale_intrinsics(cameras.K, w / W, h / H)
+    depth_maps = plane_sweep_mvs(small, cameras.w2c, K_small, config.mvs, points)
+    mvs_seconds = time.perf_counter() - start
+
+    start = time.perf_counter()
+    fill = fill_mask = None
+    if config.fill_holes:
+        fill = torch.stack([fill_depth(depth_maps.depth[v], depth_maps.mask[v]) for v in range(len(cameras))])
+        # Textureless pixels (sky, backdrop) get no guess: a wrong depth there would occlude other views, while
+        # leaving them empty shows the background colour.
+        fill_mask = textured(to_gray(small), config.mvs.min_texture)
+    gaussians = gaussians_from_depths(
+        small, cameras.w2c.float(), K_small.float(), depth_maps.depth, depth_maps.mask,
+        order=contribution_order(cameras), fill=fill, fill_mask=fill_mask,
+        footprint_scale=config.footprint_scale, opacity=config.opacity,
+    )
+    stats = {
+        "mvs_seconds": mvs_seconds, "init_seconds": time.perf_counter() - start,
+        "mvs_resolution": [int(w), int(h)], "matched_fraction": float(depth_maps.mask.float().mean()),
+        "initial_gaussians": len(gaussians),
+    }
+    if config.optimise:
+        gaussians, stats["optimise"] = optimise_gaussians(gaussians, images, cameras, config.optimiser, generator)
+    return gaussians, stats

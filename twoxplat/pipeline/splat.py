@@ -1,0 +1,247 @@
+"""Splat stage: images + COLMAP model -> pixel-aligned 3D Gaussians in the model's world frame (INRIA .ply).
+
+Two appearance experts: ``mvp`` (the learned MVP network, needs a checkpoint) and ``classical`` (plane-sweep MVS +
+a short optimisation, no weights; :mod:`twoxplat.experts.classical`). ``auto`` picks mvp when a checkpoint is
+found and classical otherwise, and says which in one line.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from twoxplat import console
+from twoxplat.cameras import Cameras, camera_centers
+from twoxplat.errors import MissingWeightsError, NotAvailableError, UsageError, bad_input
+from twoxplat.experts.checkpoints import resolve_checkpoint
+from twoxplat.gaussians import Gaussians
+from twoxplat.io.atomic import check_writable
+from twoxplat.io.colmap import read_model
+from twoxplat.io.images import list_images, load_views
+from twoxplat.io.ply import write_ply
+from twoxplat.runtime import resolve_device
+
+EXPERTS = ("auto", "mvp", "classical")
+#: Where the MVP / 2Xplat weights are published (looked up in the local hub cache only).
+DEFAULT_MVP_CHECKPOINT = "HwasikJeong/2Xplat"
+
+
+@dataclass
+class SplatConfig:
+    expert: str = "auto"  #: auto | mvp | classical
+    checkpoint: str | None = None  #: MVP checkpoint path or hub id (default: DEFAULT_MVP_CHECKPOINT if cached)
+    views: str = "all"  #: "all", a count (farthest-point sampling over camera centres) or comma-separated names
+    resolution: int = 256  #: long side of the working images in pixels (never upsampled)
+    prune_opacity: float = 0.005  #: drop Gaussians with a lower opacity before writing (0 keeps all)
+    optimise: bool = True  #: classical: run the photometric optimisation
+    budget_s: float = 60.0  #: classical: wall-clock budget of the optimisation, seconds
+    iterations: int | None = None  #: classical: step limit (reproducible results); None = until the budget
+    mvs_scale: float = 0.5  #: classical: MVS resolution relative to the working resolution
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)  #: classical: colour behind the Gaussians when fitting
+    seed: int = 0
+    device: str = "auto"
+    overwrite: bool = False
+
+
+# ------------------------------------------------------------------------------------------- context views
+def farthest_point_sampling(points: torch.Tensor, count: int) -> list[int]:
+    """``count`` indices of ``points`` ``[N, 3]``: start at the point nearest the centroid, then repeatedly take the
+    point farthest from those chosen (ties -> lowest index). Returned in ascending order."""
+    n = len(points)
+    if count >= n:
+        return list(range(n))
+    points = points.double()
+    first = int(torch.argmin((points - points.mean(0)).norm(dim=-1)))
+    chosen = [first]
+    dist = (points - points[first]).norm(dim=-1)
+    while len(chosen) < count:
+        nxt = int(torch.argmax(dist))
+        chosen.append(nxt)
+        dist = torch.minimum(dist, (points - points[nxt]).norm(dim=-1))
+    return sorted(chosen)
+
+
+def select_context_views(cameras: Cameras, spec: str, poses: Path) -> list[str]:
+    """Names of the context views for ``--views``: ``all``, a count N (farthest-point sampling over camera
+    centres), or a comma-separated list of image names (each must be in the model)."""
+    spec = spec.strip()
+    if spec == "all":
+        return list(cameras.names)
+    if spec.isdigit():
+        count = int(spec)
+        if count < 2:
+            raise UsageError(f"--views {spec}: need at least 2 context views")
+        if count > len(cameras):
+            raise UsageError(f"--views {spec}: the model has only {len(cameras)} registered images")
+        return [cameras.names[i] for i in farthest_point_sampling(camera_centers(cameras.w2c), count)]
+    names = [n.strip() for n in spec.split(",") if n.strip()]
+    missing = [n for n in names if n not in cameras.names]
+    if missing:
+        raise bad_input(poses, f"--views names {missing[0]!r} but the model has no registered image of that name"
+                        + (f" ({len(missing)} names not found)" if len(missing) > 1 else ""))
+    if len(set(names)) < 2:
+        raise UsageError(f"--views {spec}: need at least 2 distinct context views")
+    return list(dict.fromkeys(names))
+
+
+def check_images_match(images: Path, cameras: Cameras, context: list[str], poses: Path) -> None:
+    """Every context view must exist in the image folder under its COLMAP name."""
+    available = set(list_images(images))
+    missing = [n for n in context if n not in available]
+    if not missing:
+        extra = len(available - set(cameras.names))
+        if extra:
+            console.log(f"{images}: {extra} image(s) are not in the COLMAP model and are ignored")
+        return
+    if len(missing) == len(context) and not available & set(cameras.names):
+        raise bad_input(images, f"no image here matches the names in {poses} (e.g. {context[0]!r}); the images "
+                        "must be named exactly as in the model's images.txt/.bin")
+    raise bad_input(images, f"image {missing[0]!r} of the COLMAP model is missing from this folder"
+                    + (f" ({len(missing)} context views missing)" if len(missing) > 1 else ""))
+
+
+# ------------------------------------------------------------------------------------------------- experts
+def resolve_expert(config: SplatConfig) -> tuple[str, str | None]:
+    """(expert, checkpoint path or None). ``auto`` -> mvp when a checkpoint resolves locally, else classical."""
+    if config.expert not in EXPERTS:
+        raise UsageError(f"--expert {config.expert}: expected one of {', '.join(EXPERTS)}")
+    if config.expert == "classical":
+        return "classical", None
+    source = config.checkpoint or DEFAULT_MVP_CHECKPOINT
+    try:
+        files = resolve_checkpoint(source)
+    except MissingWeightsError as exc:
+        if config.expert == "mvp" or config.checkpoint is not None:
+            raise
+        console.log(f"appearance expert: classical (no MVP checkpoint found: {exc})")
+        return "classical", None
+    if config.expert == "auto":
+        console.log(f"appearance expert: mvp ({files[0]})")
+    return "mvp", str(files[0])
+
+
+def working_size(height: int, width: int, resolution: int) -> tuple[int, int]:
+    """(h, w) with the long side ``resolution`` (aspect kept, never larger than the input)."""
+    if resolution <= 0:
+        raise UsageError(f"--resolution {resolution}: must be a positive number of pixels")
+    s = min(1.0, resolution / max(height, width))
+    return max(1, round(height * s)), max(1, round(width * s))
+
+
+def prune_transparent(gaussians: Gaussians, min_opacity: float) -> Gaussians:
+    """Drop Gaussians whose opacity ``sigmoid(logit)`` is below ``min_opacity``."""
+    if min_opacity <= 0:
+        return gaussians
+    return gaussians.subset(torch.sigmoid(gaussians.opacity_logits) >= min_opacity)
+
+
+def heldout_psnr(gaussians: Gaussians, images: Path, cameras: Cameras, resolution: int,
+                 background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> list[float]:
+    """PSNR (dB) per camera of ``gaussians`` rendered at ``cameras`` over ``background`` against the images of
+    ``images`` under the same names, both at the working size for ``resolution`` (as :func:`main` uses)."""
+    from twoxplat.metrics.image import psnr
+    from twoxplat.render.scene import render_gaussians
+
+    h, w = working_size(int(cameras.height.max()), int(cameras.width.max()), resolution)
+    views = load_views(images, cameras, (h, w), square_crop=False)
+    h, w = views.images.shape[-2:]
+    work = Cameras(cameras.names, cameras.w2c, views.K, torch.full((len(cameras),), w), torch.full((len(cameras),), h))
+    with torch.no_grad():
+        rgb = render_gaussians(gaussians, work, background=background, render_mode="RGB")["rgb"]
+    return psnr(rgb.permute(0, 3, 1, 2), views.images).tolist()
+
+
+# ---------------------------------------------------------------------------------------------------- main
+def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = None) -> dict:
+    """Predict Gaussians for the context views of ``poses`` from ``images`` and write them to ``output`` (.ply).
+
+    Returns a summary: ``output``, ``expert``, ``gaussians``, ``context_views``, ``seconds`` per stage, and the
+    expert's own stats. Nothing is written when anything fails.
+    """
+    config = config or SplatConfig()
+    images, poses, output = Path(images), Path(poses), Path(output)
+    if output.suffix.lower() != ".ply":
+        raise UsageError(f"-o {output}: the output must be a .ply file")
+    check_writable(output, config.overwrite)
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    model = read_model(poses)
+    context = select_context_views(model.cameras, config.views, poses)
+    check_images_match(images, model.cameras, context, poses)
+    expert, checkpoint = resolve_expert(config)
+    if expert == "mvp":
+        raise NotAvailableError(
+            f"the MVP appearance expert is not wired into `2xplat splat` yet (checkpoint {checkpoint}); "
+            "use --expert classical"
+        )
+    cams = model.cameras.select_names(context)
+    h, w = working_size(int(cams.height.max()), int(cams.width.max()), config.resolution)
+    views = load_views(images, cams, (h, w), square_crop=False)
+    h, w = views.images.shape[-2:]
+    work = Cameras(cams.names, cams.w2c, views.K, torch.full((len(cams),), w), torch.full((len(cams),), h))
+    timings["load"] = time.perf_counter() - start
+    console.log(f"{len(context)} context views at {w}x{h} px ({expert} expert)")
+
+    gaussians, stats = _run_classical(views.images, work, model.points, config)
+    timings.update({"mvs": stats["mvs_seconds"], "init": stats["init_seconds"]})
+    if "optimise" in stats:
+        timings["optimise"] = stats["optimise"]["seconds"]
+    before = len(gaussians)
+    gaussians = prune_transparent(gaussians, config.prune_opacity)
+
+    gaussians.metadata = {
+        "producer": "2xplat splat", "expert": expert, "context_views": context, "seed": config.seed,
+        "frame": "world frame of the input COLMAP model", "options": _options(config), "stats": _jsonable(stats),
+    }
+    start = time.perf_counter()
+    write_ply(output, gaussians, overwrite=config.overwrite)
+    timings["write"] = time.perf_counter() - start
+    for name, seconds in timings.items():
+        console.log(f"  {name}: {seconds:.2f} s")
+    console.log(f"wrote {len(gaussians)} Gaussians to {output} ({before - len(gaussians)} pruned below opacity "
+                f"{config.prune_opacity:g})")
+    return {
+        "output": str(output), "expert": expert, "gaussians": len(gaussians), "context_views": context,
+        "resolution": [int(w), int(h)], "seconds": timings, "stats": _jsonable(stats),
+    }
+
+
+def _run_classical(images: torch.Tensor, cameras: Cameras, points, config: SplatConfig):
+    from twoxplat.experts.classical import ClassicalConfig, classical_gaussians
+    from twoxplat.experts.classical.optimise import OptimiseConfig
+
+    if not config.budget_s >= 0 or (config.iterations is not None and config.iterations < 0):
+        raise UsageError("--budget-s and --iterations must be non-negative")
+    if not 0 < config.mvs_scale <= 1:
+        raise UsageError(f"--mvs-scale {config.mvs_scale}: expected a value in (0, 1]")
+    classical = ClassicalConfig(
+        mvs_scale=config.mvs_scale, optimise=config.optimise,
+        optimiser=OptimiseConfig(
+            budget_s=config.budget_s, iterations=config.iterations, prune_opacity=config.prune_opacity,
+            background=tuple(config.background),
+            device=str(resolve_device(config.device)),
+        ),
+    )
+    pts = torch.from_numpy(points) if points is not None and len(points) else None
+    generator = torch.Generator().manual_seed(config.seed)
+    return classical_gaussians(images, cameras, pts, classical, generator)
+
+
+def _options(config: SplatConfig) -> dict:
+    options = asdict(config)
+    options.pop("overwrite")
+    return options
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
