@@ -40,7 +40,7 @@ class SparseModel:
     camera_ids: list[int] = field(default_factory=list)
 
 
-def _has_model(path: Path) -> bool:
+def has_model(path: Path) -> bool:
     return all((path / f"{n}.bin").exists() or (path / f"{n}.txt").exists() for n in _MODEL_FILES)
 
 
@@ -50,7 +50,7 @@ def find_model_dir(path: str | Path) -> Path:
     if not path.exists():
         raise bad_input(path, "no such file or folder (expected a COLMAP model: sparse/0 or a workspace)")
     for candidate in (path, path / "sparse" / "0", path / "sparse", path / "0"):
-        if candidate.is_dir() and _has_model(candidate):
+        if candidate.is_dir() and has_model(candidate):
             return candidate
     raise bad_input(path, "no COLMAP model here (need cameras.{bin,txt} and images.{bin,txt}, or sparse/0/)")
 

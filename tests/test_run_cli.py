@@ -1,0 +1,61 @@
+"""`2xplat run`: the whole chain into one workspace, stage skipping, and held-out scores."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from twoxplat.cli.main import app
+from twoxplat.io.images import load_image
+from twoxplat.metrics.image import psnr
+from twoxplat.synthetic import make_example
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def example(tmp_path_factory):
+    out = tmp_path_factory.mktemp("example") / "scene"
+    make_example(out, num_views=16)
+    return out
+
+
+def _mean_colour_psnr(example, held_out: list[str]) -> float:
+    names = sorted(p.name for p in (example / "images").iterdir())
+    images = {n: load_image(example / "images" / n) for n in names}
+    mean = np.mean([images[n] for n in names if n not in held_out], axis=(0, 1, 2))
+    gts = torch.stack([torch.from_numpy(images[n]).permute(2, 0, 1) for n in held_out])
+    return float(psnr(torch.from_numpy(mean).float()[None, :, None, None].expand_as(gts), gts).mean())
+
+
+def test_run_with_ground_truth_poses_scores_held_out_views_and_skips_done_stages(example, tmp_path):
+    ws = tmp_path / "ws"
+    # Any stage's output can be provided by hand: here the ground-truth model replaces the poses stage.
+    shutil.copytree(example / "sparse", ws / "sparse")
+    args = ["run", str(example / "images"), "-o", str(ws), "--holdout", "8", "--budget-s", "10", "--quiet"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    for path in ("scene.ply", "renders/0001.png", "heldout/0000.png", "heldout/0008.png", "metrics.json", "run.json"):
+        assert (ws / path).exists(), path
+    summary = json.loads((ws / "run.json").read_text())
+    assert summary["held_out"] == ["0000.png", "0008.png"] and summary["context_views"] == 14
+    assert [s["status"] for s in summary["stages"]] == ["skipped", "ran", "ran", "ran"]
+    # Held-out views are never seen by the splat; a splat that generalises to new viewpoints must beat the best
+    # constant prediction, the context views' mean colour, clearly (measured: 13.7 dB against 11.3 dB).
+    assert summary["metrics"]["psnr"] > _mean_colour_psnr(example, summary["held_out"]) + 1.5, summary["metrics"]
+
+    again = runner.invoke(app, args)
+    assert again.exit_code == 0
+    summary = json.loads((ws / "run.json").read_text())
+    assert [s["status"] for s in summary["stages"]] == ["skipped"] * 4
+
+
+def test_run_refuses_an_empty_folder(tmp_path):
+    (tmp_path / "images").mkdir()
+    result = runner.invoke(app, ["run", str(tmp_path / "images"), "-o", str(tmp_path / "ws")])
+    assert result.exit_code == 3 and not (tmp_path / "ws").exists()
