@@ -17,11 +17,11 @@ from twoxplat.errors import EXIT_INTERNAL, EXIT_OUT_OF_MEMORY, TwoxplatError, Us
 from twoxplat.runtime import seed_everything
 
 Seed = Annotated[int, typer.Option("--seed", help="Random seed; the same seed gives the same outputs on CPU.")]
-Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace existing outputs (otherwise refuse).")]
+Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace existing outputs (otherwise refuse). (default: off)")]
 Device = Annotated[str, typer.Option("--device", help="auto | cpu | cuda | cuda:N.")]
-Debug = Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors.")]
-Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors on stderr.")]
-Json = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")]
+Debug = Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors. (default: off)")]
+Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors on stderr. (default: off)")]
+Json = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout. (default: off)")]
 
 
 def parse_floats(text: str, count: int, option: str, meaning: str) -> tuple[float, ...]:

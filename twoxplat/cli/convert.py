@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
         images: Annotated[Optional[Path], typer.Option(
             "--images", help="Image folder: LLFF names (default INPUT_DIR/images), where transforms images are "
             "looked up, or what written file_path entries point at.")] = None,
-        text: Annotated[bool, typer.Option("--text", help="Write the COLMAP text format instead of binary.")] = False,
+        text: Annotated[bool, typer.Option("--text", help="Write the COLMAP text format instead of binary. (default: off)")] = False,
         bounds: Annotated[Optional[str], typer.Option(
             "--bounds", help="NEAR,FAR depth bounds for LLFF output (default: from the model's 3D points).")] = None,
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",

@@ -53,14 +53,14 @@ def register(app: typer.Typer) -> None:
             help="first | middle: the image whose camera is the world frame (da3 re-anchors its prediction).",
         )] = "first",
         triangulate: Annotated[bool, typer.Option(
-            "--triangulate", help="Add multi-view points3D (SIFT tracks) for the predicted cameras (sfm: always).",
+            "--triangulate", help="Add multi-view points3D (SIFT tracks) for the predicted cameras (sfm: always). (default: off)",
         )] = False,
         ba: Annotated[bool, typer.Option(
             "--ba", help="Bundle-adjust the predicted poses and the points on SIFT tracks (the intrinsics stay as "
-                         "predicted or given); implies --triangulate (sfm: always).")] = False,
+                         "predicted or given); implies --triangulate (sfm: always). (default: off)")] = False,
         depth: Annotated[bool, typer.Option(
             "--depth", help="da3: write WORKSPACE/depth/<name>.exr z-depth maps at the stored size, in the model's "
-                            "units (needs an upstream DA3 checkpoint with the depth head).")] = False,
+                            "units (needs an upstream DA3 checkpoint with the depth head). (default: off)")] = False,
         matcher: Annotated[str, typer.Option(
             help="sfm: exhaustive | sequential | auto (exhaustive up to 50 images).")] = "auto",
         mapper: Annotated[str, typer.Option(
@@ -69,7 +69,7 @@ def register(app: typer.Typer) -> None:
         vocab_tree: Annotated[Optional[Path], typer.Option(
             help="sfm: COLMAP vocabulary tree file; enables loop detection in sequential matching.",
             show_default="none: no loop detection")] = None,
-        text: Annotated[bool, typer.Option("--text", help="Write the text format instead of binary.")] = False,
+        text: Annotated[bool, typer.Option("--text", help="Write the text format instead of binary. (default: off)")] = False,
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:

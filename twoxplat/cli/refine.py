@@ -55,7 +55,7 @@ def register(app: typer.Typer) -> None:
             "--budget-s", help="gaussians: stop after this many seconds (or --iters steps, whichever first).",
             show_default="no limit")] = None,
         with_poses: Annotated[bool, typer.Option(
-            "--with-poses", help="gaussians: optimise every camera jointly with the Gaussians.")] = False,
+            "--with-poses", help="gaussians: optimise every camera jointly with the Gaussians. (default: off)")] = False,
         pose_lr: Annotated[float, typer.Option(
             help="gaussians --with-poses: Adam lr of the per-step camera twists (rad; camera-extent units).")] = 1e-3,
         background: Annotated[str, typer.Option(help="Background RGB in [0, 1].")] = "1,1,1",

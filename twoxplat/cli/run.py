@@ -22,7 +22,7 @@ def register(app: typer.Typer) -> None:
         holdout: Annotated[int, typer.Option(
             help="Hold every N-th image (0, N, 2N, ...) out of the splat and score it in metrics.json (0: none).")] = 0,
         refine: Annotated[bool, typer.Option(
-            "--refine", help="Align the held-out cameras to their images (EPA) before scoring them.")] = False,
+            "--refine", help="Align the held-out cameras to their images (EPA) before scoring them. (default: off)")] = False,
         budget_s: Annotated[float, typer.Option(help="Classical splat: optimisation budget in seconds.")] = 60.0,
         resolution: Annotated[int, typer.Option(help="Splat working resolution (long side, pixels).")] = 256,
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
