@@ -37,7 +37,7 @@ def test_run_with_ground_truth_poses_scores_held_out_views_and_skips_done_stages
     ws = tmp_path / "ws"
     # Any stage's output can be provided by hand: here the ground-truth model replaces the poses stage.
     shutil.copytree(example / "sparse", ws / "sparse")
-    args = ["run", str(example / "images"), "-o", str(ws), "--holdout", "8", "--budget-s", "10", "--quiet"]
+    args = ["run", str(example / "images"), "-o", str(ws), "--holdout", "8", "--budget-s", "600", "--iterations", "60", "--quiet"]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     for path in ("scene.ply", "renders/0001.png", "heldout/0000.png", "heldout/0008.png", "metrics.json", "run.json"):
@@ -46,7 +46,7 @@ def test_run_with_ground_truth_poses_scores_held_out_views_and_skips_done_stages
     assert summary["held_out"] == ["0000.png", "0008.png"] and summary["context_views"] == 14
     assert [s["status"] for s in summary["stages"]] == ["skipped", "ran", "ran", "ran"]
     # Held-out views are never seen by the splat; a splat that generalises to new viewpoints must beat the best
-    # constant prediction, the context views' mean colour, clearly (measured: 13.7 dB against 11.3 dB).
+    # constant prediction, the context views' mean colour, clearly (measured: 14.1 dB against 12.4 dB at 60 steps).
     assert summary["metrics"]["psnr"] > _mean_colour_psnr(example, summary["held_out"]) + 1.5, summary["metrics"]
 
     again = runner.invoke(app, args)

@@ -24,6 +24,8 @@ def register(app: typer.Typer) -> None:
         refine: Annotated[bool, typer.Option(
             "--refine", help="Align the held-out cameras to their images (EPA) before scoring them. (default: off)")] = False,
         budget_s: Annotated[float, typer.Option(help="Classical splat: optimisation budget in seconds.")] = 60.0,
+        iterations: Annotated[Optional[int], typer.Option(
+            help="Classical splat: step limit, for reproducible results (default: until the budget).")] = None,
         resolution: Annotated[int, typer.Option(help="Splat working resolution (long side, pixels).")] = 256,
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
@@ -36,7 +38,7 @@ def register(app: typer.Typer) -> None:
             return stage.main(images, output, stage.RunConfig(
                 geometry=geometry, geometry_checkpoint=geometry_checkpoint, appearance=appearance,
                 appearance_checkpoint=appearance_checkpoint, holdout=holdout, refine=refine, budget_s=budget_s,
-                resolution=resolution, seed=seed, device=device, overwrite=overwrite))
+                iterations=iterations, resolution=resolution, seed=seed, device=device, overwrite=overwrite))
 
         result = execute(go, seed=seed, debug=debug, quiet=quiet)
         if json_out:

@@ -30,6 +30,7 @@ class RunConfig:
     holdout: int = 0  #: every N-th image (0, N, 2N, ...) is held out of the splat and scored (0: use all)
     refine: bool = False  #: align the held-out cameras to their images (EPA) before scoring them
     budget_s: float = 60.0  #: classical splat: optimisation budget in seconds
+    iterations: int | None = None  #: classical splat: step limit (reproducible results); None = until the budget
     resolution: int = 256  #: splat working resolution (long side)
     seed: int = 0
     device: str = "auto"
@@ -70,7 +71,8 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
     _stage("splat", ply, ply.exists(), config.overwrite, lambda: splat.main(
         images, model_dir, ply, splat.SplatConfig(
             expert=config.appearance, checkpoint=config.appearance_checkpoint, views=",".join(context),
-            resolution=config.resolution, budget_s=config.budget_s, **common)), rows)
+            resolution=config.resolution, budget_s=config.budget_s, iterations=config.iterations,
+            **common)), rows)
 
     scored_model = model_dir
     if test and config.refine:
