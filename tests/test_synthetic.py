@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 
 from twoxplat import synthetic
 from twoxplat.cameras import pixel_rays
-from twoxplat.errors import EXIT_OUTPUT_EXISTS, OutputExistsError, UsageError
+from twoxplat.errors import EXIT_OUTPUT_EXISTS, EXIT_USAGE, OutputExistsError, UsageError
 from twoxplat.io.colmap import read_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -180,6 +180,13 @@ def test_cameras_orbit_then_face_forward():
     # The last 6 share one rotation (forward-facing) with distinct centres.
     assert torch.equal(R[18:], R[18:19].expand(6, 3, 3))
     assert torch.cdist(cams.centers[18:], cams.centers[18:]).triu(1)[torch.ones(6, 6).triu(1).bool()].min() > 0.05
+    # SfM needs strong overlap: consecutive orbit views turn by a few degrees only, and the forward-facing views
+    # look the way the arc's middle does (the default example registers fully only with such a path).
+    axes = cams.c2w[:, :3, 2]
+    step = torch.rad2deg(torch.arccos((axes[:17] * axes[1:18]).sum(-1).clamp(-1.0, 1.0)))
+    assert step.max() < 8.0, step
+    to_orbit = torch.rad2deg(torch.arccos((axes[18:] @ axes[:18].T).clamp(-1.0, 1.0))).amin(-1)
+    assert to_orbit.max() < 6.0, to_orbit
     with pytest.raises(UsageError):
         synthetic.make_cameras(num_views=3)
 
@@ -217,4 +224,7 @@ def test_script_creates_refuses_and_overwrites(tmp_path):
     replaced = runner.invoke(app, [*args[:-1], "4", "--overwrite"])
     assert replaced.exit_code == 0, replaced.output
     assert (out / "images" / "0000.png").read_bytes() != first
+
+    even = runner.invoke(app, [str(tmp_path / "even"), "--views", "4", "--size", "24", "--supersample", "2"])
+    assert even.exit_code == EXIT_USAGE and "supersample" in even.output, even.output
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene"]

@@ -1,15 +1,16 @@
 """A procedural example scene with exact cameras and geometry, rendered by an analytic ray caster.
 
 The scene is ground truth that does not depend on the Gaussian rasterizer: a textured ground plate at ``z = 0``
-(world z is up) carrying spheres and yaw-rotated boxes with solid procedural textures (value-noise fBm, marble
-stripes, 3D checkers with per-cell colour variation). Shading is Lambertian under one directional light plus
-ambient, with cast shadows, so it is view-independent and a splat model can reproduce it; rays that miss
-everything see a constant background colour.
+(world z is up) carrying spheres and yaw-rotated boxes with solid procedural textures (contrast-stretched
+value-noise fBm, noise-warped marble, sharp-edged noise blotches). Nothing is periodic and every surface has
+grey-level detail from its own size down to a few pixels, so SIFT finds many unambiguous matches. Shading is
+Lambertian under one directional light plus ambient, with cast shadows, so it is view-independent and a splat
+model can reproduce it; rays that miss everything see a constant background colour (a strip above the plate).
 
 Cameras are PINHOLE with OpenCV axes and COLMAP pixel centres ``(u + 0.5, v + 0.5)`` (REFERENCE.md §2): an
-orbit around the objects followed by a short forward-facing spiral. Images are anti-aliased by ``s × s``
-supersampling with odd ``s``, so the middle sub-sample of every pixel is exactly its centre ray, and the
-returned z-depth belongs to that centre ray.
+orbit arc around the objects followed by a short forward-facing spiral in front of the arc's middle. Images are
+anti-aliased by ``s × s`` supersampling with odd ``s``, so the middle sub-sample of every pixel is exactly its
+centre ray, and the returned z-depth belongs to that centre ray.
 
 Everything runs in float64 torch on the CPU; on one machine the outputs are bit-identical for a seed.
 """
@@ -36,6 +37,11 @@ from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import write_model
 
 F64 = torch.float64
+#: Default image width (4:3) and supersampling of the example: with the scene's multi-scale textures pycolmap SfM
+#: registers all 24 default views at this size, and one ray per pixel keeps generation to a few CPU seconds
+#: (240 px at 1 ray costs 5x fewer rays than 160 px at 3x3).
+DEFAULT_SIZE = 240
+DEFAULT_SUPERSAMPLE = 1
 # Ray parameters below this are self-intersections (scene units; objects are ~0.2-1 across).
 _T_MIN = 1e-7
 _NO_HIT = -1
@@ -52,11 +58,6 @@ class ValueNoise:
     def __init__(self, generator: torch.Generator, table_bits: int = 16):
         self.mask = (1 << table_bits) - 1
         self.values = torch.rand(1 << table_bits, generator=generator, dtype=F64)
-
-    def lattice(self, i: Tensor) -> Tensor:
-        """Value ``[...]`` in ``[0, 1]`` at integer lattice points ``i`` ``[..., 3]`` (int64, any sign)."""
-        px, py, pz = self._PRIMES
-        return self.values[((i[..., 0] * px) ^ (i[..., 1] * py) ^ (i[..., 2] * pz)) & self.mask]
 
     def __call__(self, p: Tensor) -> Tensor:
         """Noise ``[...]`` at points ``p`` ``[..., 3]``."""
@@ -110,7 +111,7 @@ class Box:
 
 @dataclass(frozen=True)
 class Material:
-    """A solid texture: ``kind`` is ``marble``, ``checker`` or ``fbm``; ``palette`` ``[3, 3]`` RGB in [0, 1]."""
+    """A solid texture: ``kind`` is ``marble``, ``patches`` or ``fbm``; ``palette`` ``[3, 3]`` RGB in [0, 1]."""
 
     kind: str
     palette: tuple[tuple[float, float, float], ...]
@@ -126,7 +127,6 @@ class SyntheticScene:
     materials: list[Material]  # one per sphere, then one per box
     ground_half_size: float
     ground_palette: tuple[tuple[float, float, float], ...]
-    ground_tile: float
     light_dir: tuple[float, float, float]  # unit vector towards the light
     ambient: float
     background: tuple[float, float, float]
@@ -202,7 +202,7 @@ def make_scene(seed: int = 0) -> SyntheticScene:
     low = boxes[1]
     spheres.append(Sphere((low.center[0], low.center[1], 2 * low.half_size[2] + 0.2), 0.2))
 
-    kinds = ["marble", "checker", "fbm"]
+    kinds = ["marble", "patches", "fbm"]
     order = torch.randperm(len(spheres) + len(boxes), generator=g).tolist()
     hue0 = torch.rand((), generator=g, dtype=F64).item()
     materials = []
@@ -219,7 +219,6 @@ def make_scene(seed: int = 0) -> SyntheticScene:
         materials=materials,
         ground_half_size=3.0,
         ground_palette=_palette(g, (hue0 + 0.5) % 1.0),
-        ground_tile=0.4,
         light_dir=tuple(light.tolist()),
         ambient=0.3,
         background=(0.62, 0.72, 0.85),
@@ -310,20 +309,16 @@ def _albedo(scene: SyntheticScene, points: Tensor, obj: int) -> Tensor:
     """Diffuse colour ``[M, 3]`` in [0, 1] of object ``obj`` at world ``points`` ``[M, 3]``."""
     noise = scene.noise
     if obj == _GROUND:
-        # Non-repeating multi-scale colour fields over a faint checker: repeated tiles alone would give SIFT
-        # many ambiguous matches.
+        # Multi-scale colour noise and nothing periodic: repeated tiles or stripes would give SIFT many
+        # ambiguous matches. Every octave is contrast-stretched (fBm values cluster around 0.5), so that the
+        # grey level SIFT sees varies at every scale from the plate's size down to a few pixels.
         pal = torch.tensor(scene.ground_palette, dtype=F64)
-        a = noise.fbm(points * 0.9 + 5.0, octaves=4)[:, None]
-        b = noise.fbm(points * 2.3 + 11.0, octaves=3)[:, None]
-        a = ((a - 0.5) * 3.0 + 0.5).clamp(0.0, 1.0)  # more contrast: fBm values cluster around 0.5
-        b = ((b - 0.5) * 3.0 + 0.5).clamp(0.0, 1.0)
+        a = _stretch(noise.fbm(points * 0.9 + 5.0, octaves=3))[:, None]
+        b = _stretch(noise.fbm(points * 2.3 + 11.0, octaves=3))[:, None]
         base = (pal[0] * (1 - a) + pal[1] * a) * (1 - 0.6 * b) + pal[2] * 0.6 * b
-        cell = torch.floor(points / scene.ground_tile).long()
-        cell[:, 2] = 0
-        parity = ((cell[:, 0] + cell[:, 1]) & 1).to(F64)[:, None]
-        tile = 0.8 + 0.2 * parity + 0.25 * (noise.lattice(cell + 101)[:, None] - 0.5)
-        detail = noise.fbm(points * 6.0, octaves=2)[:, None]
-        return (base * tile * (0.7 + 0.6 * detail)).clamp(0.0, 1.0)
+        blotch = _stretch(noise.fbm(points * 4.5 + 29.0, octaves=2), 4.0)[:, None]
+        detail = _stretch(noise.fbm(points * 9.0, octaves=2))[:, None]
+        return (base * (0.55 + 0.5 * blotch) * (0.7 + 0.6 * detail)).clamp(0.0, 1.0)
 
     n_spheres = len(scene.spheres)
     mat = scene.materials[obj - 1]
@@ -337,19 +332,24 @@ def _albedo(scene: SyntheticScene, points: Tensor, obj: int) -> Tensor:
         warp = noise.fbm(p * 0.6, octaves=4)
         s = (0.5 + 0.5 * torch.sin(3.0 * p[:, 2] + 2.0 * p[:, 0] + 8.0 * warp))[:, None]
         colour = pal[0] * (1 - s) + pal[1] * s
-    elif mat.kind == "checker":
-        cell = torch.floor(p).long()
-        parity = (cell.sum(-1) & 1).to(F64)[:, None]
-        var = noise.lattice(cell + 53)[:, None]
-        colour = pal[0] * (1 - parity) + pal[1] * parity
-        colour = colour * (1 - 0.5 * var) + pal[2] * 0.5 * var
+    elif mat.kind == "patches":
+        # Sharp-edged blotches of two colours with accent speckles: corners for SIFT without any period.
+        s = _stretch(noise.fbm(p, octaves=3), 6.0)[:, None]
+        speck = _stretch(noise.fbm(p * 3.1 + 5.3, octaves=2), 4.0)[:, None]
+        colour = pal[0] * (1 - s) + pal[1] * s
+        colour = colour * (1 - 0.6 * speck) + pal[2] * 0.6 * speck
     else:
         a = noise.fbm(p, octaves=5)[:, None]
         b = noise.fbm(p * 2.1 + 3.7, octaves=3)[:, None]
         colour = pal[0] * (1 - a) + pal[1] * a
         colour = colour * (1 - b) + pal[2] * b
-    detail = noise.fbm(p * 3.0, octaves=2)[:, None]
-    return (colour * (0.7 + 0.6 * detail)).clamp(0.0, 1.0)
+    detail = _stretch(noise.fbm(p * 3.0, octaves=2))[:, None]
+    return (colour * (0.6 + 0.7 * detail)).clamp(0.0, 1.0)
+
+
+def _stretch(x: Tensor, gain: float = 3.0) -> Tensor:
+    """Contrast-stretch noise values ``x`` about 0.5 by ``gain`` and clip to [0, 1] (same shape)."""
+    return ((x - 0.5) * gain + 0.5).clamp(0.0, 1.0)
 
 
 def shade(scene: SyntheticScene, points: Tensor, normals: Tensor, ids: Tensor) -> Tensor:
@@ -439,13 +439,17 @@ def image_size(size: int) -> tuple[int, int]:
     return size, max(1, round(size * 3 / 4))
 
 
-def make_cameras(num_views: int = 24, size: int = 160, fov_x_deg: float = 55.0) -> Cameras:
+def make_cameras(
+    num_views: int = 24, size: int = DEFAULT_SIZE, fov_x_deg: float = 55.0, arc_deg: float = 120.0
+) -> Cameras:
     """One shared PINHOLE camera (``cx = W/2``, ``cy = H/2``, ``fx = fy``) and ``num_views`` poses.
 
-    The first ``num_views - n_fwd`` views orbit the objects at radius 4.6 looking at ``(0, 0, 0.45)`` with the
-    elevation swinging between 17° and 33°; the last ``n_fwd = max(2, round(num_views / 4))`` views form a
-    forward-facing spiral: one shared rotation, centres on a small ellipse drifting along the view direction.
-    Names are ``0000.png``, ``0001.png``, ... in that order.
+    The first ``n_orbit = num_views - n_fwd`` views sweep an arc of ``arc_deg`` around the objects at radius 4.6,
+    looking at ``(0, 0, 0.45)``, with the elevation swinging gently between 24° and 32°; the last
+    ``n_fwd = max(2, round(num_views / 4))`` views form a forward-facing spiral (one shared rotation, centres on a
+    small ellipse drifting along the view direction) in front of the arc's middle, so it sees what the middle
+    orbit views see. An arc rather than a full circle keeps neighbouring views a few degrees apart, which SfM
+    needs to register every view. Names are ``0000.png``, ``0001.png``, ... in that order.
     """
     if num_views < 4:
         raise UsageError(f"need at least 4 views (an orbit and a forward-facing path), got {num_views}")
@@ -457,16 +461,18 @@ def make_cameras(num_views: int = 24, size: int = 160, fov_x_deg: float = 55.0) 
     target = torch.tensor([0.0, 0.0, 0.45], dtype=F64)
     up = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
 
-    theta = 2 * math.pi * torch.arange(n_orbit, dtype=F64) / n_orbit + 0.3
-    elev = torch.deg2rad(25.0 + 8.0 * torch.sin(2.0 * theta))
+    mid = -1.9  # azimuth of the arc's middle (radians)
+    frac = torch.arange(n_orbit, dtype=F64) / (n_orbit - 1) - 0.5  # in [-1/2, 1/2]
+    theta = mid + math.radians(arc_deg) * frac
+    elev = torch.deg2rad(28.0 + 4.0 * torch.sin(2 * math.pi * frac))
     eye = target + 4.6 * torch.stack(
         [torch.cos(elev) * torch.cos(theta), torch.cos(elev) * torch.sin(theta), torch.sin(elev)], dim=-1
     )
     orbit = look_at_c2w(eye, target.expand_as(eye), up)
 
     base_eye = target + 4.0 * torch.tensor(
-        [math.cos(math.radians(15)) * math.cos(-1.9), math.cos(math.radians(15)) * math.sin(-1.9),
-         math.sin(math.radians(15))], dtype=F64,
+        [math.cos(math.radians(24)) * math.cos(mid), math.cos(math.radians(24)) * math.sin(mid),
+         math.sin(math.radians(24))], dtype=F64,
     )
     base = look_at_c2w(base_eye, target, up)
     phi = 2 * math.pi * torch.arange(n_fwd, dtype=F64) / n_fwd
@@ -623,7 +629,8 @@ class SyntheticExample:
 
 
 def generate(
-    num_views: int = 24, size: int = 160, seed: int = 0, supersample: int = 3, num_points: int = 4000
+    num_views: int = 24, size: int = DEFAULT_SIZE, seed: int = 0, supersample: int = DEFAULT_SUPERSAMPLE,
+    num_points: int = 4000,
 ) -> SyntheticExample:
     """Build, render and sample the example scene. Deterministic: the same arguments give identical outputs."""
     scene = make_scene(seed)
@@ -656,16 +663,17 @@ def write_example(example: SyntheticExample, out_dir: str | Path, overwrite: boo
             "Ground-truth cameras and geometry are exact (analytic ray casting, not Gaussian rasterisation).\n"
             "World z is up; cameras use OpenCV axes and COLMAP pixel centres. Every 8th view is a test view.\n\n"
             f"Regenerate with `python examples/make_scene.py OUT --views {len(example.cameras)} --size {W} "
-            f"--seed {example.seed}`.\n"
+            f"--supersample {example.supersample} --seed {example.seed}`.\n"
         )
     return Path(out_dir)
 
 
 def make_example(
-    out_dir: str | Path, num_views: int = 24, size: int = 160, seed: int = 0, overwrite: bool = False
+    out_dir: str | Path, num_views: int = 24, size: int = DEFAULT_SIZE, seed: int = 0, overwrite: bool = False,
+    supersample: int = DEFAULT_SUPERSAMPLE,
 ) -> SyntheticExample:
     """Generate the example and write it to ``out_dir``; refuses an existing ``out_dir`` before rendering."""
     check_writable(out_dir, overwrite)
-    example = generate(num_views, size, seed)
+    example = generate(num_views, size, seed, supersample)
     write_example(example, out_dir, overwrite)
     return example
