@@ -3,26 +3,119 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute
-from twoxplat.errors import NotAvailableError
+from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, print_json
+
+_D = "Data"
+_M = "Model"
+_L = "Loss"
+_O = "Optimisation"
+_R = "Run"
 
 
-def _not_yet(**_: object) -> None:
-    raise NotAvailableError("`2xplat finetune` is not available yet in this version")
+def _run(data: Path, output: Path, json_out: bool, run_seed: int, **options: object) -> dict:
+    from twoxplat.pipeline.finetune import FinetuneConfig, main
+
+    summary = main(data, output, FinetuneConfig(seed=run_seed, **options))
+    if json_out:
+        print_json(summary)
+    return summary
 
 
 def register(app: typer.Typer) -> None:
     @app.command("finetune")
     def finetune(
-        data: Annotated[Path, typer.Argument(help="Dataset root.")],
-        output: Annotated[Path, typer.Option("-o", "--output", help="Run folder (checkpoints, logs).")],
-        steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 5000,
+        data: Annotated[Path, typer.Argument(help="Dataset root: DL3DV (opencv_cameras.json per scene), RE10K "
+                                             "pixelSplat .torch chunks, nerfstudio transforms.json scenes, or "
+                                             "COLMAP workspaces (images/ + sparse/0).")],
+        output: Annotated[Path, typer.Option("-o", "--output", help="Run folder (checkpoints/, log.jsonl, "
+                                             "log.csv, run.json).")],
+        geometry: Annotated[Optional[str], typer.Option(help="DA3 weights: HF folder, model.safetensors, "
+                                                        "da3_large.safetensors or a 2xplat .pt.",
+                                                        rich_help_panel=_M)] = None,
+        appearance: Annotated[Optional[str], typer.Option(help="MVP weights (mvp_dl3dv_lr.pt or a 2xplat .pt).",
+                                                          rich_help_panel=_M)] = None,
+        init: Annotated[Optional[str], typer.Option(help="A whole 2Xplat checkpoint (both experts), e.g. "
+                                                    "2xplat_large_dl3dv_lr.pt or a finetune checkpoint.",
+                                                    rich_help_panel=_M)] = None,
+        from_scratch: Annotated[bool, typer.Option("--from-scratch", help="Random initialisation of the experts "
+                                                   "without weights.", rich_help_panel=_M)] = False,
+        geometry_preset: Annotated[Optional[str], typer.Option(help="DA3 architecture (da3-large, da3-giant, ...; "
+                                                               "default: from the weights, else da3-large).",
+                                                               rich_help_panel=_M)] = None,
+        appearance_preset: Annotated[Optional[str], typer.Option(help="MVP architecture: 2xplat | mvp | tiny "
+                                                                 "(default: from the weights, else 2xplat).",
+                                                                 rich_help_panel=_M)] = None,
+        camera_mode: Annotated[str, typer.Option(help="pred_pose_pred_intr | pred_pose_gt_intr | gt_pose_gt_intr "
+                                                 "(cameras driving MVP and the renderer).",
+                                                 rich_help_panel=_M)] = "pred_pose_pred_intr",
+        data_format: Annotated[str, typer.Option("--format", help="auto | dl3dv | re10k | nerfstudio | colmap.",
+                                                 rich_help_panel=_D)] = "auto",
+        scene_list: Annotated[Optional[Path], typer.Option(help="Train only on the scenes listed (one per line).",
+                                                           rich_help_panel=_D)] = None,
+        resolution: Annotated[int, typer.Option(help="Square model resolution (resize to cover, centre crop).",
+                                                rich_help_panel=_D)] = 224,
+        views: Annotated[str, typer.Option(help="Context-view counts of the mixed schedule.",
+                                           rich_help_panel=_D)] = "6,12,24,32",
+        targets: Annotated[str, typer.Option(help="Target views per setting.", rich_help_panel=_D)] = "6,6,6,1",
+        batch: Annotated[str, typer.Option(help="Scenes per batch and process, per setting.",
+                                           rich_help_panel=_D)] = "4,2,1,1",
+        window: Annotated[str, typer.Option(help="Frame-window length ranges LO-HI, per setting.",
+                                            rich_help_panel=_D)] = "30-50,50-100,100-150,150-200",
+        reverse_prob: Annotated[float, typer.Option(help="Probability of reversing the context order.",
+                                                    rich_help_panel=_D)] = 0.5,
+        target_has_input: Annotated[bool, typer.Option(help="Targets may be context frames.",
+                                                       rich_help_panel=_D)] = True,
+        preset: Annotated[str, typer.Option(help="code | paper: defaults of the perceptual weight (0.2 | 0.5) and "
+                                            "AdamW beta2 (0.95 | 0.99).", rich_help_panel=_L)] = "code",
+        perceptual_weight: Annotated[Optional[float], typer.Option(help="VGG-19 perceptual-loss weight (default: "
+                                                                   "from --preset; 0 disables it).",
+                                                                   rich_help_panel=_L)] = None,
+        vgg_weights: Annotated[Optional[Path], typer.Option(help="VGG-19 weights for the perceptual loss "
+                                                            "(torchvision vgg19 .pth or MatConvNet "
+                                                            "imagenet-vgg-verydeep-19.mat); not bundled.",
+                                                            rich_help_panel=_L)] = None,
+        opacity_weight: Annotated[float, typer.Option(help="View-dependent-opacity regulariser weight.",
+                                                      rich_help_panel=_L)] = 0.001,
+        translation_weight: Annotated[float, typer.Option(help="Relative-translation Huber weight.",
+                                                          rich_help_panel=_L)] = 10.0,
+        rotation_weight: Annotated[float, typer.Option(help="Relative-rotation geodesic weight.",
+                                                       rich_help_panel=_L)] = 0.1,
+        intrinsics_weight: Annotated[float, typer.Option(help="Focal-length MSE (f/224) weight.",
+                                                         rich_help_panel=_L)] = 0.5,
+        steps: Annotated[int, typer.Option(help="Training steps (cosine schedule length).",
+                                           rich_help_panel=_O)] = 5000,
+        lr: Annotated[float, typer.Option(help="AdamW learning rate.", rich_help_panel=_O)] = 2e-5,
+        beta1: Annotated[float, typer.Option(help="AdamW beta1.", rich_help_panel=_O)] = 0.9,
+        beta2: Annotated[Optional[float], typer.Option(help="AdamW beta2 (default: from --preset).",
+                                                       rich_help_panel=_O)] = None,
+        weight_decay: Annotated[float, typer.Option(help="AdamW weight decay (none on 1-D parameters).",
+                                                    rich_help_panel=_O)] = 0.05,
+        warmup: Annotated[int, typer.Option(help="Linear warmup steps.", rich_help_panel=_O)] = 0,
+        grad_clip: Annotated[float, typer.Option(help="Gradient-norm clip (0: off).", rich_help_panel=_O)] = 1.0,
+        ema_decay: Annotated[float, typer.Option(help="EMA decay (the EMA weights are the released ones).",
+                                                 rich_help_panel=_O)] = 0.999,
+        activation_checkpointing: Annotated[bool, typer.Option(help="Recompute block activations in the backward "
+                                                               "pass (saves memory).", rich_help_panel=_O)] = True,
+        bf16: Annotated[bool, typer.Option(help="bf16 autocast of the appearance expert on CUDA.",
+                                           rich_help_panel=_O)] = True,
+        dpt_chunk: Annotated[Optional[int], typer.Option(help="Run MVP's DPT head on this many views at a time.",
+                                                         rich_help_panel=_O)] = None,
+        render_backend: Annotated[str, typer.Option(help="auto | cpu | gsplat.", rich_help_panel=_O)] = "auto",
+        save_every: Annotated[int, typer.Option(help="Checkpoint every N steps (and at the end).",
+                                                rich_help_panel=_R)] = 1000,
+        log_every: Annotated[int, typer.Option(help="Plain-log progress line every N steps (non-terminal).",
+                                               rich_help_panel=_R)] = 10,
+        resume: Annotated[bool, typer.Option("--resume", help="Continue from the last checkpoint in OUTPUT.",
+                                             rich_help_panel=_R)] = False,
         seed: Seed = 777, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
-        """Fine-tune the geometry and appearance experts jointly (not available yet: exit 7)."""
-        execute(_not_yet, seed=seed, debug=debug, quiet=quiet)
+        """Fine-tune the geometry and appearance experts jointly (one process, or many with torchrun)."""
+        options = dict(locals())
+        for key in ("debug", "quiet", "seed"):
+            options.pop(key)
+        execute(_run, seed=seed, debug=debug, quiet=quiet, run_seed=seed, **options)

@@ -1,0 +1,87 @@
+"""Data parallelism: ``torchrun --nproc_per_node 2`` (gloo, CPU) averages the same gradients as one process that
+sees the whole batch. This file is also the worker script that torchrun runs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+SIZE = 32
+
+
+def _batch_and_model(scene_dir: Path, weights: str):
+    from twoxplat import console
+    from twoxplat.training import data as D
+    from twoxplat.training.model import build_model
+
+    console.set_quiet(True)
+    (scene,) = D.find_scenes(scene_dir, "colmap")
+    batch = D.collate([D.load_views(scene, [0, 4], [2], SIZE), D.load_views(scene, [6, 9], [7], SIZE)])
+    torch.manual_seed(0)
+    model, _ = build_model(init=weights)
+    return batch, model
+
+
+def _gradients(model, batch, par) -> dict[str, torch.Tensor]:
+    from twoxplat.training.trainer import TrainConfig, average_gradients, objective
+
+    config = TrainConfig(perceptual_weight=0.0, opacity_weight=0.0)  # the regulariser's directions are per rank
+    terms = objective(model(batch), batch, config, None, torch.Generator().manual_seed(0))
+    terms["total"].backward()
+    params = [p for p in model.parameters() if p.requires_grad]
+    average_gradients(params, par)
+    return {n: (p.grad if p.grad is not None else torch.zeros_like(p)).clone() for n, p in model.named_parameters()}
+
+
+def _worker(scene_dir: str, weights: str, out: str) -> None:
+    from twoxplat.training.trainer import init_parallel
+
+    par = init_parallel(torch.device("cpu"))
+    assert par.world_size == 2
+    batch, model = _batch_and_model(Path(scene_dir), weights)
+    grads = _gradients(model, batch.select(slice(par.rank, par.rank + 1)), par)
+    if par.main:
+        torch.save(grads, out)
+    torch.distributed.destroy_process_group()
+
+
+def test_two_processes_average_the_single_process_gradients(tmp_path):
+    from safetensors.torch import save_file
+
+    from twoxplat.synthetic import generate, write_example
+    from twoxplat.training.model import tiny_model
+
+    weights = str(tmp_path / "tiny.safetensors")
+    save_file(tiny_model(0).state_dict(), weights)
+    scene_dir = tmp_path / "scene"
+    write_example(generate(num_views=10, size=48, supersample=1, num_points=200), scene_dir)
+    out = tmp_path / "grads.pt"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(Path(__file__).resolve()), str(scene_dir), weights, str(out)]
+    result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+
+    from twoxplat.training.trainer import Parallel
+
+    batch, model = _batch_and_model(scene_dir, weights)
+    single = _gradients(model, batch, Parallel())
+    parallel = torch.load(out, weights_only=True)
+    assert set(parallel) == set(single)
+    total = torch.cat([g.reshape(-1) for g in single.values()])
+    assert total.abs().max() > 0
+    for name, g in single.items():
+        # Summation order differs (per-rank batches, one thread per rank). Some gradients are exactly zero in
+        # theory (e.g. cam_dec.fc_t.bias: a common shift of all predicted cameras is normalised away) and are
+        # rounding noise (~1e-6), hence the floor relative to the largest gradient.
+        assert (parallel[name] - g).abs().max() <= 1e-3 * g.abs().max() + 1e-5 * total.abs().max(), name
+
+
+if __name__ == "__main__":
+    _worker(*sys.argv[1:4])
