@@ -1,4 +1,4 @@
-"""Splat-stage benchmark: the classical appearance expert's time and held-out PSNR on fern.
+"""Splat-stage benchmark: the classical appearance expert's time and held-out PSNR on fern, and the MVP forward pass.
 
 Protocol (LLFF): the scene's ``split.json`` holds out every 8th image (fern: 3 of 20); the other 17 are the context
 views. ``2xplat splat --expert classical`` runs at ``--resolution`` (long side; 256 px gives 256×192 on fern) with
@@ -6,21 +6,37 @@ each optimisation budget; the written .ply is rendered at the held-out ground-tr
 (white background) and compared with the images (PSNR of :mod:`twoxplat.metrics.image`). Also reported: MVS, init
 and optimisation seconds, optimisation steps, Gaussian count, and the PSNR of the MVS start alone (budget 0).
 
-    python benchmarks/splat.py                               # budgets 60 and 180 s on ../shared/data/fern
-    python benchmarks/splat.py --budgets 0 60 --scene PATH    # any scene in the test-scene layout
+    python benchmarks/splat.py --part classical                          # budgets 60 and 180 s on fern
+    python benchmarks/splat.py --part classical --budgets 0 60 --scene PATH   # any scene in the test-scene layout
 
 Budgets are wall seconds of the optimisation only (the clock starts after the first step, which may compile the
 CPU kernels); MVS and init come on top and are listed. Other processes on the machine slow the optimisation down
 (fewer steps in the same budget), so the load average before and after each run is stored with the results.
-Writes ``benchmarks/results/splat.json``.
+
+MVP part (``--part mvp``): forward time and peak memory of the full-size 2Xplat appearance expert
+(:data:`~twoxplat.experts.mvp.MVP_2XPLAT`, random weights built on the meta device and materialised) at
+``--mvp-views`` views of 224×224 on the CPU, in fp32 and under bf16 autocast. Each (views, precision) runs in its own
+subprocess, so its peak RSS (``ru_maxrss``) is that run's alone; a warm-up pass at 64² comes first and is not timed.
+The floor is the network's FLOP count (``FlopCounterMode`` on one forward on fake tensors, so it costs nothing at
+any view count; matmuls, convs and attention) divided by the rate of a 2048² matmul measured in the same run. The
+memory estimate is :func:`~twoxplat.experts.mvp.estimate_peak_memory`, plus the bf16 weight copy under autocast.
+Default (``--part all``): both parts.
+
+    python benchmarks/splat.py --part mvp --mvp-views 6 12        # add 24 when there is time (minutes in fp32)
+
+Writes ``benchmarks/results/splat.json`` (each part updates its own key).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
+import resource
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,7 +45,8 @@ import numpy as np
 import torch
 
 from twoxplat import console
-from twoxplat.errors import NotAvailableError
+from twoxplat.cameras import invert_se3, look_at_c2w
+from twoxplat.experts.mvp import MVP, MVP_2XPLAT, MVPConfig, RMSNorm, count_parameters, estimate_peak_memory
 from twoxplat.io.colmap import read_model
 from twoxplat.io.ply import read_ply
 from twoxplat.pipeline import splat
@@ -65,30 +82,163 @@ def classical_run(scene: Path, budget_s: float, resolution: int, seed: int, work
     }
 
 
-def mvp_forward_time(*_args, **_kwargs) -> dict:
-    """Forward time of the MVP appearance expert. Added when the MVP network is wired into ``2xplat splat``."""
-    raise NotAvailableError("the MVP forward-time benchmark needs the MVP expert in `2xplat splat` (not wired yet)")
+# ------------------------------------------------------------------------------------------------------ MVP
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scene", type=Path, default=DEFAULT_SCENE)
-    parser.add_argument("--budgets", type=float, nargs="+", default=[60.0, 180.0])
-    parser.add_argument("--resolution", type=int, default=256)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--output", type=Path, default=RESULTS)
-    args = parser.parse_args()
-    if not (args.scene / "split.json").is_file():
-        raise SystemExit(f"{args.scene}: not a test scene (needs images/, sparse/0 and split.json)")
-    console.set_quiet(True)
-    info = {
-        "python": platform.python_version(), "torch": torch.__version__, "cpus": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(), "machine": platform.machine(),
+def random_mvp(config: MVPConfig = MVP_2XPLAT, device: str = "cpu") -> MVP:
+    """An MVP network with random weights: built on the meta device (no init cost), then materialised on
+    ``device`` and initialised module by module; the PRoPE tables (non-persistent buffers) are rebuilt."""
+    with torch.device("meta"):
+        model = MVP(config)
+    model = model.to_empty(device=device)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for module in model.modules():
+            if isinstance(module, RMSNorm):
+                module.weight.fill_(1.0)
+            elif hasattr(module, "reset_parameters"):
+                module.reset_parameters()
+        torch.nn.init.normal_(model.register_token_init, std=0.02)
+    model.set_resolution(*config.image_size)
+    return model.eval()
+
+
+def ring_inputs(views: int, size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``images [1, V, 3, S, S]``, ``c2w [1, V, 4, 4]`` (cameras on a 120° arc looking at the origin, inside the
+    normalised [-1, 1]³) and ``fxfycxcy [1, V, 4]`` (60° field of view)."""
+    g = torch.Generator().manual_seed(views)
+    angles = torch.linspace(-math.pi / 3, math.pi / 3, views, dtype=torch.float64)
+    eyes = torch.stack([torch.sin(angles), torch.zeros_like(angles), -torch.cos(angles)], dim=-1)
+    c2w = torch.stack([look_at_c2w(e, torch.zeros(3, dtype=torch.float64),
+                                   torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64)) for e in eyes])
+    f = size / (2 * math.tan(math.radians(30)))
+    fxfycxcy = torch.tensor([f, f, size / 2, size / 2]).expand(views, 4)
+    images = torch.rand(1, views, 3, size, size, generator=g)
+    return images, c2w[None].float(), fxfycxcy[None].float()
+
+
+def mvp_forward_time(views: int, precision: str = "fp32", size: int = 224, config: MVPConfig = MVP_2XPLAT) -> dict:
+    """Seconds and peak RSS of one MVP forward pass of ``views`` random ``size``² views on the CPU.
+
+    Meant to run alone in a process (see :func:`mvp_worker`): ``peak_rss_bytes`` is the process's peak, weights
+    included. A 64² warm-up pass (one-time kernel setup) comes first and is not timed.
+    """
+    model = random_mvp(config)
+    rss_model = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    dtype = PRECISIONS[precision]
+    with torch.no_grad():
+        model(*ring_inputs(config.group_size, 64), autocast_dtype=dtype)
+        inputs = ring_inputs(views, size)
+        load_before = os.getloadavg()[0]
+        start = time.perf_counter()
+        out = model(*inputs, autocast_dtype=dtype)
+        seconds = time.perf_counter() - start
+    return {
+        "views": views, "size": size, "precision": precision, "seconds": seconds,
+        "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, "rss_after_build_bytes": rss_model,
+        "estimate_bytes": estimate_peak_memory(config, views, size, size, dtype_bytes=2 if dtype else 4)
+        + (rss_weights_bf16(config) if dtype else 0),
+        "finite": bool(torch.isfinite(out.raw).all()), "load_before": load_before, "load_after": os.getloadavg()[0],
     }
+
+
+def rss_weights_bf16(config: MVPConfig) -> int:
+    """The bf16 copy of the weights that autocast caches (counted by the splat stage's memory guard too)."""
+    return count_parameters(config) * 2
+
+
+def mvp_worker(views: int, precision: str, size: int) -> dict:
+    """:func:`mvp_forward_time` in a fresh Python process, so that its peak RSS is its own."""
+    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import splat; "
+            "print(json.dumps(splat.mvp_forward_time(int(sys.argv[2]), sys.argv[3], int(sys.argv[4]))))")
+    done = subprocess.run([sys.executable, "-c", code, str(Path(__file__).parent), str(views), precision, str(size)],
+                          capture_output=True, text=True, check=False)
+    if done.returncode:
+        raise RuntimeError(f"MVP worker ({views} views, {precision}) failed:\n{done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _sdpa_flops(query_shape, key_shape, value_shape, *_args, out_shape=None, **_kwargs) -> int:
+    """FLOPs of the CPU fused attention kernel (not in torch's table): ``q·kᵀ`` and ``softmax·v``."""
+    b, h, lq, d = query_shape
+    return 4 * b * h * lq * key_shape[-2] * d
+
+
+def mvp_flops(views: int, size: int = 224, config: MVPConfig = MVP_2XPLAT) -> dict:
+    """FLOPs of one MVP forward pass (``FlopCounterMode`` on fake CPU tensors, so nothing is computed), total and
+    per top-level module. Counted: matmuls, convolutions and attention (the CPU SDPA kernel via
+    :func:`_sdpa_flops`). The shared PRoPE modules ``attention2/3`` run inside the stage-2/3 blocks, so their
+    entries in ``per_module`` are also part of ``stage2/3``."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+    from torch.utils.flop_counter import FlopCounterMode
+
+    sdpa = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
+    with FakeTensorMode(), torch.no_grad():
+        model = MVP(config).eval()
+        inputs = ring_inputs(views, size)
+        with FlopCounterMode(display=False, custom_mapping={sdpa: _sdpa_flops}) as counter:
+            model(*inputs)
+    per_module: dict[str, int] = {}  # the shallowest counted modules under each top-level name (e.g. stage1.0)
+    depth: dict[str, int] = {}
+    for name, ops in counter.get_flop_counts().items():
+        parts = name.split(".")
+        if len(parts) < 2:
+            continue
+        top = parts[1]
+        if len(parts) < depth.get(top, 99):
+            depth[top], per_module[top] = len(parts), 0
+        if len(parts) == depth[top]:
+            per_module[top] += sum(ops.values())
+    return {"views": views, "size": size, "flops": counter.get_total_flops(), "per_module": per_module}
+
+
+def matmul_rate(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
+    """Best-of-``repeats`` GFLOP/s of an ``n × n`` matmul in ``dtype`` on the CPU."""
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - start)
+    return 2 * n**3 / best / 1e9
+
+
+def mvp_part(view_counts: list[int], precisions: list[str], size: int) -> dict:
+    """The MVP rows: measured matmul rates, the FLOP floor per view count, and the timed forward passes."""
+    rates = {"fp32": matmul_rate(torch.float32), "bf16": matmul_rate(torch.bfloat16)}
+    print(f"matmul 2048²: fp32 {rates['fp32']:.0f} GFLOP/s, bf16 {rates['bf16']:.0f} GFLOP/s", flush=True)
+    rows = []
+    for views in view_counts:
+        flops = mvp_flops(views, size)
+        for precision in precisions:
+            r = mvp_worker(views, precision, size)
+            r.update(flops=flops["flops"], floor_s=flops["flops"] / (rates[precision] * 1e9),
+                     flops_per_module=flops["per_module"])
+            rows.append(r)
+            print(f"mvp {views:>2} views {precision}: {r['seconds']:.1f} s (floor {r['floor_s']:.1f} s), peak RSS "
+                  f"{r['peak_rss_bytes'] / 2**30:.2f} GiB (estimate {r['estimate_bytes'] / 2**30:.2f}), load "
+                  f"{r['load_before']:.1f}->{r['load_after']:.1f}", flush=True)
+            rates[f"{precision}_after_{views}"] = matmul_rate(PRECISIONS[precision] or torch.float32, repeats=3)
+    print(f"{'views':>5}{'prec':>6}{'time s':>9}{'floor s':>9}{'TFLOP':>8}{'GFLOP/s':>9}{'peak GiB':>10}"
+          f"{'est GiB':>9}{'load':>6}")
+    for r in rows:
+        print(f"{r['views']:>5}{r['precision']:>6}{r['seconds']:>9.1f}{r['floor_s']:>9.1f}{r['flops'] / 1e12:>8.2f}"
+              f"{r['flops'] / r['seconds'] / 1e9:>9.0f}{r['peak_rss_bytes'] / 2**30:>10.2f}"
+              f"{r['estimate_bytes'] / 2**30:>9.2f}{r['load_before']:>6.1f}")
+    for views in view_counts:
+        times = {r["precision"]: r["seconds"] for r in rows if r["views"] == views}
+        if len(times) == 2:
+            print(f"{views} views: {min(times, key=times.get)} is faster ({times['fp32'] / times['bf16']:.2f}x fp32/bf16)")
+    return {"matmul_gflops": rates, "forward": rows}
+
+
+def classical_part(scene: Path, budgets: list[float], resolution: int, seed: int) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for budget in args.budgets:
-            rows.append(classical_run(args.scene, budget, args.resolution, args.seed, Path(tmp)))
+        for budget in budgets:
+            rows.append(classical_run(scene, budget, resolution, seed, Path(tmp)))
             r = rows[-1]
             print(f"budget {budget:>5g} s: PSNR {r['psnr_mean']:.2f} dB ({r['steps']} steps, "
                   f"{r['gaussians']} Gaussians, MVS {r['mvs_s']:.1f} s, total {r['total_s']:.1f} s, "
@@ -100,8 +250,35 @@ def main() -> None:
         print(f"{r['scene']:<8}{r['budget_s']:>9g}{r['psnr_mean']:>9.2f}{r['steps']:>7}{r['gaussians']:>11}"
               f"{r['mvs_s']:>7.1f}{r['init_s']:>8.1f}{r['optimise_s']:>7.1f}{r['total_s']:>9.1f}"
               f"{r['load_before']:>6.1f}")
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--part", choices=("classical", "mvp", "all"), default="all")
+    parser.add_argument("--scene", type=Path, default=DEFAULT_SCENE)
+    parser.add_argument("--budgets", type=float, nargs="+", default=[60.0, 180.0])
+    parser.add_argument("--resolution", type=int, default=256)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--mvp-views", type=int, nargs="+", default=[6, 12, 24])
+    parser.add_argument("--mvp-precisions", nargs="+", choices=tuple(PRECISIONS), default=list(PRECISIONS))
+    parser.add_argument("--mvp-size", type=int, default=224)
+    parser.add_argument("--output", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    if args.part != "mvp" and not (args.scene / "split.json").is_file():
+        raise SystemExit(f"{args.scene}: not a test scene (needs images/, sparse/0 and split.json)")
+    console.set_quiet(True)
+    results = json.loads(args.output.read_text()) if args.output.is_file() else {}
+    results["info"] = {
+        "python": platform.python_version(), "torch": torch.__version__, "cpus": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(), "machine": platform.machine(), "load_start": os.getloadavg(),
+    }
+    if args.part in ("classical", "all"):
+        results["classical"] = classical_part(args.scene, args.budgets, args.resolution, args.seed)
+    if args.part in ("mvp", "all"):
+        results["mvp"] = mvp_part(args.mvp_views, args.mvp_precisions, args.mvp_size)
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps({"info": info, "classical": rows}, indent=2))
+    args.output.write_text(json.dumps(results, indent=2))
     print(f"wrote {args.output}")
 
 

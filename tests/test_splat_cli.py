@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from twoxplat import synthetic
 from twoxplat.cli.main import app
 from twoxplat.errors import (
-    EXIT_BAD_INPUT, EXIT_MISSING_WEIGHTS, EXIT_NOT_AVAILABLE, EXIT_OK, EXIT_OUTPUT_EXISTS, EXIT_USAGE,
+    EXIT_BAD_INPUT, EXIT_MISSING_WEIGHTS, EXIT_OK, EXIT_OUTPUT_EXISTS, EXIT_USAGE,
 )
 
 runner = CliRunner()
@@ -128,12 +128,12 @@ def test_output_must_be_a_ply_and_is_not_replaced(scene, tmp_path):
     assert result.exit_code == EXIT_OUTPUT_EXISTS and existing.read_text() == "keep"
 
 
-def test_mvp_expert_needs_weights_and_is_not_wired_yet(scene, tmp_path):
+def test_mvp_expert_needs_readable_weights(scene, tmp_path):
     out = tmp_path / "mvp.ply"
     result = _splat(scene, out, "--expert", "mvp", "--checkpoint", str(tmp_path / "missing.safetensors"))
     assert result.exit_code == EXIT_MISSING_WEIGHTS
     weights = tmp_path / "mvp.safetensors"
     weights.write_bytes(b"\0" * 16)
     result = _splat(scene, out, "--expert", "mvp", "--checkpoint", str(weights))
-    assert result.exit_code == EXIT_NOT_AVAILABLE and "--expert classical" in result.output
+    assert result.exit_code == EXIT_BAD_INPUT and "mvp.safetensors" in result.output
     assert _nothing_written(out)

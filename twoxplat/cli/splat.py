@@ -23,10 +23,17 @@ def register(app: typer.Typer) -> None:
                                                           "HwasikJeong/2Xplat from the local hub cache).")] = None,
         views: Annotated[str, typer.Option(help="Context views: all | N (farthest-point sampling over camera "
                                            "centres) | comma-separated image names.")] = "all",
-        resolution: Annotated[int, typer.Option(help="Long side of the working images, pixels (never "
-                                                "upsampled).")] = 256,
+        resolution: Annotated[Optional[int], typer.Option(
+            help="Pixels. mvp: side of the square network input (resize to cover + centre crop; a multiple of "
+            "4x the patch size, 224 for the published checkpoints). classical: long side of the working images "
+            "(never upsampled). Default: 224 for mvp, 256 for classical.", show_default=False)] = None,
         prune_opacity: Annotated[float, typer.Option(help="Drop Gaussians below this opacity (0 keeps "
                                                      "all).")] = 0.005,
+        vdo: Annotated[bool, typer.Option("--vdo/--no-vdo", help="mvp: keep the view-dependent opacity SH as extra "
+                                          ".ply properties (opacity_sh_*); the standard `opacity` is always the "
+                                          "view-averaged logit.")] = True,
+        max_gaussians: Annotated[int, typer.Option(help="Refuse to predict or write more Gaussians than this "
+                                                   "(before pruning).")] = 5_000_000,
         optimise: Annotated[bool, typer.Option("--optimise/--no-optimise", help="Classical: optimise the MVS "
                                                "Gaussians against the context images.")] = True,
         budget_s: Annotated[float, typer.Option("--budget-s", help="Classical: wall-clock budget of the "
@@ -41,7 +48,9 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Predict pixel-aligned 3D Gaussians from images and their cameras and write an INRIA .ply.
 
-        Example: 2xplat splat scene/images --poses scene/sparse/0 -o scene.ply --expert classical --budget-s 60
+        Examples: 2xplat splat scene/images --poses scene/sparse/0 -o scene.ply --checkpoint mvp_dl3dv_lr.pt --views 6
+
+        2xplat splat scene/images --poses scene/sparse/0 -o scene.ply --expert classical --budget-s 60
         """
 
         def go() -> dict:
@@ -49,7 +58,7 @@ def register(app: typer.Typer) -> None:
 
             config = stage.SplatConfig(
                 expert=expert, checkpoint=checkpoint, views=views, resolution=resolution,
-                prune_opacity=prune_opacity, optimise=optimise, budget_s=budget_s, iterations=iterations,
+                prune_opacity=prune_opacity, vdo=vdo, max_gaussians=max_gaussians, optimise=optimise, budget_s=budget_s, iterations=iterations,
                 mvs_scale=mvs_scale, seed=seed, device=device, overwrite=overwrite,
             )
             return stage.main(images, poses, output, config)

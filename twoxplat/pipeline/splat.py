@@ -3,31 +3,46 @@
 Two appearance experts: ``mvp`` (the learned MVP network, needs a checkpoint) and ``classical`` (plane-sweep MVS +
 a short optimisation, no weights; :mod:`twoxplat.experts.classical`). ``auto`` picks mvp when a checkpoint is
 found and classical otherwise, and says which in one line.
+
+MVP path: the context views get the shared resize-to-cover + centre square crop (:func:`load_views`, S×S with
+S = ``--resolution``, 224 for the published checkpoints), the cameras are normalised to the 2Xplat average frame
+before the network and the Gaussians mapped back by the exact inverse similarity
+(:func:`twoxplat.experts.mvp.predict_world_gaussians`), so the .ply overlays the input COLMAP model. Gaussians exist
+only for the cropped part of each image. MVP needs a view count divisible by its group size: the last view is
+repeated to fill its group and the repeats' Gaussians are discarded, so N = V·S² before pruning.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
 
 from twoxplat import console
-from twoxplat.cameras import Cameras, camera_centers
-from twoxplat.errors import MissingWeightsError, NotAvailableError, UsageError, bad_input
-from twoxplat.experts.checkpoints import resolve_checkpoint
+from twoxplat.cameras import Cameras, camera_centers, intrinsics_vector
+from twoxplat.errors import MissingWeightsError, OutOfMemoryError, UsageError, bad_input
+from twoxplat.experts.checkpoints import HUB_ID, cached_snapshot, resolve_checkpoint
 from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import check_writable
 from twoxplat.io.colmap import read_model
 from twoxplat.io.images import list_images, load_views
 from twoxplat.io.ply import write_ply
+from twoxplat.pipeline.poses import _gib, available_memory
 from twoxplat.runtime import resolve_device
 
 EXPERTS = ("auto", "mvp", "classical")
 #: Where the MVP / 2Xplat weights are published (looked up in the local hub cache only).
 DEFAULT_MVP_CHECKPOINT = "HwasikJeong/2Xplat"
+#: The MVP weight files of the published repos, in order of preference, when ``--checkpoint`` names a folder or a
+#: hub snapshot holding several checkpoints (HwasikJeong/2Xplat also holds the DA3 safetensors).
+MVP_FILES = ("mvp_dl3dv_lr.pt", "2xplat_dl3dv_lr.pt", "2xplat_large_dl3dv_lr.pt", "mvp.pt")
+#: Default ``--resolution``: the square crop side of the published 224² MVP checkpoints; the classical long side.
+MVP_RESOLUTION, CLASSICAL_RESOLUTION = 224, 256
+#: DPT-head chunk sizes (views at a time) tried, in order, when a whole forward pass does not fit in memory.
+DPT_CHUNKS = (None, 8, 4, 2, 1)
 
 
 @dataclass
@@ -35,8 +50,12 @@ class SplatConfig:
     expert: str = "auto"  #: auto | mvp | classical
     checkpoint: str | None = None  #: MVP checkpoint path or hub id (default: DEFAULT_MVP_CHECKPOINT if cached)
     views: str = "all"  #: "all", a count (farthest-point sampling over camera centres) or comma-separated names
-    resolution: int = 256  #: long side of the working images in pixels (never upsampled)
+    #: mvp: side S of the square network input (multiple of 4·patch); classical: long side of the working images
+    #: (never upsampled). None: MVP_RESOLUTION / CLASSICAL_RESOLUTION.
+    resolution: int | None = None
     prune_opacity: float = 0.005  #: drop Gaussians with a lower opacity before writing (0 keeps all)
+    vdo: bool = True  #: mvp: keep the view-dependent opacity SH in the .ply (else only the static logit C0·a0)
+    max_gaussians: int = 5_000_000  #: refuse to predict / write more Gaussians than this (before pruning)
     optimise: bool = True  #: classical: run the photometric optimisation
     budget_s: float = 60.0  #: classical: wall-clock budget of the optimisation, seconds
     iterations: int | None = None  #: classical: step limit (reproducible results); None = until the budget
@@ -113,15 +132,30 @@ def resolve_expert(config: SplatConfig) -> tuple[str, str | None]:
         return "classical", None
     source = config.checkpoint or DEFAULT_MVP_CHECKPOINT
     try:
-        files = resolve_checkpoint(source)
+        checkpoint = find_mvp_checkpoint(source)
     except MissingWeightsError as exc:
         if config.expert == "mvp" or config.checkpoint is not None:
             raise
         console.log(f"appearance expert: classical (no MVP checkpoint found: {exc})")
         return "classical", None
     if config.expert == "auto":
-        console.log(f"appearance expert: mvp ({files[0]})")
-    return "mvp", str(files[0])
+        console.log(f"appearance expert: mvp ({checkpoint})")
+    return "mvp", str(checkpoint)
+
+
+def find_mvp_checkpoint(source: str) -> Path:
+    """The MVP weight file for ``--checkpoint``: a file as is; in a folder or a cached hub snapshot the first of
+    :data:`MVP_FILES` present, else what :func:`resolve_checkpoint` picks. Raises MissingWeightsError."""
+    from twoxplat.experts.mvp import WEIGHTS_HINT
+
+    path = Path(source).expanduser()
+    folder = path if path.is_dir() else None
+    if not path.exists() and HUB_ID.match(str(source)):
+        folder = cached_snapshot(str(source))
+    for name in MVP_FILES if folder is not None else ():
+        if (folder / name).is_file():
+            return folder / name
+    return resolve_checkpoint(source, hint=WEIGHTS_HINT)[0]
 
 
 def working_size(height: int, width: int, resolution: int) -> tuple[int, int]:
@@ -173,29 +207,31 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     context = select_context_views(model.cameras, config.views, poses)
     check_images_match(images, model.cameras, context, poses)
     expert, checkpoint = resolve_expert(config)
-    if expert == "mvp":
-        raise NotAvailableError(
-            f"the MVP appearance expert is not wired into `2xplat splat` yet (checkpoint {checkpoint}); "
-            "use --expert classical"
-        )
     cams = model.cameras.select_names(context)
-    h, w = working_size(int(cams.height.max()), int(cams.width.max()), config.resolution)
-    views = load_views(images, cams, (h, w), square_crop=False)
-    h, w = views.images.shape[-2:]
-    work = Cameras(cams.names, cams.w2c, views.K, torch.full((len(cams),), w), torch.full((len(cams),), h))
-    timings["load"] = time.perf_counter() - start
-    console.log(f"{len(context)} context views at {w}x{h} px ({expert} expert)")
-
-    gaussians, stats = _run_classical(views.images, work, model.points, config)
-    timings.update({"mvs": stats["mvs_seconds"], "init": stats["init_seconds"]})
-    if "optimise" in stats:
-        timings["optimise"] = stats["optimise"]["seconds"]
+    if expert == "mvp":
+        resolution = config.resolution or MVP_RESOLUTION
+        gaussians, stats = _run_mvp(images, cams, checkpoint, resolution, config, timings, start)
+    else:
+        resolution = config.resolution or CLASSICAL_RESOLUTION
+        h, w = working_size(int(cams.height.max()), int(cams.width.max()), resolution)
+        views = load_views(images, cams, (h, w), square_crop=False)
+        h, w = views.images.shape[-2:]
+        work = Cameras(cams.names, cams.w2c, views.K, torch.full((len(cams),), w), torch.full((len(cams),), h))
+        timings["load"] = time.perf_counter() - start
+        console.log(f"{len(context)} context views at {w}x{h} px ({expert} expert)")
+        gaussians, stats = _run_classical(views.images, work, model.points, config)
+        timings.update({"mvs": stats["mvs_seconds"], "init": stats["init_seconds"]})
+        if "optimise" in stats:
+            timings["optimise"] = stats["optimise"]["seconds"]
+        stats["resolution"] = [int(w), int(h)]
+        _check_count(len(gaussians), config.max_gaussians, "the classical expert produced")
     before = len(gaussians)
     gaussians = prune_transparent(gaussians, config.prune_opacity)
 
     gaussians.metadata = {
         "producer": "2xplat splat", "expert": expert, "context_views": context, "seed": config.seed,
-        "frame": "world frame of the input COLMAP model", "options": _options(config), "stats": _jsonable(stats),
+        "frame": "world frame of the input COLMAP model", "options": _options(config, resolution),
+        "stats": _jsonable(stats),
     }
     start = time.perf_counter()
     write_ply(output, gaussians, overwrite=config.overwrite)
@@ -206,8 +242,105 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
                 f"{config.prune_opacity:g})")
     return {
         "output": str(output), "expert": expert, "gaussians": len(gaussians), "context_views": context,
-        "resolution": [int(w), int(h)], "seconds": timings, "stats": _jsonable(stats),
+        "resolution": stats["resolution"], "seconds": timings, "stats": _jsonable(stats),
     }
+
+
+def _check_count(count: int, max_gaussians: int, what: str) -> None:
+    if count > max_gaussians:
+        raise UsageError(f"{what} {count:,} Gaussians, more than --max-gaussians {max_gaussians:,}; use fewer "
+                         "--views or a lower --resolution, or raise --max-gaussians")
+
+
+def group_padding(views: int, group_size: int) -> int:
+    """How many copies of the last view fill its MVP group (``views + pad`` divisible by ``group_size``)."""
+    return -views % group_size
+
+
+def check_mvp_memory(mvp_config, views: int, size: int, device: torch.device) -> dict:
+    """Log the peak-memory estimate of one MVP forward pass and pick the DPT-head chunking that fits.
+
+    :func:`twoxplat.experts.mvp.estimate_peak_memory` with fp32 activations on the CPU and bf16 (autocast) on
+    CUDA, where autocast also caches a bf16 copy of the weights (half their fp32 size; measured on the CPU: peak
+    RSS 2.35 GiB under autocast vs 2.02 GiB fp32 for 6 views at 224²). The weights are already loaded on the CPU,
+    so there only the activations must fit into the available memory; on CUDA the weights move too. The whole
+    pass is tried first, then the head on fewer views at a time
+    (:data:`DPT_CHUNKS`). Raises :class:`OutOfMemoryError` (exit 6) when even one view at a time does not fit.
+    Returns ``dpt_chunk`` (None: no chunking) and the numbers (bytes) for the metadata.
+    """
+    from twoxplat.experts.mvp import count_parameters, estimate_peak_memory
+
+    cuda = device.type == "cuda"
+    weights = count_parameters(mvp_config) * 4
+    available = available_memory(device)
+    precision = "bf16 autocast" if cuda else "fp32"
+    for chunk in DPT_CHUNKS:
+        if chunk is not None and chunk >= views:
+            continue
+        estimate = estimate_peak_memory(mvp_config, views, size, size, dtype_bytes=2 if cuda else 4, dpt_chunk=chunk)
+        estimate += weights // 2 if cuda else 0
+        need = estimate if cuda else estimate - weights
+        if available is None or need <= available:
+            break
+    chunked = f", DPT head {chunk} view(s) at a time" if chunk else ""
+    console.log(f"mvp: estimated peak memory {_gib(estimate)} ({_gib(weights)} weights, {precision}{chunked}) for "
+                f"{views} views at {size}x{size}; {_gib(available) if available is not None else 'unknown'} "
+                f"available on {device}")
+    if available is not None and need > available:
+        raise OutOfMemoryError(
+            f"mvp: {views} views at {size}x{size} need about {_gib(need)} more on {device} ({precision}, even with "
+            f"the DPT head one view at a time) but only {_gib(available)} is available; use fewer --views or a "
+            "lower --resolution"
+        )
+    return {"dpt_chunk": chunk, "estimate_bytes": estimate, "weights_bytes": weights, "available_bytes": available}
+
+
+def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: SplatConfig, timings: dict,
+             start: float) -> tuple[Gaussians, dict]:
+    """MVP Gaussians of the context views ``cams`` (world frame), their stats, and the stage timings."""
+    from twoxplat.experts.mvp import load_mvp, predict_world_gaussians
+
+    views = len(cams)
+    if size <= 0:
+        raise UsageError(f"--resolution {size}: must be a positive number of pixels")
+    _check_count(views * size * size, config.max_gaussians, f"{views} views at {size}x{size} px would give")
+    device = resolve_device(config.device)
+    model = load_mvp(checkpoint, device="cpu")
+    mvp_config = model.config
+    try:
+        mvp_config.check_resolution(size, size)
+    except ValueError as err:
+        raise UsageError(f"--resolution {size}: {err}") from None
+    pad = group_padding(views, mvp_config.group_size)
+    if pad:
+        console.log(f"mvp: {views} views is not a multiple of the group size {mvp_config.group_size}; view "
+                    f"{cams.names[-1]!r} is repeated {pad}x to fill its group and the copies' Gaussians are dropped")
+    memory = check_mvp_memory(mvp_config, views + pad, size, device)
+    model = model.to(device)
+    timings["load_model"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    loaded = load_views(images, cams, size, square_crop=True)
+    order = list(range(views)) + [views - 1] * pad
+    c2w = cams.c2w[order]
+    fxfycxcy = intrinsics_vector(loaded.K[order])
+    timings["load_images"] = time.perf_counter() - start
+    console.log(f"{views} context views, {size}x{size} centre crops (mvp expert, {device})")
+
+    start = time.perf_counter()
+    autocast = torch.bfloat16 if device.type == "cuda" else None
+    gaussians = predict_world_gaussians(model, loaded.images[order], c2w, fxfycxcy, dpt_chunk=memory["dpt_chunk"],
+                                        autocast_dtype=autocast)
+    gaussians = gaussians.subset(torch.arange(views * size * size, device=gaussians.means.device)).to("cpu")
+    if not config.vdo:
+        gaussians = replace(gaussians, opacity_sh=None)
+    timings["mvp"] = time.perf_counter() - start
+    stats = {
+        "checkpoint": checkpoint, "patch_size": mvp_config.patch_size, "group_size": mvp_config.group_size,
+        "repeated_last_view": pad, "precision": "bf16 autocast" if autocast else "fp32", "device": str(device),
+        "memory": memory, "resolution": [size, size], "crop": "resize to cover + centre square crop",
+    }
+    return gaussians, stats
 
 
 def _run_classical(images: torch.Tensor, cameras: Cameras, points, config: SplatConfig):
@@ -231,9 +364,10 @@ def _run_classical(images: torch.Tensor, cameras: Cameras, points, config: Splat
     return classical_gaussians(images, cameras, pts, classical, generator)
 
 
-def _options(config: SplatConfig) -> dict:
+def _options(config: SplatConfig, resolution: int) -> dict:
     options = asdict(config)
     options.pop("overwrite")
+    options["resolution"] = resolution
     return options
 
 

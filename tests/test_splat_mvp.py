@@ -1,0 +1,225 @@
+"""`2xplat splat` with the MVP appearance expert, end to end on a random-weight tiny network (MVP_TINY).
+
+Random weights give meaningless colours but exact geometry: every Gaussian sits on its pixel's ray, so the means
+must project back onto the pixel centres of the context views' crops, and a similarity applied to the input model
+must carry over to the Gaussians (the normalisation before the network and its inverse afterwards).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import plyfile
+import pytest
+import torch
+from safetensors.torch import save_file
+from typer.testing import CliRunner
+
+from twoxplat import synthetic
+from twoxplat.cameras import Cameras, invert_se3, quat_wxyz_to_rotmat
+from twoxplat.cli.main import app
+from twoxplat.errors import EXIT_BAD_INPUT, EXIT_OK, EXIT_OUT_OF_MEMORY, EXIT_USAGE
+from twoxplat.experts.mvp import MVP, MVP_TINY, estimate_peak_memory
+from twoxplat.io.colmap import read_model, write_model
+from twoxplat.io.images import load_views
+from twoxplat.io.ply import read_ply
+from twoxplat.pipeline import splat
+from twoxplat.render.scene import render_gaussians
+
+runner = CliRunner()
+VIEWS, SIZE = 6, 32  # 6 views of 48x36 -> 32x32 centre crops (a multiple of 4 * patch 4)
+INRIA = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", *[f"f_rest_{i}" for i in range(45)],
+         "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> Path:
+    example = synthetic.generate(num_views=VIEWS, size=48, seed=0, num_points=300)
+    out = tmp_path_factory.mktemp("splat_mvp") / "scene"
+    synthetic.write_example(example, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory) -> dict[str, Path]:
+    """The same random MVP_TINY weights as a training checkpoint (``ema``) and as a safetensors state dict."""
+    torch.manual_seed(0)
+    state = MVP(MVP_TINY).state_dict()
+    folder = tmp_path_factory.mktemp("mvp_weights")
+    pt = folder / "ckpt_0000000000000010.pt"
+    torch.save({"model": state, "ema": state, "fwdbwd_pass_step": 10, "param_update_step": 10}, pt)
+    st = folder / "mvp_tiny.safetensors"
+    save_file({k: v.contiguous() for k, v in state.items()}, st)
+    return {"pt": pt, "safetensors": st}
+
+
+def _splat(scene: Path, out: Path, *extra: str, poses: Path | None = None):
+    args = ["splat", str(scene / "images"), "--poses", str(poses or scene / "sparse" / "0"), "-o", str(out),
+            "--resolution", str(SIZE), *extra]
+    return runner.invoke(app, args, catch_exceptions=False)
+
+
+def _nothing_written(out: Path) -> bool:
+    return not out.exists() and not any(p.name.startswith(f".{out.name}") for p in out.parent.iterdir())
+
+
+@pytest.fixture(scope="module")
+def vdo_run(scene, checkpoints, tmp_path_factory):
+    out = tmp_path_factory.mktemp("mvp_out") / "scene.ply"
+    result = _splat(scene, out, "--checkpoint", str(checkpoints["pt"]), "--prune-opacity", "0")
+    return out, result
+
+
+def test_auto_picks_mvp_and_writes_an_inria_ply(vdo_run):
+    out, result = vdo_run
+    assert result.exit_code == EXIT_OK, result.output
+    assert "appearance expert: mvp" in result.output
+    n = VIEWS * SIZE * SIZE
+    assert f"wrote {n} Gaussians" in result.output and "mvp: " in result.output  # count and per-stage times
+    names = [p.name for p in plyfile.PlyData.read(str(out))["vertex"].properties]
+    assert names[:62] == INRIA and names[62:] == [f"opacity_sh_{i}" for i in range(9)]
+    g = read_ply(out)
+    assert len(g) == n and g.opacity_sh.shape == (n, 9)
+    torch.testing.assert_close(g.opacity_logits, 0.28209479177387814 * g.opacity_sh[:, 0])  # view-averaged logit
+    assert g.metadata["expert"] == "mvp" and g.metadata["stats"]["group_size"] == 2
+
+
+def test_gaussians_lie_on_the_pixel_rays_of_the_crops(scene, vdo_run):
+    out, _ = vdo_run
+    g = read_ply(out)
+    cams = read_model(scene / "sparse" / "0").cameras
+    K = load_views(scene / "images", cams, SIZE).K  # intrinsics of the centre crops
+    rows, cols = torch.meshgrid(torch.arange(SIZE), torch.arange(SIZE), indexing="ij")
+    pixels = torch.stack([cols, rows], -1).reshape(-1, 2).double() + 0.5
+    for i in range(VIEWS):
+        means = g.means[i * SIZE * SIZE : (i + 1) * SIZE * SIZE].double()
+        cam = means @ cams.w2c[i, :3, :3].T + cams.w2c[i, :3, 3]
+        assert (cam[:, 2] > 0).all()  # in front of the camera
+        uv = cam @ K[i].T
+        torch.testing.assert_close(uv[:, :2] / uv[:, 2:], pixels, atol=2e-2, rtol=0)
+
+
+def test_renderer_accepts_the_ply(vdo_run, scene):
+    out, _ = vdo_run
+    cams = read_model(scene / "sparse" / "0").cameras.select([0, 3])
+    K = load_views(scene / "images", cams, SIZE).K
+    crops = Cameras(cams.names, cams.w2c, K, torch.full((2,), SIZE), torch.full((2,), SIZE))
+    rgb = render_gaussians(read_ply(out), crops, render_mode="RGB")["rgb"]
+    assert rgb.shape == (2, SIZE, SIZE, 3) and torch.isfinite(rgb).all()
+
+
+def test_no_vdo_keeps_the_static_logit_and_safetensors_load_the_same(scene, checkpoints, vdo_run, tmp_path):
+    out = tmp_path / "static.ply"
+    result = _splat(scene, out, "--expert", "mvp", "--checkpoint", str(checkpoints["safetensors"]),
+                    "--prune-opacity", "0", "--no-vdo")
+    assert result.exit_code == EXIT_OK, result.output
+    static, vdo = read_ply(out), read_ply(vdo_run[0])
+    assert static.opacity_sh is None
+    assert "opacity_sh_0" not in [p.name for p in plyfile.PlyData.read(str(out))["vertex"].properties]
+    torch.testing.assert_close(static.means, vdo.means)
+    torch.testing.assert_close(static.opacity_logits, vdo.opacity_logits)
+
+
+def _similar_model(scene: Path, dest: Path, scale: float, R: torch.Tensor, t: torch.Tensor) -> Path:
+    """The scene's COLMAP model after the world similarity x' = scale·R·x + t."""
+    cams = read_model(scene / "sparse" / "0").cameras
+    c2w = cams.c2w.clone()
+    c2w[:, :3, 3] = scale * c2w[:, :3, 3] @ R.T + t
+    c2w[:, :3, :3] = R @ c2w[:, :3, :3]
+    moved = Cameras(cams.names, invert_se3(c2w), cams.K, cams.width, cams.height)
+    return write_model(moved, dest, text=True, camera_mode="single")
+
+
+def test_output_follows_a_similarity_of_the_input_model(scene, checkpoints, vdo_run, tmp_path):
+    """Means, scales and rotations map back exactly: a similar input model gives the similar Gaussians."""
+    scale, angle = 3.0, 0.7
+    R = torch.tensor([[math.cos(angle), -math.sin(angle), 0.0], [math.sin(angle), math.cos(angle), 0.0],
+                      [0.0, 0.0, 1.0]], dtype=torch.float64)
+    t = torch.tensor([1.5, -2.0, 0.5], dtype=torch.float64)
+    poses = _similar_model(scene, tmp_path / "moved", scale, R, t)
+    out = tmp_path / "moved.ply"
+    result = _splat(scene, out, "--checkpoint", str(checkpoints["pt"]), "--prune-opacity", "0", poses=poses)
+    assert result.exit_code == EXIT_OK, result.output
+    moved, ref = read_ply(out), read_ply(vdo_run[0])
+    expected = (scale * ref.means.double() @ R.T + t).float()
+    torch.testing.assert_close(moved.means, expected, atol=1e-3 * float(expected.abs().max()), rtol=0)
+    torch.testing.assert_close(moved.log_scales, ref.log_scales + math.log(scale), atol=1e-4, rtol=0)
+    rot_moved = quat_wxyz_to_rotmat(torch.nn.functional.normalize(moved.quats.double(), dim=-1))
+    rot_ref = quat_wxyz_to_rotmat(torch.nn.functional.normalize(ref.quats.double(), dim=-1))
+    torch.testing.assert_close(rot_moved, R @ rot_ref, atol=1e-3, rtol=0)
+    torch.testing.assert_close(moved.opacity_logits, ref.opacity_logits, atol=1e-4, rtol=0)
+
+
+def test_odd_view_count_repeats_the_last_view(scene, checkpoints, tmp_path):
+    out = tmp_path / "three.ply"
+    result = _splat(scene, out, "--checkpoint", str(checkpoints["pt"]), "--prune-opacity", "0",
+                    "--views", "0000.png,0002.png,0004.png")
+    assert result.exit_code == EXIT_OK, result.output
+    assert "'0004.png' is repeated 1x" in result.output
+    g = read_ply(out)
+    assert len(g) == 3 * SIZE * SIZE and g.metadata["stats"]["repeated_last_view"] == 1
+
+
+def test_max_gaussians_refuses_before_running(scene, checkpoints, tmp_path):
+    out = tmp_path / "big.ply"
+    result = _splat(scene, out, "--checkpoint", str(checkpoints["pt"]), "--max-gaussians", "1000")
+    assert result.exit_code == EXIT_USAGE and "--max-gaussians 1,000" in result.output
+    assert f"{VIEWS * SIZE * SIZE:,} Gaussians" in result.output
+    assert _nothing_written(out)
+
+
+def test_memory_guard_refuses_when_nothing_fits(scene, checkpoints, tmp_path, monkeypatch):
+    monkeypatch.setattr(splat, "available_memory", lambda device: 64 * 2**20)
+    out = tmp_path / "oom.ply"
+    result = _splat(scene, out, "--checkpoint", str(checkpoints["pt"]))
+    assert result.exit_code == EXIT_OUT_OF_MEMORY
+    assert "mvp: 6 views at 32x32 need about" in result.output and "64.0 MiB is available" in result.output
+    assert _nothing_written(out)
+
+
+def test_memory_guard_chunks_the_head_when_the_whole_pass_does_not_fit(monkeypatch):
+    weights = sum(p.numel() for p in MVP(MVP_TINY).parameters()) * 4
+    whole = estimate_peak_memory(MVP_TINY, 6, SIZE, SIZE) - weights
+    monkeypatch.setattr(splat, "available_memory", lambda device: whole - 1)
+    memory = splat.check_mvp_memory(MVP_TINY, 6, SIZE, torch.device("cpu"))
+    assert memory["dpt_chunk"] == 4 and memory["available_bytes"] == whole - 1
+
+
+def test_mismatched_checkpoint_lists_the_keys(scene, checkpoints, tmp_path):
+    state = MVP(MVP_TINY).state_dict()
+    state["stage1.0.ln_extra.weight"] = state.pop("stage1.0.ln1.weight")
+    bad = tmp_path / "bad.safetensors"
+    save_file({k: v.contiguous() for k, v in state.items()}, bad)
+    out = tmp_path / "bad.ply"
+    result = _splat(scene, out, "--expert", "mvp", "--checkpoint", str(bad))
+    assert result.exit_code == EXIT_BAD_INPUT
+    assert str(bad) in result.output and "weights do not fit MVP" in result.output
+    assert "missing" in result.output and "stage1." in result.output
+    assert _nothing_written(out)
+
+
+def test_resolution_must_fit_the_patch_grid(scene, checkpoints, tmp_path):
+    out = tmp_path / "res.ply"
+    result = _splat(scene, out, "--checkpoint", str(checkpoints["pt"]), "--resolution", "40")
+    assert result.exit_code == EXIT_USAGE and "--resolution 40" in result.output and "16" in result.output
+    assert _nothing_written(out)
+
+
+def test_group_padding():
+    assert [splat.group_padding(v, 2) for v in (2, 3, 4, 5)] == [0, 1, 0, 1]
+    assert [splat.group_padding(v, 4) for v in (4, 5, 6, 7)] == [0, 3, 2, 1]
+
+
+def test_auto_finds_the_mvp_file_in_the_hub_cache(checkpoints, tmp_path, monkeypatch):
+    """The 2Xplat hub repo holds several checkpoints (and the DA3 safetensors): the MVP file is preferred."""
+    snapshot = tmp_path / "hub" / "models--HwasikJeong--2Xplat" / "snapshots" / "abc123"
+    snapshot.mkdir(parents=True)
+    (snapshot.parents[1] / "refs").mkdir()
+    (snapshot.parents[1] / "refs" / "main").write_text("abc123")
+    for name in ("da3_giant.safetensors", "da3_large.safetensors", "2xplat_dl3dv_lr.pt"):
+        (snapshot / name).write_bytes(b"\0")
+    (snapshot / "mvp_dl3dv_lr.pt").symlink_to(checkpoints["pt"])
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
+    assert splat.resolve_expert(splat.SplatConfig()) == ("mvp", str(snapshot / "mvp_dl3dv_lr.pt"))
+    assert splat.resolve_expert(splat.SplatConfig(expert="classical")) == ("classical", None)
