@@ -29,8 +29,8 @@ import torch
 
 from twoxplat.render import rasterization
 from twoxplat.render import cpu as cpu_backend
-from twoxplat.render.projection import compute_radii, project_gaussians, sh_colors
-from twoxplat.render.cpu import project_gaussians_cpu
+from twoxplat.render.projection import compute_radii, project_gaussians
+from twoxplat.render.cpu import project_gaussians_cpu, sh_colors_cpu
 
 RESULTS = Path(__file__).resolve().parent / "results" / "raster.json"
 SIZE = 224
@@ -93,7 +93,7 @@ def breakdown(scene: dict, repeats: int) -> dict:
         C = x["viewmats"].shape[0]
         t = time.perf_counter()
         proj = project_gaussians_cpu(x["means"], x["quats"], x["scales"], x["viewmats"], x["Ks"], SIZE, SIZE)
-        rgb = sh_colors(x["colors"], x["means"], x["viewmats"], 1)
+        rgb = sh_colors_cpu(x["colors"], x["means"], x["viewmats"], 1)
         feats = torch.cat([rgb, proj.depths[..., None]], dim=-1)
         opac = x["opacities"].expand(C, -1)
         radii = compute_radii(proj, opac, SIZE, SIZE)

@@ -165,3 +165,41 @@ def test_float64_inputs_keep_dtype():
     c, a, _, g = render(scene, "cpu", 1, dtype=torch.float64)
     assert c.dtype == a.dtype == torch.float64
     assert all(v.dtype == torch.float64 for v in g.values())
+
+
+@pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
+def test_numba_sh_colors_match_torch(sh_degree):
+    """The numba SH kernel (values and gradients to coeffs, means and viewmats) against twoxplat.sh autograd,
+    with extra coefficients beyond the degree and colours clamped at 0."""
+    from twoxplat.render.cpu import sh_colors_cpu
+    from twoxplat.render.projection import sh_colors
+
+    g = torch.Generator().manual_seed(20 + sh_degree)
+    n, views = 50, 3
+    coeffs = torch.randn(n, 16, 3, generator=g, dtype=torch.float64) * 0.6
+    means = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    viewmats = make_scene(n=1, views=views)["viewmats"].double()
+    weights = torch.randn(views, n, 3, generator=g, dtype=torch.float64)
+    results = []
+    for fn in (sh_colors, sh_colors_cpu):
+        x = [t.clone().requires_grad_() for t in (coeffs, means, viewmats)]
+        rgb = fn(*x, sh_degree)
+        grads = torch.autograd.grad((rgb * weights).sum(), x, allow_unused=True)
+        results.append([rgb.detach()] + [torch.zeros_like(t) if d is None else d for t, d in zip(x, grads)])
+    if sh_degree > 0:
+        assert (results[0][0] == 0).any()  # the clamp is exercised
+    for name, a, b in zip(("rgb", "coeffs", "means", "viewmats"), *results):
+        torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12, msg=name)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_depth_order_is_a_stable_sort_with_culled_last(dtype):
+    from twoxplat.render.cpu import _depth_order
+
+    g = torch.Generator().manual_seed(30)
+    depths = (torch.rand(3, 500, generator=g, dtype=torch.float64) * 6 - 1).to(dtype)
+    depths[:, 100:200] = depths[:, 200:300]  # ties keep the index order
+    depths[0, :3] = torch.tensor([0.0, -0.0, 0.0], dtype=dtype)
+    visible = torch.rand(3, 500, generator=g) > 0.3
+    expected = torch.sort(depths.masked_fill(~visible, float("inf")), dim=1, stable=True).indices
+    assert torch.equal(torch.from_numpy(_depth_order(depths.numpy(), visible.numpy())).long(), expected)

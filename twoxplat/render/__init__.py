@@ -20,10 +20,16 @@ RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 BACKENDS = ("auto", "cpu", "gsplat", "reference")
 
 
-def _features(colors: Tensor, means: Tensor, viewmats: Tensor, sh_degree: int | None, C: int, N: int) -> Tensor:
+def _features(
+    colors: Tensor, means: Tensor, viewmats: Tensor, sh_degree: int | None, C: int, N: int, backend: str
+) -> Tensor:
     if sh_degree is not None:
         if colors.ndim != 3 or colors.shape[0] != N or colors.shape[-1] != 3:
             raise ValueError(f"with sh_degree, colors must be [N, K, 3], got {tuple(colors.shape)}")
+        if backend == "cpu":  # numba with a hand-written backward, like the projection
+            from twoxplat.render.cpu import sh_colors_cpu
+
+            return sh_colors_cpu(colors, means, viewmats, sh_degree)
         return sh_colors(colors, means, viewmats, sh_degree)
     if colors.ndim == 2 and colors.shape[0] == N:
         return colors[None].expand(C, N, colors.shape[-1])
@@ -118,7 +124,7 @@ def rasterization(
 
     feats = None
     if render_mode in ("RGB", "RGB+D", "RGB+ED"):
-        feats = _features(colors, means, viewmats, sh_degree, C, N)
+        feats = _features(colors, means, viewmats, sh_degree, C, N, name)
     n_color = 0 if feats is None else feats.shape[-1]
     bg = None
     if backgrounds is not None and n_color > 0:

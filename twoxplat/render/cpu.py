@@ -1,17 +1,18 @@
 """CPU backend: numba projection, binning and exact alpha compositing, each with its backward pass.
 
-Design (REFERENCE.md §8.2, "B2/C"): one stable depth sort per view (Gaussians are relabelled by depth rank and
-packed into one cache-line record each), a counting sort into 16×16 tiles (so every tile list stays front to
-back), then per tile a Gaussian-outer loop over the rows of its footprint box ∩ tile with per-pixel state in
-tile-local buffers; each row is processed as 16 vectorised lanes. Tiles are split into one contiguous band per
-thread slot, and the backward pass accumulates per-Gaussian gradients into per-slot buffers that are summed at the
-end: no atomics, deterministic for a fixed thread count. Memory is O(Gaussians + intersections + pixels); nothing
-is stored per (pixel, Gaussian) pair.
+Design (REFERENCE.md §8.2, "B2/C"): one stable depth sort per view (a radix sort; Gaussians are relabelled by
+depth rank and packed into one cache-line record each), a counting sort into 16×16 tiles (so every tile list stays
+front to back), then per tile a Gaussian-outer loop over the 4×4-pixel blocks of its footprint box ∩ tile with
+per-pixel state in tile-local buffers; each block is processed as 16 vectorised lanes, and blocks whose pixels are
+all done are skipped. Tiles are split into one contiguous band per thread slot, and the backward pass accumulates
+per-Gaussian gradients into per-slot buffers that are summed at the end: no atomics, deterministic for a fixed
+thread count. Memory is O(Gaussians + intersections + pixels); nothing is stored per (pixel, Gaussian) pair.
 
 :func:`project_gaussians_cpu` is the numba twin of :func:`twoxplat.render.projection.project_gaussians` (same
-maths, hand-written backward to means, quats, scales, viewmats and Ks); :func:`rasterize_to_pixels` composites
-projected Gaussians with gradients to ``means2d``, ``conics``, ``opacities``, ``features`` and ``backgrounds``.
-Both are ``torch.autograd.Function``s over zero-copy numpy views.
+maths, hand-written backward to means, quats, scales, viewmats and Ks) and :func:`sh_colors_cpu` that of
+:func:`twoxplat.render.projection.sh_colors`; :func:`rasterize_to_pixels` composites projected Gaussians with
+gradients to ``means2d``, ``conics``, ``opacities``, ``features`` and ``backgrounds``. All three are
+``torch.autograd.Function``s over numpy views.
 """
 
 from __future__ import annotations
@@ -24,6 +25,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from twoxplat.cameras import camera_centers
+from twoxplat.sh import C0 as _SH_C0
+from twoxplat.sh import C1 as _SH_C1
+from twoxplat.sh import C2 as _SH_C2
+from twoxplat.sh import C3 as _SH_C3
 from twoxplat.render.projection import ALPHA_THRESHOLD, MAX_ALPHA, TRANSMITTANCE_EPS, Projected
 
 
@@ -54,6 +60,49 @@ _ZERO = _F32(0.0)
 _MAX_ALPHA = _F32(MAX_ALPHA)
 _ALPHA_MIN = _F32(ALPHA_THRESHOLD)
 _T_EPS = _F32(TRANSMITTANCE_EPS)
+
+
+# ------------------------------------------------------------------------------------------ depth order
+_DIGIT_BITS = 11  # 2048 bins: the histogram stays in L1
+_SIGN = np.uint64(1 << 63)
+
+
+@njit(parallel=True, cache=True)
+def _depth_order(depths, visible):
+    """Per view, the stable front-to-back order ``[C, N]`` int32 of the visible Gaussians followed by the culled
+    ones (in index order): ``torch.sort(depths.masked_fill(~visible, inf), stable=True)``, as an LSD radix sort
+    of the float64 bit patterns (11-bit digits; passes whose digit is the same for all keys are skipped)."""
+    C, N = depths.shape
+    order = np.empty((C, N), np.int32)
+    n_bins = 1 << _DIGIT_BITS
+    for c in prange(C):
+        d = np.empty(N, np.float64)
+        for n in range(N):
+            d[n] = np.float64(depths[c, n]) + 0.0  # -0 -> +0, which compare equal
+        keys = d.view(np.uint64)  # in place: order-preserving map of the IEEE bits to unsigned integers
+        for n in range(N):
+            bits = keys[n]
+            keys[n] = (~bits if bits & _SIGN else bits | _SIGN) if visible[c, n] else ~np.uint64(0)
+        idx = np.arange(N).astype(np.int32)
+        tmp = np.empty(N, np.int32)
+        counts = np.empty(n_bins + 1, np.int64)
+        for shift in range(0, 64, _DIGIT_BITS):
+            sh = np.uint64(shift)
+            counts[:] = 0
+            for n in range(N):
+                counts[1 + ((keys[n] >> sh) & np.uint64(n_bins - 1))] += 1
+            if counts.max() == N:  # every key has this digit: the pass would not move anything
+                continue
+            for b in range(n_bins):
+                counts[b + 1] += counts[b]
+            for n in range(N):
+                i = idx[n]
+                b = (keys[i] >> sh) & np.uint64(n_bins - 1)
+                tmp[counts[b]] = i
+                counts[b] += 1
+            idx, tmp = tmp, idx
+        order[c] = idx
+    return order
 
 
 # ------------------------------------------------------------------------------------------------ binning
@@ -137,15 +186,19 @@ def _schedule(offsets, n_slots):
 
 
 # ----------------------------------------------------------------------------------------------- kernels
-# Compositing works on whole 16-pixel tile rows: the lane loops below have a fixed trip count, no data-dependent
-# branches and no integer reductions, so LLVM vectorises them (8 float32 lanes); exp() is a polynomial because
-# libm calls would block vectorisation. error_model="numpy" removes the division-by-zero checks for the same reason.
+# Compositing works on whole 4×4-pixel blocks of a tile (per-pixel tile state is stored block-major, so a block is
+# 16 contiguous lanes; 4×4 blocks waste about a third fewer lanes on small footprints than 16×1 rows): the lane
+# loops below have a fixed trip count of 16 (LLVM does not vectorise shorter ones), no data-dependent branches and
+# no integer reductions, so LLVM vectorises them (8 float32 lanes); exp() is a polynomial because libm calls would
+# block vectorisation. error_model="numpy" removes the division-by-zero checks for the same reason.
 _LOG2E = _F32(1.4426950408889634)
 _LN2_HI = _F32(0.693359375)
 _LN2_LO = _F32(-2.12194440e-4)
 _EXP_ARG_MAX = _F32(30.0)
 _INV_FACT = tuple(_F32(1.0 / math.factorial(k)) for k in range(8))
-_LANE = np.arange(TILE).astype(np.float32)
+_BLOCK = 4
+_LANE_X = (np.arange(TILE) % _BLOCK).astype(np.float32)  # pixel offsets of the 16 lanes inside a block
+_LANE_Y = (np.arange(TILE) // _BLOCK).astype(np.float32)
 _EXIT_CHECK = 8  # test for a finished tile every this many Gaussians
 _NL = np.uint64(TILE)  # unsigned lane/offset arithmetic: no negative-index wraparound, so accesses stay contiguous
 _NP = np.uint64(TILE * TILE)
@@ -178,18 +231,37 @@ def _exp_neg(s):
 _REC_FEAT = 10  # record layout: mx, my, a, b, c, o, x0, x1, y0, y1, features...
 
 
-def _pack(means2d: Tensor, conics: Tensor, opacities: Tensor, bbox: np.ndarray, features: Tensor) -> np.ndarray:
-    """One float32 record per (view, Gaussian), padded to whole 64-byte cache lines: the kernels touch a single
-    line per intersection instead of one per array."""
-    G, D = bbox.shape[0], features.shape[-1]
+@njit(parallel=True, cache=True)
+def _pack(order, means2d, conics, opacities, radii, features):
+    """Gather the Gaussians of every view in depth ``order`` ``[C, N]`` into one float32 record per (view, rank),
+    padded to whole 64-byte cache lines (the kernels touch a single line per intersection instead of one per
+    array), and their radii ``[C, N, 2]``. The footprint box (columns 6-9) is filled in after binning."""
+    C, N = order.shape
+    D = features.shape[-1]
     width = -(-(_REC_FEAT + D) // 16) * 16
-    rec = np.zeros((G, width), np.float32)
-    rec[:, 0:2] = _np32(means2d.reshape(G, 2))
-    rec[:, 2:5] = _np32(conics.reshape(G, 3))
-    rec[:, 5] = _np32(opacities.reshape(G))
-    rec[:, 6:10] = bbox  # pixel indices: exact in float32
-    rec[:, _REC_FEAT:_REC_FEAT + D] = _np32(features.reshape(G, D))
-    return rec
+    rec = np.zeros((C * N, width), np.float32)
+    radii_r = np.empty((C, N, 2), np.int32)
+    for c in prange(C):
+        for n in range(N):
+            i = order[c, n]
+            g = c * N + n
+            rec[g, 0] = means2d[c, i, 0]
+            rec[g, 1] = means2d[c, i, 1]
+            rec[g, 2] = conics[c, i, 0]
+            rec[g, 3] = conics[c, i, 1]
+            rec[g, 4] = conics[c, i, 2]
+            rec[g, 5] = opacities[c, i]
+            for d in range(D):
+                rec[g, _REC_FEAT + d] = features[c, i, d]
+            radii_r[c, n, 0] = radii[c, i, 0]
+            radii_r[c, n, 1] = radii[c, i, 1]
+    return rec, radii_r
+
+
+@njit(inline="always")
+def _lane_index(row, col):
+    """Block-major index of tile-local pixel (row, col) in the per-pixel tile buffers."""
+    return ((row // _BLOCK) * (TILE // _BLOCK) + col // _BLOCK) * TILE + (row % _BLOCK) * _BLOCK + col % _BLOCK
 
 
 @njit(inline="always", fastmath=_FASTMATH)
@@ -209,10 +281,11 @@ def _forward(rec, D, offsets, ids, slot_offsets, items, width, height, acc_out, 
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = tiles_x * ((height + TILE - 1) // TILE)
     for s in prange(slot_offsets.shape[0] - 1):
-        T = np.empty(TILE * TILE, np.float32)  # tile-local per-pixel state, row-major with stride TILE
+        T = np.empty(TILE * TILE, np.float32)  # tile-local per-pixel state, block-major (_lane_index)
         live = np.empty(TILE * TILE, np.uint8)
         last = np.empty(TILE * TILE, np.int32)
-        # w (one row of compositing weights) then the channel-major accumulators, in one buffer: LLVM then sees
+        block_done = np.empty(TILE, np.bool_)  # all 16 pixels of the block are done (or outside the image)
+        # w (one block of compositing weights) then the channel-major accumulators, in one buffer: LLVM then sees
         # constant distances between the reads and writes of the channel loop instead of two unrelated pointers.
         acc = np.empty(TILE + D * TILE * TILE, np.float32)
         for j in range(slot_offsets[s], slot_offsets[s + 1]):
@@ -220,43 +293,62 @@ def _forward(rec, D, offsets, ids, slot_offsets, items, width, height, acc_out, 
             T[:] = _ONE
             last[:] = -1
             acc[:] = _ZERO
-            for p in range(TILE * TILE):
-                live[p] = 1 if (p // TILE < py1 - py0 and p % TILE < px1 - px0) else 0
+            live[:] = 0
+            for row in range(py1 - py0):
+                for col in range(px1 - px0):
+                    live[_lane_index(row, col)] = 1
             fx0 = _F32(px0) + _HALF
+            fy0 = _F32(py0) + _HALF
             start = offsets[items[j]]
             for k in range(start, offsets[items[j] + 1]):
-                if (k - start) % _EXIT_CHECK == 0 and live.sum() == 0:
-                    break
+                if (k - start) % _EXIT_CHECK == 0:
+                    n_live = 0
+                    for blk in range(TILE):
+                        n = 0
+                        for i in range(TILE):
+                            n += live[blk * TILE + i]
+                        block_done[blk] = n == 0
+                        n_live += n
+                    if n_live == 0:
+                        break
                 g = ids[k]
                 mx, my, a, b, c, o = rec[g, 0], rec[g, 1], rec[g, 2], rec[g, 3], rec[g, 4], rec[g, 5]
                 lx0 = max(rec[g, 6] - _F32(px0), _ZERO)
                 lx1 = min(rec[g, 7], _F32(px1)) - _F32(px0)
+                ly0 = max(rec[g, 8] - _F32(py0), _ZERO)
+                ly1 = min(rec[g, 9], _F32(py1)) - _F32(py0)
                 kk = np.int32(k)
-                for py in range(max(int(rec[g, 8]), py0), min(int(rec[g, 9]), py1)):
-                    base = np.uint64(py - py0) * _NL
-                    dy = my - (_F32(py) + _HALF)
-                    for i in range(_NL):
-                        p = base + i
-                        li = _LANE[i]
-                        dx = mx - (fx0 + li)
-                        sigma = _HALF * (a * dx * dx + c * dy * dy) + b * dx * dy
-                        alpha = min(_MAX_ALPHA, o * _exp_neg(sigma))
-                        ok = (li >= lx0) & (li < lx1) & (sigma >= _ZERO) & (alpha >= _ALPHA_MIN) & (live[p] != 0)
-                        t = T[p]
-                        next_t = t * (_ONE - alpha)
-                        hit = ok & (next_t > _T_EPS)
-                        acc[i] = alpha * t if hit else _ZERO
-                        T[p] = next_t if hit else t
-                        live[p] = np.uint8(0) if ok & (next_t <= _T_EPS) else live[p]
-                        last[p] = kk if hit else last[p]
-                    for d in range(D):
-                        f = rec[g, _REC_FEAT + d]
-                        off = _NL + np.uint64(d) * _NP + base
+                for by in range(int(ly0) // _BLOCK, (int(ly1) - 1) // _BLOCK + 1):
+                    for bx in range(int(lx0) // _BLOCK, (int(lx1) - 1) // _BLOCK + 1):
+                        if block_done[by * (TILE // _BLOCK) + bx]:  # exact: every lane would be masked off
+                            continue
+                        base = np.uint64(by * (TILE // _BLOCK) + bx) * _NL
+                        ox, oy = _F32(bx * _BLOCK), _F32(by * _BLOCK)
                         for i in range(_NL):
-                            acc[off + i] += acc[i] * f
+                            p = base + i
+                            li = ox + _LANE_X[i]
+                            lj = oy + _LANE_Y[i]
+                            dx = mx - (fx0 + li)
+                            dy = my - (fy0 + lj)
+                            sigma = _HALF * (a * dx * dx + c * dy * dy) + b * dx * dy
+                            alpha = min(_MAX_ALPHA, o * _exp_neg(sigma))
+                            inside = (li >= lx0) & (li < lx1) & (lj >= ly0) & (lj < ly1)
+                            ok = inside & (sigma >= _ZERO) & (alpha >= _ALPHA_MIN) & (live[p] != 0)
+                            t = T[p]
+                            next_t = t * (_ONE - alpha)
+                            hit = ok & (next_t > _T_EPS)
+                            acc[i] = alpha * t if hit else _ZERO
+                            T[p] = next_t if hit else t
+                            live[p] = np.uint8(0) if ok & (next_t <= _T_EPS) else live[p]
+                            last[p] = kk if hit else last[p]
+                        for d in range(D):
+                            f = rec[g, _REC_FEAT + d]
+                            off = _NL + np.uint64(d) * _NP + base
+                            for i in range(_NL):
+                                acc[off + i] += acc[i] * f
             for py in range(py0, py1):
                 for px in range(px0, px1):
-                    p = (py - py0) * TILE + px - px0
+                    p = _lane_index(py - py0, px - px0)
                     t_out[cam, py, px] = T[p]
                     last_out[cam, py, px] = last[p]
                     for d in range(D):
@@ -279,7 +371,8 @@ def _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final,
         T = np.empty(TILE * TILE, np.float32)
         vt = np.empty(TILE * TILE, np.float32)  # ∂L/∂T_final · T_final
         last = np.empty(TILE * TILE, np.int32)
-        # One buffer (see _forward): per-row lane scratch (t, 1/(1-α), weight, gradient mask, ∂L/∂α, G = exp(-σ)),
+        block_last = np.empty(TILE, np.int32)  # max(last) of each block: later Gaussians cannot touch it
+        # One buffer (see _forward): per-block lane scratch (t, 1/(1-α), weight, gradient mask, ∂L/∂α, G = exp(-σ)),
         # per-lane gradient sums of one Gaussian in one tile (6 parameters, D features), then per pixel ∂L/∂acc and
         # "behind" (Σ weight·feature of the Gaussians behind).
         vo0 = _B_GF + np.uint64(D) * _NL
@@ -294,62 +387,74 @@ def _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final,
             k_max = -1
             for py in range(py0, py1):
                 for px in range(px0, px1):
-                    p = (py - py0) * TILE + px - px0
+                    p = _lane_index(py - py0, px - px0)
                     T[p] = t_final[cam, py, px]
                     vt[p] = v_t[cam, py, px] * t_final[cam, py, px]
                     last[p] = last_in[cam, py, px]
                     k_max = max(k_max, last_in[cam, py, px])
                     for d in range(D):
                         buf[int(vo0) + d * TILE * TILE + p] = v_acc[cam, py, px, d]
+            for blk in range(TILE):
+                block_last[blk] = last[blk * TILE:(blk + 1) * TILE].max()
             fx0 = _F32(px0) + _HALF
+            fy0 = _F32(py0) + _HALF
             for k in range(k_max, offsets[items[j]] - 1, -1):
                 g = ids[k]
                 mx, my, a, b, c, o = rec[g, 0], rec[g, 1], rec[g, 2], rec[g, 3], rec[g, 4], rec[g, 5]
                 lx0 = max(rec[g, 6] - _F32(px0), _ZERO)
                 lx1 = min(rec[g, 7], _F32(px1)) - _F32(px0)
+                ly0 = max(rec[g, 8] - _F32(py0), _ZERO)
+                ly1 = min(rec[g, 9], _F32(py1)) - _F32(py0)
                 kk = np.int32(k)
                 buf[_B_G6:vo0] = _ZERO
-                for py in range(max(int(rec[g, 8]), py0), min(int(rec[g, 9]), py1)):
-                    base = np.uint64(py - py0) * _NL
-                    dy = my - (_F32(py) + _HALF)
-                    for i in range(_NL):
-                        p = base + i
-                        li = _LANE[i]
-                        dx = mx - (fx0 + li)
-                        sigma = _HALF * (a * dx * dx + c * dy * dy) + b * dx * dy
-                        gauss = _exp_neg(sigma)
-                        raw = o * gauss
-                        alpha = min(_MAX_ALPHA, raw)
-                        ok = (li >= lx0) & (li < lx1) & (sigma >= _ZERO) & (alpha >= _ALPHA_MIN) & (kk <= last[p])
-                        inv = _ONE / (_ONE - alpha)
-                        t = T[p] * inv  # transmittance in front of this Gaussian
-                        T[p] = t if ok else T[p]
-                        okf = _ONE if ok else _ZERO
-                        buf[i] = t
-                        buf[_B_INV + i] = inv
-                        buf[_B_W + i] = alpha * t * okf
-                        buf[_B_M + i] = okf if raw <= _MAX_ALPHA else _ZERO  # a clamped α has no σ/o gradient
-                        buf[_B_VA + i] = -vt[p] * inv
-                        buf[_B_GS + i] = gauss
-                    for d in range(D):
-                        f = rec[g, _REC_FEAT + d]
-                        off = np.uint64(d) * _NP + base
-                        goff = np.uint64(d) * _NL
+                for by in range(int(ly0) // _BLOCK, (int(ly1) - 1) // _BLOCK + 1):
+                    for bx in range(int(lx0) // _BLOCK, (int(lx1) - 1) // _BLOCK + 1):
+                        if kk > block_last[by * (TILE // _BLOCK) + bx]:  # exact: every lane would add zeros
+                            continue
+                        base = np.uint64(by * (TILE // _BLOCK) + bx) * _NL
+                        ox, oy = _F32(bx * _BLOCK), _F32(by * _BLOCK)
                         for i in range(_NL):
-                            vod = buf[vo0 + off + i]
-                            buf[_B_VA + i] += vod * (f * buf[i] - buf[be0 + off + i] * buf[_B_INV + i])
-                            buf[be0 + off + i] += f * buf[_B_W + i]
-                            buf[_B_GF + goff + i] += buf[_B_W + i] * vod
-                    for i in range(_NL):
-                        dx = mx - (fx0 + _LANE[i])
-                        v_alpha = buf[_B_VA + i] * buf[_B_M + i]
-                        v_sigma = -o * buf[_B_GS + i] * v_alpha
-                        buf[_B_G6 + i] += (a * dx + b * dy) * v_sigma
-                        buf[_B_G6 + _NL + i] += (b * dx + c * dy) * v_sigma
-                        buf[_B_G6 + 2 * _NL + i] += _HALF * dx * dx * v_sigma
-                        buf[_B_G6 + 3 * _NL + i] += dx * dy * v_sigma
-                        buf[_B_G6 + 4 * _NL + i] += _HALF * dy * dy * v_sigma
-                        buf[_B_G6 + 5 * _NL + i] += buf[_B_GS + i] * v_alpha
+                            p = base + i
+                            li = ox + _LANE_X[i]
+                            lj = oy + _LANE_Y[i]
+                            dx = mx - (fx0 + li)
+                            dy = my - (fy0 + lj)
+                            sigma = _HALF * (a * dx * dx + c * dy * dy) + b * dx * dy
+                            gauss = _exp_neg(sigma)
+                            raw = o * gauss
+                            alpha = min(_MAX_ALPHA, raw)
+                            inside = (li >= lx0) & (li < lx1) & (lj >= ly0) & (lj < ly1)
+                            ok = inside & (sigma >= _ZERO) & (alpha >= _ALPHA_MIN) & (kk <= last[p])
+                            inv = _ONE / (_ONE - alpha)
+                            t = T[p] * inv  # transmittance in front of this Gaussian
+                            T[p] = t if ok else T[p]
+                            okf = _ONE if ok else _ZERO
+                            buf[i] = t
+                            buf[_B_INV + i] = inv
+                            buf[_B_W + i] = alpha * t * okf
+                            buf[_B_M + i] = okf if raw <= _MAX_ALPHA else _ZERO  # a clamped α has no σ/o gradient
+                            buf[_B_VA + i] = -vt[p] * inv
+                            buf[_B_GS + i] = gauss
+                        for d in range(D):
+                            f = rec[g, _REC_FEAT + d]
+                            off = np.uint64(d) * _NP + base
+                            goff = np.uint64(d) * _NL
+                            for i in range(_NL):
+                                vod = buf[vo0 + off + i]
+                                buf[_B_VA + i] += vod * (f * buf[i] - buf[be0 + off + i] * buf[_B_INV + i])
+                                buf[be0 + off + i] += f * buf[_B_W + i]
+                                buf[_B_GF + goff + i] += buf[_B_W + i] * vod
+                        for i in range(_NL):
+                            dx = mx - (fx0 + (ox + _LANE_X[i]))
+                            dy = my - (fy0 + (oy + _LANE_Y[i]))
+                            v_alpha = buf[_B_VA + i] * buf[_B_M + i]
+                            v_sigma = -o * buf[_B_GS + i] * v_alpha
+                            buf[_B_G6 + i] += (a * dx + b * dy) * v_sigma
+                            buf[_B_G6 + _NL + i] += (b * dx + c * dy) * v_sigma
+                            buf[_B_G6 + 2 * _NL + i] += _HALF * dx * dx * v_sigma
+                            buf[_B_G6 + 3 * _NL + i] += dx * dy * v_sigma
+                            buf[_B_G6 + 4 * _NL + i] += _HALF * dy * dy * v_sigma
+                            buf[_B_G6 + 5 * _NL + i] += buf[_B_GS + i] * v_alpha
                 for q in range(6):
                     grads[s, g, q] += buf[int(_B_G6) + q * TILE:int(_B_G6) + (q + 1) * TILE].sum()
                 for d in range(D):
@@ -579,6 +684,169 @@ def _project_bwd(means, quats, scales, viewmats, Ks, width, height, eps2d, valid
             v_quats[n, 3] = (vz - qz * dot) * inv
 
 
+# ------------------------------------------------------------------------------------------- SH colours
+# :func:`twoxplat.render.projection.sh_colors` in numba (float64 inside), with its backward: the elementwise torch
+# version costs ~15 ms forward + ~25 ms backward at 50k Gaussians, this one a few ms.
+_SH_Z2 = (0.9461746957575601, 0.3153915652525201)  # band 2, m = 0: Z2[0]·z² − Z2[1], as in twoxplat.sh.sh_basis
+_NORM_EPS = 1e-12  # torch.nn.functional.normalize's eps
+
+
+@njit(inline="always")
+def _sh_basis(x, y, z, degree, out):
+    """Real SH basis at the unit direction (x, y, z) in twoxplat.sh order and signs -> out[:(degree+1)²]."""
+    out[0] = _SH_C0
+    if degree >= 1:
+        out[1] = -_SH_C1 * y
+        out[2] = _SH_C1 * z
+        out[3] = -_SH_C1 * x
+    if degree >= 2:
+        xx, yy, zz = x * x, y * y, z * z
+        out[4] = _SH_C2[0] * x * y
+        out[5] = _SH_C2[1] * y * z
+        out[6] = _SH_Z2[0] * zz - _SH_Z2[1]
+        out[7] = _SH_C2[3] * x * z
+        out[8] = _SH_C2[4] * (xx - yy)
+        if degree >= 3:
+            out[9] = _SH_C3[0] * y * (3 * xx - yy)
+            out[10] = _SH_C3[1] * x * y * z
+            out[11] = _SH_C3[2] * y * (4 * zz - xx - yy)
+            out[12] = _SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy)
+            out[13] = _SH_C3[4] * x * (4 * zz - xx - yy)
+            out[14] = _SH_C3[5] * z * (xx - yy)
+            out[15] = _SH_C3[6] * x * (xx - 3 * yy)
+
+
+@njit(inline="always")
+def _sh_basis_vjp(x, y, z, degree, vb):
+    """(∂/∂x, ∂/∂y, ∂/∂z) of Σ_k vb[k]·Y_k(x, y, z) (unconstrained: the caller projects onto the sphere)."""
+    gx = gy = gz = 0.0
+    if degree >= 1:
+        gx -= _SH_C1 * vb[3]
+        gy -= _SH_C1 * vb[1]
+        gz += _SH_C1 * vb[2]
+    if degree >= 2:
+        xx, yy, zz = x * x, y * y, z * z
+        gx += _SH_C2[0] * y * vb[4] + _SH_C2[3] * z * vb[7] + 2 * _SH_C2[4] * x * vb[8]
+        gy += _SH_C2[0] * x * vb[4] + _SH_C2[1] * z * vb[5] - 2 * _SH_C2[4] * y * vb[8]
+        gz += _SH_C2[1] * y * vb[5] + 2 * _SH_Z2[0] * z * vb[6] + _SH_C2[3] * x * vb[7]
+        if degree >= 3:
+            gx += (_SH_C3[0] * 6 * x * y * vb[9] + _SH_C3[1] * y * z * vb[10] - _SH_C3[2] * 2 * x * y * vb[11]
+                   - _SH_C3[3] * 6 * x * z * vb[12] + _SH_C3[4] * (4 * zz - 3 * xx - yy) * vb[13]
+                   + _SH_C3[5] * 2 * x * z * vb[14] + _SH_C3[6] * 3 * (xx - yy) * vb[15])
+            gy += (_SH_C3[0] * 3 * (xx - yy) * vb[9] + _SH_C3[1] * x * z * vb[10]
+                   + _SH_C3[2] * (4 * zz - xx - 3 * yy) * vb[11] - _SH_C3[3] * 6 * y * z * vb[12]
+                   - _SH_C3[4] * 2 * x * y * vb[13] - _SH_C3[5] * 2 * y * z * vb[14] - _SH_C3[6] * 6 * x * y * vb[15])
+            gz += (_SH_C3[1] * x * y * vb[10] + _SH_C3[2] * 8 * y * z * vb[11]
+                   + _SH_C3[3] * (6 * zz - 3 * xx - 3 * yy) * vb[12] + _SH_C3[4] * 8 * x * z * vb[13]
+                   + _SH_C3[5] * (xx - yy) * vb[14])
+    return gx, gy, gz
+
+
+@njit(inline="always")
+def _unit_dir(means, campos, n, c):
+    dx = means[n, 0] - campos[c, 0]
+    dy = means[n, 1] - campos[c, 1]
+    dz = means[n, 2] - campos[c, 2]
+    norm = max(math.sqrt(dx * dx + dy * dy + dz * dz), _NORM_EPS)
+    return dx / norm, dy / norm, dz / norm, norm
+
+
+@njit(parallel=True, cache=True)
+def _sh_fwd(coeffs, means, campos, degree, rgb):
+    """``rgb[c, n] = max(Σ_k coeffs[n, k]·Y_k(normalize(means[n] − campos[c])) + 0.5, 0)`` ``[C, N, 3]``."""
+    C, N, K = campos.shape[0], means.shape[0], (degree + 1) ** 2
+    chunk = (N + _PROJ_CHUNKS - 1) // _PROJ_CHUNKS
+    for ch in prange(_PROJ_CHUNKS):
+        basis = np.empty(16)
+        for n in range(ch * chunk, min(N, (ch + 1) * chunk)):
+            for c in range(C):
+                x, y, z, _ = _unit_dir(means, campos, n, c)
+                _sh_basis(x, y, z, degree, basis)
+                for e in range(3):
+                    v = 0.5
+                    for k in range(K):
+                        v += basis[k] * coeffs[n, k, e]
+                    rgb[c, n, e] = max(v, 0.0)
+
+
+@njit(parallel=True, cache=True)
+def _sh_bwd(coeffs, means, campos, degree, v_rgb, v_coeffs, v_means, v_campos_parts):
+    """Backward of :func:`_sh_fwd`: writes ``v_coeffs [N, K, 3]`` (first (degree+1)² rows), ``v_means [N, 3]`` and
+    per fixed chunk ``v_campos_parts [chunks, C, 3]``. A clamped colour (``rgb == 0``) passes no gradient, like
+    torch's ``clamp_min``, which passes it where the sum is ≥ 0."""
+    C, N, K = campos.shape[0], means.shape[0], (degree + 1) ** 2
+    chunk = (N + _PROJ_CHUNKS - 1) // _PROJ_CHUNKS
+    for ch in prange(_PROJ_CHUNKS):
+        basis = np.empty(16)
+        vb = np.empty(16)
+        for n in range(ch * chunk, min(N, (ch + 1) * chunk)):
+            for c in range(C):
+                x, y, z, norm = _unit_dir(means, campos, n, c)
+                _sh_basis(x, y, z, degree, basis)
+                vb[:] = 0.0
+                for e in range(3):
+                    g = v_rgb[c, n, e]
+                    if g == 0.0:
+                        continue
+                    v = 0.5
+                    for k in range(K):
+                        v += basis[k] * coeffs[n, k, e]
+                    if v < 0.0:
+                        continue
+                    for k in range(K):
+                        v_coeffs[n, k, e] += basis[k] * g
+                        vb[k] += coeffs[n, k, e] * g
+                gx, gy, gz = _sh_basis_vjp(x, y, z, degree, vb)
+                dot = gx * x + gy * y + gz * z
+                if norm > _NORM_EPS:  # d(d/|d|) = (I − u·uᵀ)/|d|
+                    gx, gy, gz = (gx - x * dot) / norm, (gy - y * dot) / norm, (gz - z * dot) / norm
+                else:  # normalize divides by the constant eps
+                    gx, gy, gz = gx / _NORM_EPS, gy / _NORM_EPS, gz / _NORM_EPS
+                v_means[n, 0] += gx
+                v_means[n, 1] += gy
+                v_means[n, 2] += gz
+                v_campos_parts[ch, c, 0] -= gx
+                v_campos_parts[ch, c, 1] -= gy
+                v_campos_parts[ch, c, 2] -= gz
+
+
+class _SHColors(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, coeffs, means, campos, degree):
+        arrays = (_np64(coeffs), _np64(means), _np64(campos))
+        C, N = campos.shape[0], means.shape[0]
+        rgb = np.zeros((C, N, 3))
+        if N > 0 and C > 0:
+            _sh_fwd(*arrays, degree, rgb)
+        ctx.arrays = arrays
+        ctx.degree = degree
+        ctx.dtypes = (coeffs.dtype, means.dtype, campos.dtype)
+        return torch.from_numpy(rgb).to(coeffs.dtype)
+
+    @staticmethod
+    def backward(ctx, v_rgb):
+        coeffs, means, campos = ctx.arrays
+        C, N = campos.shape[0], means.shape[0]
+        v_coeffs = np.zeros(coeffs.shape)
+        v_means = np.zeros(means.shape)
+        v_campos = np.zeros((_PROJ_CHUNKS, C, 3))
+        if N > 0 and C > 0:
+            _sh_bwd(coeffs, means, campos, ctx.degree, _np64(v_rgb), v_coeffs, v_means, v_campos)
+        grads = (torch.from_numpy(v_coeffs), torch.from_numpy(v_means), torch.from_numpy(v_campos.sum(0)))
+        return (*(g.to(dt) for g, dt in zip(grads, ctx.dtypes)), None)
+
+
+def sh_colors_cpu(coeffs: Tensor, means: Tensor, viewmats: Tensor, sh_degree: int) -> Tensor:
+    """numba version of :func:`twoxplat.render.projection.sh_colors` (same arguments and result ``[C, N, 3]``,
+    float64 inside) with a hand-written backward to coeffs, means and (through the camera centres) viewmats."""
+    k = (sh_degree + 1) ** 2
+    if not 0 <= sh_degree <= 3:
+        raise ValueError(f"SH degree must be 0-3, got {sh_degree}")
+    if coeffs.shape[-2] < k:
+        raise ValueError(f"sh_degree={sh_degree} needs {k} SH coefficients, got {coeffs.shape[-2]}")
+    return _SHColors.apply(coeffs, means, camera_centers(viewmats), int(sh_degree))
+
+
 # ------------------------------------------------------------------------------------------ torch wrapper
 def _np32(t: Tensor) -> np.ndarray:
     return t.detach().to(torch.float32).contiguous().numpy()
@@ -652,21 +920,17 @@ class _Rasterize(torch.autograd.Function):
     def forward(ctx, means2d, conics, opacities, features, backgrounds, radii, depths, width, height):
         C, N = depths.shape
         D = features.shape[-1]
-        visible = (radii > 0).all(-1)
+        radii_np = radii.detach().to(torch.int32).contiguous().numpy()
         # Relabel every view's Gaussians by depth rank (culled ones last): tile lists then walk memory forwards.
-        order = torch.sort(depths.detach().masked_fill(~visible, float("inf")), dim=1, stable=True).indices
-        flat = (order + torch.arange(C)[:, None] * N).reshape(-1)
-
-        def ranked(t: Tensor) -> Tensor:
-            return t.detach().reshape(C * N, t.numel() // max(C * N, 1))[flat]
-
+        order = _depth_order(depths.detach().contiguous().numpy(), (radii_np > 0).all(-1))
+        flat = (torch.from_numpy(order).to(torch.int64) + torch.arange(C)[:, None] * N).reshape(-1)
+        rec, radii_r = _pack(order, _np32(means2d), _np32(conics), _np32(opacities), radii_np, _np32(features))
         bbox, offsets, ids = _bin_tiles(
-            _np32(ranked(means2d).reshape(C, N, 2)), _np32(ranked(conics).reshape(C, N, 3)),
-            _np32(ranked(opacities).reshape(C, N)), ranked(radii).to(torch.int32).reshape(C, N, 2).numpy(),
+            rec[:, 0:2].reshape(C, N, 2), rec[:, 2:5].reshape(C, N, 3), rec[:, 5].reshape(C, N), radii_r,
             width, height,
         )
+        rec[:, 6:10] = bbox  # pixel indices: exact in float32
         slot_offsets, items = _schedule(offsets, numba.get_num_threads())
-        rec = _pack(ranked(means2d), ranked(conics), ranked(opacities), bbox, ranked(features))
 
         acc = np.zeros((C, height, width, D), np.float32)
         t_final = np.ones((C, height, width), np.float32)
