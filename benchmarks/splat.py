@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 from twoxplat import console
-from twoxplat.cameras import invert_se3, look_at_c2w
+from twoxplat.cameras import look_at_c2w
 from twoxplat.experts.mvp import MVP, MVP_2XPLAT, MVPConfig, RMSNorm, count_parameters, estimate_peak_memory
 from twoxplat.io.colmap import read_model
 from twoxplat.io.ply import read_ply

@@ -13,10 +13,6 @@ SHARED = REPO.parent / "shared"
 os.environ.setdefault("NUMBA_CACHE_DIR", str(REPO / ".cache" / "numba"))
 # OpenMP threads that spin while waiting starve each other when pytest-xdist workers share the cores.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-if "PYTEST_XDIST_WORKER_COUNT" in os.environ:
-    _threads = max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))
-    os.environ.setdefault("OMP_NUM_THREADS", str(_threads))
-    os.environ.setdefault("NUMBA_NUM_THREADS", str(_threads))
 
 
 def _require(path: Path) -> Path:

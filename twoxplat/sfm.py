@@ -17,7 +17,6 @@ constrained). Determinism: the same seed gives the same model, because every RAN
 from __future__ import annotations
 
 import contextlib
-import os
 import tempfile
 import time
 from dataclasses import dataclass, field, replace
@@ -62,7 +61,7 @@ class SfMOptions:
         max_image_size: SIFT works at most at this image side (keypoints are mapped back); None: COLMAP default.
         max_num_features: SIFT features per image.
         seed: seeds every RANSAC and the mapper.
-        num_threads: CPU threads (-1: all).
+        num_threads: CPU threads (-1: one, which keeps a seed reproducible; more is faster but not bit-stable).
         log_level: pycolmap's own log, ``info``, ``warning`` or ``error``.
     """
 
@@ -131,8 +130,9 @@ def pycolmap_log(level: str) -> Iterator[None]:
 
 
 def _num_threads(requested: int) -> int:
-    # An explicit count also keeps COLMAP from warning about using every core for SIFT.
-    return requested if requested > 0 else max(1, os.cpu_count() or 1)
+    # Default to one thread: with several, pycolmap's results for one seed depend on thread scheduling (measured:
+    # two runs in one process gave different focal lengths), and the same seed must give the same model.
+    return requested if requested > 0 else 1
 
 
 def _camera_mode(options: SfMOptions) -> pycolmap.CameraMode:

@@ -4,7 +4,6 @@ Huber δ = 0.1, clamped geodesic, focal MSE / 224; conformance/README.md §5, §
 from __future__ import annotations
 
 import pytest
-import torch
 from safetensors.torch import load_file
 
 from twoxplat.training.losses import camera_losses
