@@ -1,0 +1,243 @@
+"""The classical appearance expert against a plain 3DGS-style optimisation, same scene, same process, same budgets.
+
+The fair comparison on a shared machine: both methods run in this one process, alternating (classical, then
+baseline, for each budget), so that both see about the same load. Protocol as in ``benchmarks/splat.py`` (LLFF:
+every 8th image held out, the rest are the context views, ``--resolution`` long side, white background, held-out
+PSNR at the ground-truth cameras).
+
+Baseline ("plain 3DGS"): one Gaussian per SfM point of the model's ``sparse/0`` (COLMAP colour, isotropic std =
+mean distance to the 3 nearest points, opacity 0.1, SH degree 0), Adam with the 3DGS learning rates, the same loss
+as the classical expert (``0.8·L1 + 0.2·(1 − SSIM 7×7 box)``), one view per step at full working resolution, and
+simple densification: every ``--densify-every`` steps during the first 60 % of the budget, Gaussians whose mean
+screen-space gradient exceeds 2e-4 (NDC units, as 3DGS) are cloned (small) or split in two (larger than 1 % of the
+scene extent), and Gaussians below opacity 0.005 are pruned.
+
+Both methods' budgets are wall seconds of optimisation; the classical expert's MVS and initialisation come on top
+and are listed separately (``pre_s``).
+
+    python benchmarks/splat_baseline.py                        # budget 60 s on ../shared/data/fern
+    python benchmarks/splat_baseline.py --budgets 60 180 --scene PATH
+
+Writes ``benchmarks/results/splat_baseline.json``.
+"""
+
+from __future__ import annotations
+
+import twoxplat  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
+
+import argparse
+import json
+import math
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from twoxplat import console
+from twoxplat.cameras import Cameras, quat_wxyz_to_rotmat
+from twoxplat.experts.classical import ClassicalConfig, classical_gaussians
+from twoxplat.experts.classical.optimise import OptimiseConfig, box_ssim, camera_extent
+from twoxplat.gaussians import SH_C0, Gaussians
+from twoxplat.io.colmap import read_model
+from twoxplat.io.images import load_views
+from twoxplat.pipeline.splat import heldout_psnr, working_size
+from twoxplat.render import rasterization
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results" / "splat_baseline.json"
+DEFAULT_SCENE = REPO.parent / "shared" / "data" / "fern"
+BACKGROUND = (1.0, 1.0, 1.0)
+
+
+def context_views(scene: Path, resolution: int) -> tuple[torch.Tensor, Cameras, np.ndarray, np.ndarray]:
+    """Context images ``[V, 3, H, W]``, their cameras at the working size, and the SfM points / colours."""
+    split = json.loads((scene / "split.json").read_text())
+    model = read_model(scene / "sparse" / "0")
+    cams = model.cameras.select_names(split["train"])
+    h, w = working_size(int(cams.height.max()), int(cams.width.max()), resolution)
+    views = load_views(scene / "images", cams, (h, w), square_crop=False)
+    h, w = views.images.shape[-2:]
+    n = len(cams)
+    work = Cameras(cams.names, cams.w2c, views.K, torch.full((n,), w), torch.full((n,), h))
+    return views.images.float(), work, model.points, model.colors
+
+
+def sfm_gaussians(points: np.ndarray, colors: np.ndarray) -> Gaussians:
+    """3DGS initialisation: a Gaussian per point ``[P, 3]`` with colour ``[P, 3]`` uint8."""
+    means = torch.from_numpy(points).float()
+    d2 = torch.cat([torch.cdist(chunk, means).topk(4, largest=False).values[:, 1:] ** 2
+                    for chunk in means.split(2048)])
+    std = d2.mean(-1).clamp_min(1e-10).sqrt()
+    n = len(means)
+    rgb = torch.from_numpy(colors).float() / 255
+    return Gaussians(
+        means=means, quats=torch.tensor([1.0, 0, 0, 0]).repeat(n, 1), log_scales=std.log()[:, None].repeat(1, 3),
+        opacity_logits=torch.full((n,), math.log(0.1 / 0.9)), sh=((rgb - 0.5) / SH_C0)[:, None, :],
+    )
+
+
+def plain_3dgs(gaussians: Gaussians, images: torch.Tensor, cameras: Cameras, budget_s: float, seed: int,
+               densify_every: int = 100) -> tuple[Gaussians, dict]:
+    """Plain 3DGS-style optimisation of ``gaussians`` against ``images`` ``[V, 3, H, W]`` for ``budget_s`` seconds."""
+    extent = camera_extent(cameras)
+    names = ("means", "quats", "log_scales", "opacity_logits", "sh")
+    lrs = {"means": 1.6e-4 * extent, "quats": 1e-3, "log_scales": 5e-3, "opacity_logits": 5e-2, "sh": 2.5e-3}
+    params = {k: getattr(gaussians, k).detach().float().clone().requires_grad_(True) for k in names}
+    state: dict[str, dict[str, torch.Tensor]] = {}
+
+    def make_optimizer() -> torch.optim.Adam:
+        opt = torch.optim.Adam([{"params": [params[k]], "lr": lrs[k], "name": k} for k in names], eps=1e-15)
+        for k in names:
+            if k in state:
+                opt.state[params[k]] = state[k]
+        return opt
+
+    optimizer = make_optimizer()
+    W, H = int(cameras.width[0]), int(cameras.height[0])
+    viewmats, Ks = cameras.w2c.float(), cameras.K.float()
+    bg = torch.tensor([BACKGROUND])
+    generator = torch.Generator().manual_seed(seed)
+    grad_sum = torch.zeros(len(gaussians))
+    seen = torch.zeros(len(gaussians))
+    order: list[int] = []
+    step = densified = 0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the classical optimiser: small tensors, shared cores
+    first = start = time.perf_counter()
+    try:
+        while (progress := (time.perf_counter() - start) / budget_s) < 1.0:
+            for group in optimizer.param_groups:
+                if group["name"] == "means":
+                    group["lr"] = lrs["means"] * 0.01**progress
+            if not order:
+                order = torch.randperm(len(cameras), generator=generator).tolist()
+            v = order.pop()
+            colors, _, meta = rasterization(
+                params["means"], torch.nn.functional.normalize(params["quats"], dim=-1),
+                params["log_scales"].exp(), torch.sigmoid(params["opacity_logits"]), params["sh"],
+                viewmats[v:v + 1], Ks[v:v + 1], W, H, sh_degree=0, backgrounds=bg, render_mode="RGB",
+                backend="cpu",
+            )
+            meta["means2d"].retain_grad()
+            pred = colors[0].permute(2, 0, 1)
+            loss = 0.8 * (pred - images[v]).abs().mean() + 0.2 * (1 - box_ssim(pred, images[v]))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            with torch.no_grad():
+                g2d = meta["means2d"].grad[0] * torch.tensor([W / 2, H / 2])
+                visible = (meta["radii"][0] > 0).all(-1)
+                grad_sum += torch.where(visible, g2d.norm(dim=-1), 0.0)
+                seen += visible.float()
+            step += 1
+            if step == 1:
+                start = time.perf_counter()
+            if step % densify_every == 0 and progress < 0.6:
+                state = {g["name"]: optimizer.state[g["params"][0]] for g in optimizer.param_groups}
+                params, state = _densify(params, state, grad_sum / seen.clamp_min(1), extent, generator)
+                optimizer = make_optimizer()
+                grad_sum = torch.zeros(len(params["means"]))
+                seen = torch.zeros(len(params["means"]))
+                densified += 1
+    finally:
+        torch.set_num_threads(threads)
+    result = Gaussians(**{k: p.detach() for k, p in params.items()})
+    return result, {"iterations": step, "seconds": time.perf_counter() - first, "densifications": densified}
+
+
+def _densify(params: dict[str, torch.Tensor], state: dict[str, dict], grad: torch.Tensor, extent: float,
+             generator: torch.Generator, threshold: float = 2e-4, min_opacity: float = 0.005):
+    """Clone / split high-gradient Gaussians and prune transparent ones; Adam moments follow (zeros for new ones)."""
+    with torch.no_grad():
+        big = params["log_scales"].exp().max(-1).values > 0.01 * extent
+        clone, split = (grad > threshold) & ~big, (grad > threshold) & big
+        new = {k: p.detach()[clone] for k, p in params.items()}
+        half = {k: p.detach()[split] for k, p in params.items()}
+        # Split: two children sampled inside the parent, 1.6x smaller (the parent is replaced by the first child).
+        R = quat_wxyz_to_rotmat(torch.nn.functional.normalize(half["quats"], dim=-1))
+        std = half["log_scales"].exp()
+        children = []
+        for _ in range(2):
+            offset = torch.randn(std.shape, generator=generator) * std
+            child = dict(half, means=half["means"] + (R @ offset[..., None])[..., 0],
+                         log_scales=half["log_scales"] - math.log(1.6))
+            children.append(child)
+        keep = ~split & (torch.sigmoid(params["opacity_logits"].detach()) >= min_opacity)
+        out, out_state = {}, {}
+        for k, p in params.items():
+            rows = [p.detach()[keep], new[k], children[0][k], children[1][k]]
+            out[k] = torch.cat(rows).clone().requires_grad_(True)
+            if k in state and state[k]:
+                s = state[k]
+                moments = {m: torch.cat([s[m][keep]] + [torch.zeros_like(r) for r in rows[1:]])
+                           for m in ("exp_avg", "exp_avg_sq")}
+                out_state[k] = {"step": s["step"], **moments}
+    return out, out_state
+
+
+def classical_run(images, cameras, points, budget_s: float, seed: int) -> tuple[Gaussians, dict]:
+    config = ClassicalConfig(optimiser=OptimiseConfig(budget_s=budget_s, background=BACKGROUND))
+    start = time.perf_counter()
+    g, stats = classical_gaussians(images, cameras, torch.from_numpy(points), config,
+                                   torch.Generator().manual_seed(seed))
+    total = time.perf_counter() - start
+    opt = stats["optimise"]
+    return g, {"iterations": opt["iterations"], "seconds": opt["seconds"], "pre_s": total - opt["seconds"],
+               "initial_gaussians": stats["initial_gaussians"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scene", type=Path, default=DEFAULT_SCENE)
+    parser.add_argument("--budgets", type=float, nargs="+", default=[60.0])
+    parser.add_argument("--resolution", type=int, default=256)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--densify-every", type=int, default=100)
+    parser.add_argument("--output", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    if not (args.scene / "split.json").is_file():
+        raise SystemExit(f"{args.scene}: not a test scene (needs images/, sparse/0 and split.json)")
+    console.set_quiet(True)
+    torch.manual_seed(args.seed)
+    images, cameras, points, colors = context_views(args.scene, args.resolution)
+    split = json.loads((args.scene / "split.json").read_text())
+    test = read_model(args.scene / "sparse" / "0").cameras.select_names(split["test"])
+    rows = []
+    for budget in args.budgets:
+        for method in ("classical", "plain_3dgs"):
+            load_before = os.getloadavg()[0]
+            if method == "classical":
+                g, stats = classical_run(images, cameras, points, budget, args.seed)
+            else:
+                g, stats = plain_3dgs(sfm_gaussians(points, colors), images, cameras, budget, args.seed,
+                                      args.densify_every)
+            values = heldout_psnr(g, args.scene / "images", test, args.resolution, BACKGROUND)
+            rows.append({
+                "scene": args.scene.name, "method": method, "budget_s": budget, "psnr_mean": float(np.mean(values)),
+                "psnr_per_view": dict(zip(split["test"], values)), "steps": stats["iterations"],
+                "optimise_s": stats["seconds"], "pre_s": stats.get("pre_s", 0.0), "gaussians": len(g),
+                "initial_gaussians": stats.get("initial_gaussians", len(points)),
+                "load_before": load_before, "load_after": os.getloadavg()[0],
+            })
+            r = rows[-1]
+            print(f"{method:<11} budget {budget:>4g} s: PSNR {r['psnr_mean']:.2f} dB, {r['steps']} steps, "
+                  f"{r['gaussians']} Gaussians, load {load_before:.1f}->{r['load_after']:.1f}", flush=True)
+    header = f"{'scene':<7}{'method':<12}{'budget s':>9}{'PSNR dB':>9}{'steps':>7}{'s/step':>8}{'Gaussians':>11}" \
+             f"{'pre s':>7}{'load':>11}"
+    print(header)
+    for r in rows:
+        print(f"{r['scene']:<7}{r['method']:<12}{r['budget_s']:>9g}{r['psnr_mean']:>9.2f}{r['steps']:>7}"
+              f"{r['optimise_s'] / max(r['steps'], 1):>8.3f}{r['gaussians']:>11}{r['pre_s']:>7.1f}"
+              f"{r['load_before']:>5.1f}->{r['load_after']:<4.1f}")
+    info = {"python": platform.python_version(), "torch": torch.__version__, "cpus": os.cpu_count(),
+            "machine": platform.machine()}
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps({"info": info, "rows": rows}, indent=2))
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
