@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import numba
+import twoxplat  # noqa: F401,I001  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
 import torch
 
 from twoxplat.render import rasterization

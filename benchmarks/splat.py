@@ -41,6 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import twoxplat  # noqa: F401,I001  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
 import numpy as np
 import torch
 

@@ -36,6 +36,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import twoxplat  # noqa: F401,I001  (first: sets OMP_WAIT_POLICY before torch loads OpenMP)
 import torch
 
 RESULTS = Path(__file__).resolve().parent / "results" / "train_step.json"
