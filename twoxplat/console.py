@@ -23,6 +23,10 @@ def set_quiet(quiet: bool) -> None:
     _state["quiet"] = quiet
 
 
+def is_quiet() -> bool:
+    return _state["quiet"]
+
+
 def is_interactive() -> bool:
     return err_console.is_terminal
 

@@ -383,7 +383,7 @@ class _Progress:
         self.total, self.every, self.quiet = total, max(1, every), quiet
         self.start = start
         self.bar = None
-        if not quiet and console.is_interactive() and not console._state["quiet"]:
+        if not quiet and console.is_interactive() and not console.is_quiet():
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
             self.bar = Progress(TextColumn("finetune"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
