@@ -62,7 +62,7 @@ DEFAULT_DATA = REPO.parent / "shared" / "data"
 
 def bare_sfm(image_dir: Path, names: list[str], out_dir: Path, seed: int = 0) -> pycolmap.Reconstruction:
     """The SfM of ``2xplat poses --expert sfm`` (default options) as plain pycolmap calls."""
-    threads = os.cpu_count() or 1
+    threads = 1  # as `2xplat poses` by default: one thread keeps a seed reproducible
     out_dir.mkdir(parents=True)
     database = out_dir / "database.db"
     pycolmap.set_random_seed(seed)

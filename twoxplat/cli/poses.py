@@ -69,6 +69,8 @@ def register(app: typer.Typer) -> None:
         vocab_tree: Annotated[Optional[Path], typer.Option(
             help="sfm: COLMAP vocabulary tree file; enables loop detection in sequential matching.",
             show_default="none: no loop detection")] = None,
+        threads: Annotated[int, typer.Option(
+            help="sfm: pycolmap CPU threads; more is faster, but the same seed no longer gives the same model.")] = 1,
         text: Annotated[bool, typer.Option("--text", help="Write the text format instead of binary. (default: off)")] = False,
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
@@ -79,11 +81,12 @@ def register(app: typer.Typer) -> None:
             from twoxplat.pipeline import poses as stage  # lazy: keeps --help fast
 
             config = stage.PosesConfig(
-                expert=expert, checkpoint=checkpoint, camera_mode=camera_mode, intrinsics=None if intrinsics is None else parse_floats(
+                expert=expert, checkpoint=checkpoint, camera_mode=camera_mode,
+                intrinsics=None if intrinsics is None else parse_floats(
                     intrinsics, 4, "--intrinsics", "fx,fy,cx,cy in pixels"),
                 focal_prior=focal_prior, max_views=max_views, resolution=resolution, ref_view=ref_view,
                 triangulate=triangulate, ba=ba, depth=depth, matcher=matcher, mapper=mapper, vocab_tree=vocab_tree,
-                text=text, overwrite=overwrite, seed=seed, device=device,
+                threads=threads, text=text, overwrite=overwrite, seed=seed, device=device,
                 backend_log="info" if debug else "error" if quiet else "warning",
             )
             return stage.main(images, output, config)

@@ -86,6 +86,7 @@ class PosesConfig:
     seed: int = 0
     device: str = "auto"
     backend_log: str = "warning"  #: pycolmap's log level: info | warning | error
+    threads: int = 1  #: sfm: pycolmap CPU threads (more is faster, but a seed no longer reproduces the model exactly)
 
 
 @dataclass
@@ -212,7 +213,7 @@ def run_sfm(image_dir: Path, names: list[str], size: tuple[int, int], config: Po
         camera_mode="single" if config.camera_mode == "auto" else config.camera_mode,
         intrinsics=config.intrinsics, focal_prior=config.focal_prior, matcher=config.matcher,
         vocab_tree=config.vocab_tree, mapper=config.mapper, max_image_size=config.resolution, seed=config.seed,
-        log_level=config.backend_log,
+        num_threads=config.threads, log_level=config.backend_log,
     )
     console.log(f"sfm: {len(names)} images of {size[0]}x{size[1]}, {options.mapper} mapping, SIFT on the CPU"
                 + (f" (--device {config.device} is not used: pycolmap is a CPU build)"
@@ -372,7 +373,7 @@ def _tracks_for(cameras: "Cameras", image_dir: Path, config: PosesConfig, timing
         console.log("da3: --ba needs tracks: triangulating SIFT matches first")
     start = time.perf_counter()
     options = SfMOptions(matcher=config.matcher, vocab_tree=config.vocab_tree, seed=config.seed,
-                         log_level=config.backend_log)
+                         num_threads=config.threads, log_level=config.backend_log)
     rec = triangulate(cameras, image_dir, options)
     timings["triangulate"] = time.perf_counter() - start
     if rec.num_points3D() == 0:
