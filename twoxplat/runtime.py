@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import sys
 from typing import TYPE_CHECKING
 
 from twoxplat.errors import UsageError
@@ -13,15 +14,19 @@ if TYPE_CHECKING:
 # torch and numpy are imported inside the functions so that `2xplat --help` starts fast.
 
 
-def seed_everything(seed: int) -> "torch.Generator":
-    """Seed Python, numpy and torch; return a CPU generator for explicit sampling."""
+def seed_everything(seed: int) -> None:
+    """Seed Python and numpy, and torch's global generator when torch is loaded.
+
+    Commands that never need torch (e.g. SfM poses) then skip its ~1.5 s start-up; stages that draw random numbers
+    with torch seed their own generators from the same ``--seed``.
+    """
     import numpy as np
-    import torch
 
     random.seed(seed)
     np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-    return torch.Generator().manual_seed(seed)
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.manual_seed(seed)
 
 
 def resolve_device(device: str = "auto") -> "torch.device":

@@ -22,18 +22,23 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import OpenImageIO as oiio
-import torch
 from PIL import Image, UnidentifiedImageError
-from torch import Tensor
 
-from twoxplat.cameras import Cameras, scale_intrinsics
 from twoxplat.console import log, track, warn
 from twoxplat.errors import bad_input
 from twoxplat.io.atomic import atomic_path
+
+if TYPE_CHECKING:
+    from torch import Tensor
+
+    from twoxplat.cameras import Cameras
+
+# torch is imported inside the functions that need it: listing, reading and writing images (all the SfM path needs)
+# then costs no torch start-up (~1.5 s per command).
 
 #: Extensions that list_images treats as images (case-insensitive).
 IMAGE_EXTENSIONS = frozenset(
@@ -215,7 +220,7 @@ def write_image(path: str | os.PathLike, array: np.ndarray | Tensor, *, overwrit
     * ``.exr``: float32, any channel count (``[H, W]`` for depth); values are written unchanged.
     """
     path = Path(path)
-    arr = array.detach().cpu().numpy() if isinstance(array, Tensor) else np.asarray(array)
+    arr = array.detach().cpu().numpy() if hasattr(array, "detach") else np.asarray(array)
     if arr.ndim == 2:
         arr = arr[..., None]
     if arr.ndim != 3:
@@ -263,6 +268,10 @@ class ResizeCrop:
 
     def apply_K(self, K: Tensor) -> Tensor:
         """Intrinsics ``[..., 3, 3]`` of the original image -> of the model input (float64, official order)."""
+        import torch
+
+        from twoxplat.cameras import scale_intrinsics
+
         K = scale_intrinsics(
             torch.as_tensor(K, dtype=torch.float64),
             self.resized_width / self.in_width, self.resized_height / self.in_height,
@@ -273,6 +282,10 @@ class ResizeCrop:
 
     def invert_K(self, K: Tensor) -> Tensor:
         """Intrinsics ``[..., 3, 3]`` of the model input (e.g. predicted) -> of the original image (float64)."""
+        import torch
+
+        from twoxplat.cameras import scale_intrinsics
+
         K = torch.as_tensor(K, dtype=torch.float64).clone()
         K[..., 0, 2] += self.left
         K[..., 1, 2] += self.top
@@ -326,6 +339,8 @@ def resize_crop(
     plan = plan_resize_crop(pixels.shape[0], pixels.shape[1], size, square_crop)
     resized = Image.fromarray(pixels, mode="RGB").resize((plan.resized_width, plan.resized_height), Image.LANCZOS)
     crop = np.asarray(resized)[plan.top : plan.top + plan.out_height, plan.left : plan.left + plan.out_width]
+    import torch
+
     chw = torch.from_numpy(np.ascontiguousarray(crop.transpose(2, 0, 1))).to(torch.float32) / 255.0
     return chw, None if K is None else plan.apply_K(K), plan
 
@@ -381,6 +396,8 @@ def upper_bound_resize(
         if (h, w) != pixels.shape[:2]:
             enlarge = w > pixels.shape[1] or h > pixels.shape[0]
             pixels = cv2.resize(pixels, (w, h), interpolation=cv2.INTER_CUBIC if enlarge else cv2.INTER_AREA)
+    import torch
+
     chw = torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1))).to(torch.float32) / 255.0
     return chw, None if K is None else plan.apply_K(K), plan
 
@@ -416,6 +433,10 @@ def load_views(
     ``views`` is a :class:`Cameras` (its intrinsics are carried along; each image must have the camera's size,
     since COLMAP intrinsics refer to the stored size) or just a list of image names (no intrinsics).
     """
+    import torch
+
+    from twoxplat.cameras import Cameras
+
     if resize not in ("cover", "upper-bound"):
         raise ValueError(f"resize must be 'cover' or 'upper-bound', got {resize!r}")
     image_dir = Path(image_dir)
