@@ -24,6 +24,8 @@ from twoxplat import __version__, console
 from twoxplat.errors import MissingWeightsError, OutputExistsError, UsageError
 from twoxplat.io.atomic import atomic_path
 from twoxplat.runtime import resolve_device
+from twoxplat.training.losses import CameraLossWeights
+from twoxplat.training.trainer import TrainConfig
 
 PRESETS = ("code", "paper")
 #: What differs between the paper and the official code (REFERENCE §5.4); the code is the default.
@@ -54,18 +56,19 @@ class FinetuneConfig:
     perceptual_weight: float | None = None  #: default from the preset (0.2 code, 0.5 paper)
     vgg_weights: Path | None = None  #: VGG-19 weights for the perceptual loss (not bundled)
     beta2: float | None = None  #: default from the preset (0.95 code, 0.99 paper)
-    steps: int = 5000
-    lr: float = 2e-5
-    beta1: float = 0.9
-    weight_decay: float = 0.05
-    warmup: int = 0
-    grad_clip: float = 1.0
-    ema_decay: float = 0.999
-    opacity_weight: float = 0.001
-    translation_weight: float = 10.0
-    rotation_weight: float = 0.1
-    intrinsics_weight: float = 0.5
-    activation_checkpointing: bool = True
+    # The official defaults live once, in TrainConfig and CameraLossWeights.
+    steps: int = TrainConfig.steps
+    lr: float = TrainConfig.lr
+    beta1: float = TrainConfig.betas[0]
+    weight_decay: float = TrainConfig.weight_decay
+    warmup: int = TrainConfig.warmup
+    grad_clip: float = TrainConfig.grad_clip
+    ema_decay: float = TrainConfig.ema_decay
+    opacity_weight: float = TrainConfig.opacity_weight
+    translation_weight: float = CameraLossWeights.translation
+    rotation_weight: float = CameraLossWeights.rotation
+    intrinsics_weight: float = CameraLossWeights.intrinsics
+    activation_checkpointing: bool = TrainConfig.activation_checkpointing
     bf16: bool = True
     dpt_chunk: int | None = None
     save_every: int = 1000
@@ -143,9 +146,9 @@ def main(data: str | Path, output: str | Path, config: FinetuneConfig | None = N
     """
     from twoxplat.experts import mvp
     from twoxplat.training import data as training_data
-    from twoxplat.training.losses import CameraLossWeights, VGGPerceptualLoss
+    from twoxplat.training.losses import VGGPerceptualLoss
     from twoxplat.training.model import build_model
-    from twoxplat.training.trainer import Trainer, TrainConfig, init_parallel
+    from twoxplat.training.trainer import Trainer, init_parallel
 
     start = time.perf_counter()
     config = _resolve_preset(config or FinetuneConfig())
