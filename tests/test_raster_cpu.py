@@ -203,3 +203,36 @@ def test_depth_order_is_a_stable_sort_with_culled_last(dtype):
     visible = torch.rand(3, 500, generator=g) > 0.3
     expected = torch.sort(depths.masked_fill(~visible, float("inf")), dim=1, stable=True).indices
     assert torch.equal(torch.from_numpy(_depth_order(depths.numpy(), visible.numpy())).long(), expected)
+
+
+@pytest.mark.parametrize("radius_clip", [0.0, 1.5])
+def test_numba_projection_matches_torch_with_radii(radius_clip):
+    """The numba projection (values, float32 in and out) and its in-kernel radii against the torch projection and
+    compute_radii, per-view opacities included; gradients of every input against torch autograd (float64)."""
+    from twoxplat.render.cpu import project_gaussians_cpu
+    from twoxplat.render.projection import compute_radii, project_gaussians
+
+    scene = make_scene(n=200, views=3, per_view_opacity=True, seed=40)
+    args = [scene[k].double() for k in ("means", "quats", "scales", "viewmats", "Ks")]
+    ref = project_gaussians(*args, W, H)
+    ref_radii = compute_radii(ref, scene["opacities"].double(), W, H, radius_clip)
+    ours = project_gaussians_cpu(*[a.float() for a in args], W, H, opacities=scene["opacities"], radius_clip=radius_clip)
+    assert ours.means2d.dtype == torch.float32 and ours.radii.dtype == torch.int32
+    assert torch.equal(ours.radii, ref_radii) and (ref_radii > 0).any() and (ref_radii == 0).any()
+    assert torch.equal(ours.valid, ref.valid)
+    for name in ("means2d", "conics", "depths", "cov2d"):
+        torch.testing.assert_close(getattr(ours, name).double(), getattr(ref, name), rtol=1e-6, atol=1e-5, msg=name)
+    assert project_gaussians_cpu(*args, W, H).radii is None
+
+    g = torch.Generator().manual_seed(41)
+    grads = []
+    for fn in (project_gaussians, project_gaussians_cpu):
+        x = [a.clone().requires_grad_() for a in args]
+        proj = fn(*x, W, H)
+        keep = proj.valid[..., None].double()
+        loss = sum((t * keep * torch.randn(t.shape, generator=g, dtype=torch.float64)).sum()
+                   for t in (proj.means2d, proj.conics, proj.depths[..., None]))
+        grads.append(torch.autograd.grad(loss, x))
+        g.manual_seed(41)
+    for name, a, b in zip(("means", "quats", "scales", "viewmats", "Ks"), *grads):
+        torch.testing.assert_close(b, a, rtol=1e-8, atol=1e-9, msg=name)

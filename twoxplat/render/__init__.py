@@ -114,13 +114,16 @@ def rasterization(
             means, quats, scales, opac, viewmats, Ks, width, height, near_plane, far_plane, eps2d, radius_clip
         )
     else:
-        if name == "cpu":  # numba with a hand-written backward; the torch version serves CUDA tensors
-            from twoxplat.render.cpu import project_gaussians_cpu as project
+        if name == "cpu":  # numba with a hand-written backward (radii included); the torch version serves CUDA
+            from twoxplat.render.cpu import project_gaussians_cpu
+
+            proj = project_gaussians_cpu(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane,
+                                         eps2d, opac, radius_clip)
+            radii = proj.radii
         else:
-            project = project_gaussians
-        proj = project(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
+            proj = project_gaussians(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
+            radii = compute_radii(proj, opac, width, height, radius_clip)
         means2d, conics, depths = proj.means2d, proj.conics, proj.depths
-        radii = compute_radii(proj, opac, width, height, radius_clip)
 
     feats = None
     if render_mode in ("RGB", "RGB+D", "RGB+ED"):

@@ -30,7 +30,7 @@ from twoxplat.sh import C0 as _SH_C0
 from twoxplat.sh import C1 as _SH_C1
 from twoxplat.sh import C2 as _SH_C2
 from twoxplat.sh import C3 as _SH_C3
-from twoxplat.render.projection import ALPHA_THRESHOLD, MAX_ALPHA, TRANSMITTANCE_EPS, Projected
+from twoxplat.render.projection import ALPHA_THRESHOLD, MAX_ALPHA, MAX_EXTEND, TRANSMITTANCE_EPS, Projected
 
 
 def _default_cache_dir() -> Path:
@@ -106,22 +106,33 @@ def _depth_order(depths, visible):
 
 
 # ------------------------------------------------------------------------------------------------ binning
+_CHUNKS = 64  # fixed work chunks over Gaussians: parallel even for one view, and deterministic for any thread count
+
+
+@njit(inline="always")
+def _chunk(ch, total):
+    """Range ``[start, end)`` of chunk ``ch`` of :data:`_CHUNKS` over ``total`` items."""
+    size = (total + _CHUNKS - 1) // _CHUNKS
+    return ch * size, min(total, (ch + 1) * size)
+
+
 @njit(parallel=True, cache=True)
 def _bin_tiles(means2d, conics, opacities, radii, width, height):
     """Footprint boxes ``[C·N, 4]`` (x0, x1, y0, y1; pixel indices, exclusive ends), tile offsets
     ``[C·T + 1]`` and the flattened ids ``c·N + n`` of every (tile, Gaussian) intersection. The Gaussians of each
-    view must already be sorted front to back; every tile list keeps that order (counting sort).
+    view must already be sorted front to back; every tile list keeps that order (a counting sort, chunk by chunk).
 
     The box is the exact extent of ``{σ ≤ ln(255·o)}`` (where α ≥ 1/255), ``√(2·ln(255·o)·Σ_ii)`` plus a rounding
     margin, clipped to gsplat's integer radius: up to a pixel tighter per side than the radius alone."""
     C, N = radii.shape[:2]
     tiles_x = (width + TILE - 1) // TILE
-    tiles_y = (height + TILE - 1) // TILE
-    n_tiles = tiles_x * tiles_y
+    n_tiles = tiles_x * ((height + TILE - 1) // TILE)
     bbox = np.zeros((C * N, 4), np.int32)
-    counts = np.zeros(C * n_tiles + 1, np.int64)
-    for c in prange(C):
-        for n in range(N):
+    counts = np.zeros((_CHUNKS, C * n_tiles), np.int64)
+    for ch in prange(_CHUNKS):
+        g0, g1 = _chunk(ch, C * N)
+        for g in range(g0, g1):
+            c, n = g // N, g % N
             rx = radii[c, n, 0]
             ry = radii[c, n, 1]
             if rx <= 0 or ry <= 0:
@@ -142,38 +153,44 @@ def _bin_tiles(means2d, conics, opacities, radii, width, height):
             y1 = min(height, int(math.floor(my + ey - 0.5)) + 1)
             if x0 >= x1 or y0 >= y1:
                 continue
-            g = c * N + n
             bbox[g, 0] = x0
             bbox[g, 1] = x1
             bbox[g, 2] = y0
             bbox[g, 3] = y1
             for ty in range(y0 // TILE, (y1 - 1) // TILE + 1):
                 for tx in range(x0 // TILE, (x1 - 1) // TILE + 1):
-                    counts[1 + c * n_tiles + ty * tiles_x + tx] += 1
-    offsets = np.cumsum(counts)
+                    counts[ch, c * n_tiles + ty * tiles_x + tx] += 1
+    offsets = np.zeros(C * n_tiles + 1, np.int64)
+    for t in range(C * n_tiles):  # each chunk's first slot in each tile list: its own cursor
+        run = offsets[t]
+        for ch in range(_CHUNKS):
+            n = counts[ch, t]
+            counts[ch, t] = run
+            run += n
+        offsets[t + 1] = run
     ids = np.empty(offsets[-1], np.int32)
-    cursor = offsets[:-1].copy()
-    for c in prange(C):
-        for n in range(N):
-            g = c * N + n
+    for ch in prange(_CHUNKS):
+        g0, g1 = _chunk(ch, C * N)
+        for g in range(g0, g1):
             x0, x1, y0, y1 = bbox[g, 0], bbox[g, 1], bbox[g, 2], bbox[g, 3]
             if x0 >= x1:
                 continue
             for ty in range(y0 // TILE, (y1 - 1) // TILE + 1):
                 for tx in range(x0 // TILE, (x1 - 1) // TILE + 1):
-                    t = c * n_tiles + ty * tiles_x + tx
-                    ids[cursor[t]] = g
-                    cursor[t] += 1
+                    t = (g // N) * n_tiles + ty * tiles_x + tx
+                    ids[counts[ch, t]] = g
+                    counts[ch, t] += 1
     return bbox, offsets, ids
 
 
 @njit(cache=True)
 def _schedule(offsets, n_slots):
-    """Split the non-empty tiles, in raster order, into ``n_slots`` contiguous bands of about equal cost
-    (intersections). Contiguous bands keep neighbouring tiles, which share Gaussians, on the same core's cache."""
-    cost = offsets[1:] - offsets[:-1]
-    items = np.nonzero(cost)[0].astype(np.int64)
-    cum = np.cumsum(cost[items])
+    """Split all tiles, in raster order, into ``n_slots`` contiguous bands of about equal cost (intersections,
+    plus one per tile for writing its pixels). Contiguous bands keep neighbouring tiles, which share Gaussians, on
+    the same core's cache."""
+    cost = offsets[1:] - offsets[:-1] + 1
+    items = np.arange(cost.shape[0]).astype(np.int64)
+    cum = np.cumsum(cost)
     total = cum[-1] if cum.shape[0] > 0 else 0
     slot_offsets = np.zeros(n_slots + 1, np.int64)
     j = 0
@@ -241,10 +258,12 @@ def _pack(order, means2d, conics, opacities, radii, features):
     width = -(-(_REC_FEAT + D) // 16) * 16
     rec = np.zeros((C * N, width), np.float32)
     radii_r = np.empty((C, N, 2), np.int32)
-    for c in prange(C):
-        for n in range(N):
-            i = order[c, n]
+    for task in prange(C * _CHUNKS):
+        c = task // _CHUNKS
+        n0, n1 = _chunk(task % _CHUNKS, N)
+        for n in range(n0, n1):
             g = c * N + n
+            i = order[c, n]
             rec[g, 0] = means2d[c, i, 0]
             rec[g, 1] = means2d[c, i, 1]
             rec[g, 2] = conics[c, i, 0]
@@ -256,6 +275,35 @@ def _pack(order, means2d, conics, opacities, radii, features):
             radii_r[c, n, 0] = radii[c, i, 0]
             radii_r[c, n, 1] = radii[c, i, 1]
     return rec, radii_r
+
+
+@njit(parallel=True, cache=True)
+def _unpack_grads(grads, order, v_means2d, v_conics, v_opacities, v_features):
+    """Sum the per-slot gradients ``grads [S, C·N, 6 + D]`` (depth-rank order, slot order fixed) and scatter them
+    back to the input order: ``v_means2d [C, N, 2]``, ``v_conics [C, N, 3]``, ``v_opacities [C, N]``,
+    ``v_features [C, N, D]``."""
+    S, _, Q = grads.shape
+    C, N = order.shape
+    for task in prange(C * _CHUNKS):
+        c = task // _CHUNKS
+        n0, n1 = _chunk(task % _CHUNKS, N)
+        total = np.empty(Q, np.float32)
+        for n in range(n0, n1):
+            g = c * N + n
+            for q in range(Q):
+                total[q] = grads[0, g, q]
+            for s in range(1, S):
+                for q in range(Q):
+                    total[q] += grads[s, g, q]
+            i = order[c, n]
+            v_means2d[c, i, 0] = total[0]
+            v_means2d[c, i, 1] = total[1]
+            v_conics[c, i, 0] = total[2]
+            v_conics[c, i, 1] = total[3]
+            v_conics[c, i, 2] = total[4]
+            v_opacities[c, i] = total[5]
+            for d in range(Q - 6):
+                v_features[c, i, d] = total[6 + d]
 
 
 @njit(inline="always")
@@ -274,10 +322,12 @@ def _tile_box(item, tiles_x, n_tiles, width, height):
 
 
 @njit(parallel=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
-def _forward(rec, D, offsets, ids, slot_offsets, items, width, height, acc_out, t_out, last_out):
-    """Front-to-back compositing of packed records ``[G, R]`` (:func:`_pack`).
-    Writes accumulated features ``[C, H, W, D]``, final transmittance ``[C, H, W]`` and the intersection index
-    of the last contributing Gaussian per pixel ``[C, H, W]`` (-1 if none)."""
+def _forward(rec, D, offsets, ids, slot_offsets, items, width, height, backgrounds, colors_out, alphas_out, t_out,
+             last_out):
+    """Front-to-back compositing of packed records ``[G, R]`` (:func:`_pack`) over every tile of ``items``.
+    Writes the colours ``[C, H, W, D]`` (accumulated features + T·background ``[C, D]``), alphas ``[C, H, W, 1]``
+    = 1 − T, the final transmittance T ``[C, H, W]`` and the intersection index of the last contributing
+    Gaussian per pixel ``[C, H, W]`` (-1 if none)."""
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = tiles_x * ((height + TILE - 1) // TILE)
     for s in prange(slot_offsets.shape[0] - 1):
@@ -349,10 +399,20 @@ def _forward(rec, D, offsets, ids, slot_offsets, items, width, height, acc_out, 
             for py in range(py0, py1):
                 for px in range(px0, px1):
                     p = _lane_index(py - py0, px - px0)
-                    t_out[cam, py, px] = T[p]
+                    t = T[p]
+                    t_out[cam, py, px] = t
+                    alphas_out[cam, py, px, 0] = _ONE - t
                     last_out[cam, py, px] = last[p]
                     for d in range(D):
-                        acc_out[cam, py, px, d] = acc[TILE + d * TILE * TILE + p]
+                        colors_out[cam, py, px, d] = acc[TILE + d * TILE * TILE + p] + t * backgrounds[cam, d]
+
+
+@njit(inline="always", fastmath=_FASTMATH)
+def _sum16(buf, o):
+    """``buf[o:o + 16].sum()`` as a tree (4 dependent adds instead of 15; no array view in the hot loop)."""
+    a0, a1, a2, a3 = buf[o] + buf[o + 8], buf[o + 1] + buf[o + 9], buf[o + 2] + buf[o + 10], buf[o + 3] + buf[o + 11]
+    a4, a5, a6, a7 = buf[o + 4] + buf[o + 12], buf[o + 5] + buf[o + 13], buf[o + 6] + buf[o + 14], buf[o + 7] + buf[o + 15]
+    return ((a0 + a4) + (a2 + a6)) + ((a1 + a5) + (a3 + a7))
 
 
 _B_INV, _B_W, _B_M = _NL, np.uint64(2) * _NL, np.uint64(3) * _NL  # backward buffer layout (after t at 0)
@@ -361,10 +421,11 @@ _B_GF = np.uint64(12) * _NL
 
 
 @njit(parallel=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
-def _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final, last_in, v_acc, v_t, grads):
-    """Back-to-front replay of :func:`_forward`. ``v_acc`` ``[C, H, W, D]`` is ∂L/∂(accumulated features),
-    ``v_t`` ``[C, H, W]`` is ∂L/∂(final transmittance). Adds (∂mx, ∂my, ∂a, ∂b, ∂c, ∂o, ∂feats...) of every
-    Gaussian into ``grads[slot, g]``."""
+def _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final, last_in, backgrounds, v_colors,
+              v_alphas, grads, v_bg_parts):
+    """Back-to-front replay of :func:`_forward` given ∂L/∂colours ``v_colors [C, H, W, D]`` and ∂L/∂alphas
+    ``v_alphas [C, H, W, 1]``. Adds (∂mx, ∂my, ∂a, ∂b, ∂c, ∂o, ∂feats...) of every Gaussian into
+    ``grads[slot, g]`` and ∂L/∂background into ``v_bg_parts[slot] [C, D]`` (float64)."""
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = tiles_x * ((height + TILE - 1) // TILE)
     for s in prange(slot_offsets.shape[0] - 1):
@@ -378,6 +439,7 @@ def _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final,
         vo0 = _B_GF + np.uint64(D) * _NL
         be0 = vo0 + np.uint64(D) * _NP
         buf = np.empty(int(be0 + np.uint64(D) * _NP), np.float32)
+        g_sums, g_end = int(_B_G6), int(vo0)  # the per-lane gradient sums: 6 parameters then D features
         for j in range(slot_offsets[s], slot_offsets[s + 1]):
             cam, px0, py0, px1, py1 = _tile_box(items[j], tiles_x, n_tiles, width, height)
             last[:] = -1
@@ -388,12 +450,17 @@ def _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final,
             for py in range(py0, py1):
                 for px in range(px0, px1):
                     p = _lane_index(py - py0, px - px0)
-                    T[p] = t_final[cam, py, px]
-                    vt[p] = v_t[cam, py, px] * t_final[cam, py, px]
+                    tf = t_final[cam, py, px]
+                    T[p] = tf
                     last[p] = last_in[cam, py, px]
                     k_max = max(k_max, last_in[cam, py, px])
+                    v_t = -v_alphas[cam, py, px, 0]  # colours = acc + T·bg, alphas = 1 − T
                     for d in range(D):
-                        buf[int(vo0) + d * TILE * TILE + p] = v_acc[cam, py, px, d]
+                        vc = v_colors[cam, py, px, d]
+                        buf[int(vo0) + d * TILE * TILE + p] = vc
+                        v_t += vc * backgrounds[cam, d]
+                        v_bg_parts[s, cam, d] += np.float64(vc) * np.float64(tf)
+                    vt[p] = v_t * tf
             for blk in range(TILE):
                 block_last[blk] = last[blk * TILE:(blk + 1) * TILE].max()
             fx0 = _F32(px0) + _HALF
@@ -406,11 +473,15 @@ def _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final,
                 ly0 = max(rec[g, 8] - _F32(py0), _ZERO)
                 ly1 = min(rec[g, 9], _F32(py1)) - _F32(py0)
                 kk = np.int32(k)
-                buf[_B_G6:vo0] = _ZERO
+                touched = False
                 for by in range(int(ly0) // _BLOCK, (int(ly1) - 1) // _BLOCK + 1):
                     for bx in range(int(lx0) // _BLOCK, (int(lx1) - 1) // _BLOCK + 1):
                         if kk > block_last[by * (TILE // _BLOCK) + bx]:  # exact: every lane would add zeros
                             continue
+                        if not touched:
+                            for i in range(g_sums, g_end):
+                                buf[i] = _ZERO
+                            touched = True
                         base = np.uint64(by * (TILE // _BLOCK) + bx) * _NL
                         ox, oy = _F32(bx * _BLOCK), _F32(by * _BLOCK)
                         for i in range(_NL):
@@ -455,22 +526,20 @@ def _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final,
                             buf[_B_G6 + 3 * _NL + i] += dx * dy * v_sigma
                             buf[_B_G6 + 4 * _NL + i] += _HALF * dy * dy * v_sigma
                             buf[_B_G6 + 5 * _NL + i] += buf[_B_GS + i] * v_alpha
-                for q in range(6):
-                    grads[s, g, q] += buf[int(_B_G6) + q * TILE:int(_B_G6) + (q + 1) * TILE].sum()
-                for d in range(D):
-                    grads[s, g, 6 + d] += buf[int(_B_GF) + d * TILE:int(_B_GF) + (d + 1) * TILE].sum()
+                if touched:
+                    for q in range(6 + D):
+                        grads[s, g, q] += _sum16(buf, g_sums + q * TILE)
 
 
 # -------------------------------------------------------------------------------------------- projection
 # The same maths as :func:`twoxplat.render.projection.project_gaussians` (float64, one (view, Gaussian) pair at a
 # time) with a hand-written backward pass: torch autograd of the elementwise version costs ~50 ms at 50k Gaussians.
-_PROJ_CHUNKS = 64  # fixed reduction chunks for per-view gradients: deterministic for any thread count
 
 
 @njit(inline="always")
 def _rotation(quats, n, R):
     """Unit-normalised wxyz quaternion ``n`` -> rotation R (in place); returns the normalised q and 1/|q|."""
-    qw, qx, qy, qz = quats[n, 0], quats[n, 1], quats[n, 2], quats[n, 3]
+    qw, qx, qy, qz = np.float64(quats[n, 0]), np.float64(quats[n, 1]), np.float64(quats[n, 2]), np.float64(quats[n, 3])
     inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     qw, qx, qy, qz = qw * inv, qx * inv, qy * inv, qz * inv
     R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
@@ -486,16 +555,18 @@ def _rotation(quats, n, R):
 
 
 @njit(parallel=True, fastmath=_FASTMATH, cache=True)
-def _project_fwd(means, quats, scales, viewmats, Ks, width, height, near, far, eps2d, means2d, conics, depths,
-                 cov2d, valid):
+def _project_fwd(means, quats, scales, viewmats, Ks, width, height, near, far, eps2d, opacities, radius_clip,
+                 means2d, conics, depths, cov2d, valid, radii):
+    """float64 maths; outputs may be float32. ``radii`` ``[C, N, 2]`` as
+    :func:`twoxplat.render.projection.compute_radii` computes them from ``opacities`` ``[C, N]`` (0 = culled)."""
     C = viewmats.shape[0]
     N = means.shape[0]
-    chunk = (N + _PROJ_CHUNKS - 1) // _PROJ_CHUNKS
-    for ch in prange(_PROJ_CHUNKS):
+    for ch in prange(_CHUNKS):
         R = np.empty((3, 3))
         M = np.empty((3, 3))
         Mc = np.empty((3, 3))
-        for n in range(ch * chunk, min(N, (ch + 1) * chunk)):
+        n0, n1 = _chunk(ch, N)
+        for n in range(n0, n1):
             _rotation(quats, n, R)
             for i in range(3):
                 for j in range(3):
@@ -507,6 +578,8 @@ def _project_fwd(means, quats, scales, viewmats, Ks, width, height, near, far, e
                 Z = V[2, 0] * means[n, 0] + V[2, 1] * means[n, 1] + V[2, 2] * means[n, 2] + V[2, 3]
                 depths[c, n] = Z
                 valid[c, n] = False
+                radii[c, n, 0] = 0
+                radii[c, n, 1] = 0
                 if not (Z > near and Z < far):
                     continue
                 for i in range(3):
@@ -530,14 +603,27 @@ def _project_fwd(means, quats, scales, viewmats, Ks, width, height, near, far, e
                 if not (det > 0 and math.isfinite(det) and math.isfinite(X) and math.isfinite(Y)):
                     continue
                 valid[c, n] = True
-                means2d[c, n, 0] = fx * X / Z + cx
-                means2d[c, n, 1] = fy * Y / Z + cy
+                mx = fx * X / Z + cx
+                my = fy * Y / Z + cy
+                means2d[c, n, 0] = mx
+                means2d[c, n, 1] = my
                 conics[c, n, 0] = cyy / det
                 conics[c, n, 1] = -cxy / det
                 conics[c, n, 2] = cxx / det
                 cov2d[c, n, 0] = cxx
                 cov2d[c, n, 1] = cxy
                 cov2d[c, n, 2] = cyy
+                o = np.float64(opacities[c, n])
+                if not o >= ALPHA_THRESHOLD:
+                    continue
+                extend = min(math.sqrt(2.0 * math.log(o / ALPHA_THRESHOLD)), MAX_EXTEND)
+                rx = np.ceil(extend * math.sqrt(max(cxx, 0.0)))
+                ry = np.ceil(extend * math.sqrt(max(cyy, 0.0)))
+                if (rx <= radius_clip and ry <= radius_clip) or not (math.isfinite(rx) and math.isfinite(ry)):
+                    continue
+                if mx + rx > 0 and mx - rx < width and my + ry > 0 and my - ry < height:
+                    radii[c, n, 0] = np.int32(rx)
+                    radii[c, n, 1] = np.int32(ry)
 
 
 @njit(parallel=True, fastmath=_FASTMATH, cache=True)
@@ -547,14 +633,14 @@ def _project_bwd(means, quats, scales, viewmats, Ks, width, height, eps2d, valid
     (``v_view_parts [chunks, C, 3, 4]``, ``v_K_parts [chunks, C, 4]`` = fx, fy, cx, cy) per fixed chunk."""
     C = viewmats.shape[0]
     N = means.shape[0]
-    chunk = (N + _PROJ_CHUNKS - 1) // _PROJ_CHUNKS
-    for ch in prange(_PROJ_CHUNKS):
+    for ch in prange(_CHUNKS):
         R = np.empty((3, 3))
         M = np.empty((3, 3))
         Mc = np.empty((3, 3))
         v_Mc = np.empty((3, 3))
         v_M = np.empty((3, 3))
-        for n in range(ch * chunk, min(N, (ch + 1) * chunk)):
+        n0, n1 = _chunk(ch, N)
+        for n in range(n0, n1):
             qw, qx, qy, qz, inv = _rotation(quats, n, R)
             for i in range(3):
                 for j in range(3):
@@ -755,10 +841,10 @@ def _unit_dir(means, campos, n, c):
 def _sh_fwd(coeffs, means, campos, degree, rgb):
     """``rgb[c, n] = max(Σ_k coeffs[n, k]·Y_k(normalize(means[n] − campos[c])) + 0.5, 0)`` ``[C, N, 3]``."""
     C, N, K = campos.shape[0], means.shape[0], (degree + 1) ** 2
-    chunk = (N + _PROJ_CHUNKS - 1) // _PROJ_CHUNKS
-    for ch in prange(_PROJ_CHUNKS):
+    for ch in prange(_CHUNKS):
         basis = np.empty(16)
-        for n in range(ch * chunk, min(N, (ch + 1) * chunk)):
+        n0, n1 = _chunk(ch, N)
+        for n in range(n0, n1):
             for c in range(C):
                 x, y, z, _ = _unit_dir(means, campos, n, c)
                 _sh_basis(x, y, z, degree, basis)
@@ -771,15 +857,18 @@ def _sh_fwd(coeffs, means, campos, degree, rgb):
 
 @njit(parallel=True, cache=True)
 def _sh_bwd(coeffs, means, campos, degree, v_rgb, v_coeffs, v_means, v_campos_parts):
-    """Backward of :func:`_sh_fwd`: writes ``v_coeffs [N, K, 3]`` (first (degree+1)² rows), ``v_means [N, 3]`` and
-    per fixed chunk ``v_campos_parts [chunks, C, 3]``. A clamped colour (``rgb == 0``) passes no gradient, like
-    torch's ``clamp_min``, which passes it where the sum is ≥ 0."""
+    """Backward of :func:`_sh_fwd`: writes ``v_coeffs [N, K, 3]`` (first (degree+1)² rows; the others are left
+    alone), ``v_means [N, 3]`` and per fixed chunk ``v_campos_parts [chunks, C, 3]``. A clamped colour
+    (``rgb == 0``) passes no gradient, like torch's ``clamp_min``, which passes it where the sum is ≥ 0."""
     C, N, K = campos.shape[0], means.shape[0], (degree + 1) ** 2
-    chunk = (N + _PROJ_CHUNKS - 1) // _PROJ_CHUNKS
-    for ch in prange(_PROJ_CHUNKS):
+    for ch in prange(_CHUNKS):
         basis = np.empty(16)
         vb = np.empty(16)
-        for n in range(ch * chunk, min(N, (ch + 1) * chunk)):
+        vc = np.empty((16, 3))  # float64 sums over the views of one Gaussian
+        n0, n1 = _chunk(ch, N)
+        for n in range(n0, n1):
+            vc[:K] = 0.0
+            vmx = vmy = vmz = 0.0
             for c in range(C):
                 x, y, z, norm = _unit_dir(means, campos, n, c)
                 _sh_basis(x, y, z, degree, basis)
@@ -794,7 +883,7 @@ def _sh_bwd(coeffs, means, campos, degree, v_rgb, v_coeffs, v_means, v_campos_pa
                     if v < 0.0:
                         continue
                     for k in range(K):
-                        v_coeffs[n, k, e] += basis[k] * g
+                        vc[k, e] += basis[k] * g
                         vb[k] += coeffs[n, k, e] * g
                 gx, gy, gz = _sh_basis_vjp(x, y, z, degree, vb)
                 dot = gx * x + gy * y + gz * z
@@ -802,38 +891,45 @@ def _sh_bwd(coeffs, means, campos, degree, v_rgb, v_coeffs, v_means, v_campos_pa
                     gx, gy, gz = (gx - x * dot) / norm, (gy - y * dot) / norm, (gz - z * dot) / norm
                 else:  # normalize divides by the constant eps
                     gx, gy, gz = gx / _NORM_EPS, gy / _NORM_EPS, gz / _NORM_EPS
-                v_means[n, 0] += gx
-                v_means[n, 1] += gy
-                v_means[n, 2] += gz
+                vmx += gx
+                vmy += gy
+                vmz += gz
                 v_campos_parts[ch, c, 0] -= gx
                 v_campos_parts[ch, c, 1] -= gy
                 v_campos_parts[ch, c, 2] -= gz
+            for k in range(K):
+                for e in range(3):
+                    v_coeffs[n, k, e] = vc[k, e]
+            v_means[n, 0] = vmx
+            v_means[n, 1] = vmy
+            v_means[n, 2] = vmz
 
 
 class _SHColors(torch.autograd.Function):
+    """Inputs reach the kernels in their own dtype (float64 maths inside), outputs and gradients leave in it."""
+
     @staticmethod
     def forward(ctx, coeffs, means, campos, degree):
-        arrays = (_np64(coeffs), _np64(means), _np64(campos))
+        arrays = (_np(coeffs), _np(means), _np64(campos))
         C, N = campos.shape[0], means.shape[0]
-        rgb = np.zeros((C, N, 3))
+        rgb = torch.empty(C, N, 3, dtype=coeffs.dtype)
         if N > 0 and C > 0:
-            _sh_fwd(*arrays, degree, rgb)
+            _sh_fwd(*arrays, degree, rgb.numpy())
         ctx.arrays = arrays
         ctx.degree = degree
         ctx.dtypes = (coeffs.dtype, means.dtype, campos.dtype)
-        return torch.from_numpy(rgb).to(coeffs.dtype)
+        return rgb
 
     @staticmethod
     def backward(ctx, v_rgb):
         coeffs, means, campos = ctx.arrays
         C, N = campos.shape[0], means.shape[0]
-        v_coeffs = np.zeros(coeffs.shape)
-        v_means = np.zeros(means.shape)
-        v_campos = np.zeros((_PROJ_CHUNKS, C, 3))
+        v_coeffs = torch.zeros(coeffs.shape, dtype=ctx.dtypes[0])
+        v_means = torch.empty(means.shape, dtype=ctx.dtypes[1])
+        v_campos = np.zeros((_CHUNKS, C, 3))
         if N > 0 and C > 0:
-            _sh_bwd(coeffs, means, campos, ctx.degree, _np64(v_rgb), v_coeffs, v_means, v_campos)
-        grads = (torch.from_numpy(v_coeffs), torch.from_numpy(v_means), torch.from_numpy(v_campos.sum(0)))
-        return (*(g.to(dt) for g, dt in zip(grads, ctx.dtypes)), None)
+            _sh_bwd(coeffs, means, campos, ctx.degree, _np(v_rgb), v_coeffs.numpy(), v_means.numpy(), v_campos)
+        return v_coeffs, v_means, torch.from_numpy(v_campos.sum(0)).to(ctx.dtypes[2]), None
 
 
 def sh_colors_cpu(coeffs: Tensor, means: Tensor, viewmats: Tensor, sh_degree: int) -> Tensor:
@@ -856,63 +952,72 @@ def _np64(t: Tensor) -> np.ndarray:
     return t.detach().to(torch.float64).contiguous().numpy()
 
 
+def _np(t: Tensor) -> np.ndarray:
+    """A numpy view of ``t`` in its own dtype (the kernels compile one version per dtype)."""
+    return t.detach().contiguous().numpy()
+
+
 class _Project(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, means, quats, scales, viewmats, Ks, width, height, near, far, eps2d):
-        C, N = viewmats.shape[0], means.shape[0]
-        arrays = (_np64(means), _np64(quats), _np64(scales), _np64(viewmats), _np64(Ks))
-        means2d = np.zeros((C, N, 2))
-        conics = np.zeros((C, N, 3))
-        depths = np.zeros((C, N))
-        cov2d = np.zeros((C, N, 3))
-        valid = np.zeros((C, N), np.bool_)
-        if N > 0:
-            _project_fwd(*arrays, width, height, near, far, eps2d, means2d, conics, depths, cov2d, valid)
-        ctx.arrays = arrays
-        ctx.consts = (width, height, eps2d)
-        ctx.valid = valid
-        ctx.dtypes = [t.dtype for t in (means, quats, scales, viewmats, Ks)]
-        dt = means.dtype
-        cov2d_t, valid_t = torch.from_numpy(cov2d).to(dt), torch.from_numpy(valid)
-        ctx.mark_non_differentiable(cov2d_t, valid_t)  # only used for culling (radii)
-        return (torch.from_numpy(means2d).to(dt), torch.from_numpy(conics).to(dt), torch.from_numpy(depths).to(dt),
-                cov2d_t, valid_t)
+    """Gaussian inputs reach the kernels in their own dtype (float64 maths inside; cameras as float64), outputs
+    and gradients leave in it."""
 
     @staticmethod
-    def backward(ctx, v_means2d, v_conics, v_depths, _v_cov2d, _v_valid):
+    def forward(ctx, means, quats, scales, viewmats, Ks, opacities, width, height, near, far, eps2d, radius_clip):
+        C, N = viewmats.shape[0], means.shape[0]
+        arrays = (_np(means), _np(quats), _np(scales), _np64(viewmats), _np64(Ks))
+        f = dict(dtype=means.dtype)
+        outputs = (torch.zeros(C, N, 2, **f), torch.zeros(C, N, 3, **f), torch.zeros(C, N, **f),
+                   torch.zeros(C, N, 3, **f), torch.zeros(C, N, dtype=torch.bool), torch.zeros(C, N, 2, dtype=torch.int32))
+        if N > 0:
+            _project_fwd(*arrays, width, height, near, far, eps2d, _np(opacities), radius_clip,
+                         *(t.numpy() for t in outputs))
+        ctx.arrays = arrays
+        ctx.consts = (width, height, eps2d)
+        ctx.valid = outputs[4].numpy()
+        ctx.dtypes = [t.dtype for t in (means, quats, scales, viewmats, Ks)]
+        ctx.mark_non_differentiable(*outputs[3:])  # cov2d, valid, radii: only used for culling
+        return outputs
+
+    @staticmethod
+    def backward(ctx, v_means2d, v_conics, v_depths, _v_cov2d, _v_valid, _v_radii):
         means, quats, scales, viewmats, Ks = ctx.arrays
         width, height, eps2d = ctx.consts
         C, N = viewmats.shape[0], means.shape[0]
-        v_means, v_quats, v_scales = np.zeros((N, 3)), np.zeros((N, 4)), np.zeros((N, 3))
-        v_view = np.zeros((_PROJ_CHUNKS, C, 3, 4))
-        v_K = np.zeros((_PROJ_CHUNKS, C, 4))
-        zeros = torch.zeros(C, N, 3, dtype=torch.float64)
+        grads = [torch.empty(N, k, dtype=dt) for k, dt in zip((3, 4, 3), ctx.dtypes)]
+        v_view = np.zeros((_CHUNKS, C, 3, 4))
+        v_K = np.zeros((_CHUNKS, C, 4))
+        zeros = np.zeros((C, N, 3))
         if N > 0:
             _project_bwd(means, quats, scales, viewmats, Ks, width, height, eps2d, ctx.valid,
-                         _np64(v_means2d if v_means2d is not None else zeros[..., :2]),
-                         _np64(v_conics if v_conics is not None else zeros),
-                         _np64(v_depths if v_depths is not None else zeros[..., 0]),
-                         v_means, v_quats, v_scales, v_view, v_K)
+                         zeros[..., :2] if v_means2d is None else _np(v_means2d),
+                         zeros if v_conics is None else _np(v_conics),
+                         zeros[..., 0] if v_depths is None else _np(v_depths),
+                         *(g.numpy() for g in grads), v_view, v_K)
         g_view = torch.zeros(C, 4, 4, dtype=torch.float64)
         g_view[:, :3, :] = torch.from_numpy(v_view.sum(0))
         vk = v_K.sum(0)
         g_K = torch.zeros(C, 3, 3, dtype=torch.float64)
         g_K[:, 0, 0], g_K[:, 1, 1], g_K[:, 0, 2], g_K[:, 1, 2] = [torch.from_numpy(vk[:, i]) for i in range(4)]
-        grads = [torch.from_numpy(v_means), torch.from_numpy(v_quats), torch.from_numpy(v_scales), g_view, g_K]
-        return (*(g.to(dt) for g, dt in zip(grads, ctx.dtypes)), None, None, None, None, None)
+        return (*grads, g_view.to(ctx.dtypes[3]), g_K.to(ctx.dtypes[4]), None, None, None, None, None, None, None)
 
 
 def project_gaussians_cpu(
     means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int,
-    near_plane: float = 0.01, far_plane: float = 1e10, eps2d: float = 0.3,
+    near_plane: float = 0.01, far_plane: float = 1e10, eps2d: float = 0.3, opacities: Tensor | None = None,
+    radius_clip: float = 0.0,
 ) -> Projected:
     """numba version of :func:`twoxplat.render.projection.project_gaussians` (same arguments and result, float64
-    inside) with a hand-written backward to means, quats, scales, viewmats and Ks."""
-    means2d, conics, depths, cov2d, valid = _Project.apply(
-        means, quats, scales, viewmats, Ks, int(width), int(height), float(near_plane), float(far_plane),
-        float(eps2d),
+    inside) with a hand-written backward to means, quats, scales, viewmats and Ks. Given ``opacities`` (``[N]``
+    or ``[C, N]``), the result also holds the radii of
+    :func:`~twoxplat.render.projection.compute_radii` (computed from the float64 covariances)."""
+    C, N = viewmats.shape[0], means.shape[0]
+    opac = means.new_ones(()) if opacities is None else opacities
+    means2d, conics, depths, cov2d, valid, radii = _Project.apply(
+        means, quats, scales, viewmats, Ks, opac.detach().expand(C, N), int(width), int(height), float(near_plane),
+        float(far_plane), float(eps2d), float(radius_clip),
     )
-    return Projected(means2d=means2d, conics=conics, depths=depths, cov2d=cov2d, valid=valid)
+    return Projected(means2d=means2d, conics=conics, depths=depths, cov2d=cov2d, valid=valid,
+                     radii=None if opacities is None else radii)
 
 
 class _Rasterize(torch.autograd.Function):
@@ -920,10 +1025,9 @@ class _Rasterize(torch.autograd.Function):
     def forward(ctx, means2d, conics, opacities, features, backgrounds, radii, depths, width, height):
         C, N = depths.shape
         D = features.shape[-1]
-        radii_np = radii.detach().to(torch.int32).contiguous().numpy()
+        radii_np = _np(radii.to(torch.int32))
         # Relabel every view's Gaussians by depth rank (culled ones last): tile lists then walk memory forwards.
-        order = _depth_order(depths.detach().contiguous().numpy(), (radii_np > 0).all(-1))
-        flat = (torch.from_numpy(order).to(torch.int64) + torch.arange(C)[:, None] * N).reshape(-1)
+        order = _depth_order(_np(depths), (radii_np[..., 0] > 0) & (radii_np[..., 1] > 0))
         rec, radii_r = _pack(order, _np32(means2d), _np32(conics), _np32(opacities), radii_np, _np32(features))
         bbox, offsets, ids = _bin_tiles(
             rec[:, 0:2].reshape(C, N, 2), rec[:, 2:5].reshape(C, N, 3), rec[:, 5].reshape(C, N), radii_r,
@@ -932,42 +1036,32 @@ class _Rasterize(torch.autograd.Function):
         rec[:, 6:10] = bbox  # pixel indices: exact in float32
         slot_offsets, items = _schedule(offsets, numba.get_num_threads())
 
-        acc = np.zeros((C, height, width, D), np.float32)
-        t_final = np.ones((C, height, width), np.float32)
-        last = np.full((C, height, width), -1, np.int32)
-        if ids.shape[0] > 0:
-            _forward(rec, D, offsets, ids, slot_offsets, items, width, height, acc, t_final, last)
-
-        acc_t = torch.from_numpy(acc).to(features.dtype)
-        t_final_t = torch.from_numpy(t_final).to(features.dtype)
-        colors = acc_t + t_final_t[..., None] * backgrounds[:, None, None, :]
-        alphas = (1.0 - t_final_t)[..., None]
-        ctx.kernel_inputs = (rec, offsets, ids, slot_offsets, items, t_final, last)
-        ctx.size = (C, N, D, width, height)
-        ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, features.dtype)
-        ctx.save_for_backward(backgrounds, t_final_t, flat)
-        return colors, alphas
+        bg = _np32(backgrounds)
+        colors = torch.empty(C, height, width, D)
+        alphas = torch.empty(C, height, width, 1)
+        t_final = np.empty((C, height, width), np.float32)
+        last = np.empty((C, height, width), np.int32)
+        _forward(rec, D, offsets, ids, slot_offsets, items, width, height, bg, colors.numpy(), alphas.numpy(),
+                 t_final, last)
+        ctx.kernel_inputs = (rec, offsets, ids, slot_offsets, items, t_final, last, bg, order)
+        ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, features.dtype, backgrounds.dtype)
+        return colors.to(features.dtype), alphas.to(features.dtype)
 
     @staticmethod
     def backward(ctx, v_colors, v_alphas):
-        backgrounds, t_final_t, flat = ctx.saved_tensors
-        rec, offsets, ids, slot_offsets, items, t_final, last = ctx.kernel_inputs
-        C, N, D, width, height = ctx.size
-        v_colors = v_colors.to(t_final_t.dtype)
-        v_bg = (v_colors * t_final_t[..., None]).sum(dim=(1, 2))
-        v_t = (v_colors * backgrounds[:, None, None, :]).sum(-1) - v_alphas[..., 0].to(t_final_t.dtype)
-        grads = np.zeros((slot_offsets.shape[0] - 1, C * N, 6 + D), np.float32)
-        if ids.shape[0] > 0:
-            _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final, last, _np32(v_colors),
-                      _np32(v_t), grads)
-        g = torch.empty(C * N, 6 + D)
-        g[flat] = torch.from_numpy(grads.sum(axis=0))  # fixed slot order: deterministic; back to input order
-        m_dt, c_dt, o_dt, f_dt = ctx.dtypes
-        v_means2d = g[:, 0:2].reshape(C, N, 2).to(m_dt)
-        v_conics = g[:, 2:5].reshape(C, N, 3).to(c_dt)
-        v_opac = g[:, 5].reshape(C, N).to(o_dt)
-        v_feat = g[:, 6:].reshape(C, N, D).to(f_dt)
-        return v_means2d, v_conics, v_opac, v_feat, v_bg, None, None, None, None
+        rec, offsets, ids, slot_offsets, items, t_final, last, bg, order = ctx.kernel_inputs
+        C, N = order.shape
+        D = bg.shape[1]
+        height, width = t_final.shape[1:]
+        slots = slot_offsets.shape[0] - 1
+        grads = np.zeros((slots, C * N, 6 + D), np.float32)
+        v_bg = np.zeros((slots, C, D))
+        _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final, last, bg, _np32(v_colors),
+                  _np32(v_alphas), grads, v_bg)
+        out = (torch.empty(C, N, 2), torch.empty(C, N, 3), torch.empty(C, N), torch.empty(C, N, D))
+        _unpack_grads(grads, order, *(t.numpy() for t in out))  # fixed slot order: deterministic
+        v_bg = torch.from_numpy(v_bg.sum(0))
+        return (*(g.to(dt) for g, dt in zip((*out, v_bg), ctx.dtypes)), None, None, None, None)
 
 
 def rasterize_to_pixels(

@@ -36,6 +36,7 @@ class Projected:
         depths: ``[C, N]`` camera-space z.
         cov2d: ``[C, N, 3]`` dilated 2D covariance ``(xx, xy, yy)`` (``eps2d`` already added).
         valid: ``[C, N]`` bool, z inside ``(near, far)`` and a positive determinant (before opacity culling).
+        radii: ``[C, N, 2]`` int32 footprint radii (:func:`compute_radii`) when the projection computed them.
     """
 
     means2d: Tensor
@@ -43,6 +44,7 @@ class Projected:
     depths: Tensor
     cov2d: Tensor
     valid: Tensor
+    radii: Tensor | None = None
 
 
 def project_gaussians(
