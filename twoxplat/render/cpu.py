@@ -207,7 +207,11 @@ def _schedule(offsets, n_slots):
 # 16 contiguous lanes; 4×4 blocks waste about a third fewer lanes on small footprints than 16×1 rows): the lane
 # loops below have a fixed trip count of 16 (LLVM does not vectorise shorter ones), no data-dependent branches and
 # no integer reductions, so LLVM vectorises them (8 float32 lanes); exp() is a polynomial because libm calls would
-# block vectorisation. error_model="numpy" removes the division-by-zero checks for the same reason.
+# block vectorisation. error_model="numpy" removes the division-by-zero checks for the same reason. The forward
+# channel loop is the exception: it runs over ``lanes`` (= 16, passed at run time on purpose). With a constant count
+# LLVM unrolls it fully and, unable to rule out that the weights and the accumulators (one buffer, offsets known
+# only at run time) overlap, leaves it scalar; with a run-time count the loop vectoriser adds one overlap check and
+# emits vector code (the kernel runs about 30 % faster, with identical results; the backward pass gains nothing).
 _LOG2E = _F32(1.4426950408889634)
 _LN2_HI = _F32(0.693359375)
 _LN2_LO = _F32(-2.12194440e-4)
@@ -323,11 +327,11 @@ def _tile_box(item, tiles_x, n_tiles, width, height):
 
 @njit(parallel=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
 def _forward(rec, D, offsets, ids, slot_offsets, items, width, height, backgrounds, colors_out, alphas_out, t_out,
-             last_out):
+             last_out, lanes):
     """Front-to-back compositing of packed records ``[G, R]`` (:func:`_pack`) over every tile of ``items``.
     Writes the colours ``[C, H, W, D]`` (accumulated features + T·background ``[C, D]``), alphas ``[C, H, W, 1]``
     = 1 − T, the final transmittance T ``[C, H, W]`` and the intersection index of the last contributing
-    Gaussian per pixel ``[C, H, W]`` (-1 if none)."""
+    Gaussian per pixel ``[C, H, W]`` (-1 if none). ``lanes`` must be 16 (see the note above the kernels)."""
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = tiles_x * ((height + TILE - 1) // TILE)
     for s in prange(slot_offsets.shape[0] - 1):
@@ -394,7 +398,7 @@ def _forward(rec, D, offsets, ids, slot_offsets, items, width, height, backgroun
                         for d in range(D):
                             f = rec[g, _REC_FEAT + d]
                             off = _NL + np.uint64(d) * _NP + base
-                            for i in range(_NL):
+                            for i in range(lanes):
                                 acc[off + i] += acc[i] * f
             for py in range(py0, py1):
                 for px in range(px0, px1):
@@ -1042,7 +1046,7 @@ class _Rasterize(torch.autograd.Function):
         t_final = np.empty((C, height, width), np.float32)
         last = np.empty((C, height, width), np.int32)
         _forward(rec, D, offsets, ids, slot_offsets, items, width, height, bg, colors.numpy(), alphas.numpy(),
-                 t_final, last)
+                 t_final, last, _NL)
         ctx.kernel_inputs = (rec, offsets, ids, slot_offsets, items, t_final, last, bg, order)
         ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, features.dtype, backgrounds.dtype)
         return colors.to(features.dtype), alphas.to(features.dtype)
