@@ -93,13 +93,13 @@ def breakdown(scene: dict, repeats: int) -> dict:
         x = {k: v.clone().requires_grad_() for k, v in scene.items()}
         C = x["viewmats"].shape[0]
         t = time.perf_counter()
-        proj = project_gaussians_cpu(x["means"], x["quats"], x["scales"], x["viewmats"], x["Ks"], SIZE, SIZE)
+        opac = x["opacities"].expand(C, -1)
+        proj = project_gaussians_cpu(x["means"], x["quats"], x["scales"], x["viewmats"], x["Ks"], SIZE, SIZE,
+                                     opacities=opac)
         rgb = sh_colors_cpu(x["colors"], x["means"], x["viewmats"], 1)
         feats = torch.cat([rgb, proj.depths[..., None]], dim=-1)
-        opac = x["opacities"].expand(C, -1)
-        radii = compute_radii(proj, opac, SIZE, SIZE)
         t = tick("projection+SH forward", t)
-        colors, alphas = cpu_backend.rasterize_to_pixels(proj.means2d, proj.conics, opac, feats, radii,
+        colors, alphas = cpu_backend.rasterize_to_pixels(proj.means2d, proj.conics, opac, feats, proj.radii,
                                                          proj.depths, SIZE, SIZE)
         t = tick("binning+raster forward (numba)", t)
         loss = colors.square().mean() + alphas.mean()

@@ -31,6 +31,7 @@ import math
 import os
 import platform
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -39,10 +40,10 @@ import torch
 from twoxplat import console
 from twoxplat.cameras import Cameras, quat_wxyz_to_rotmat
 from twoxplat.experts.classical import ClassicalConfig, classical_gaussians
-from twoxplat.experts.classical.optimise import OptimiseConfig, box_ssim, camera_extent
 from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.io.colmap import read_model
 from twoxplat.io.images import load_views
+from twoxplat.optimise import CLASSICAL, box_ssim, camera_extent
 from twoxplat.pipeline.splat import heldout_psnr, working_size
 from twoxplat.render import rasterization
 
@@ -179,7 +180,7 @@ def _densify(params: dict[str, torch.Tensor], state: dict[str, dict], grad: torc
 
 
 def classical_run(images, cameras, points, budget_s: float, seed: int) -> tuple[Gaussians, dict]:
-    config = ClassicalConfig(optimiser=OptimiseConfig(budget_s=budget_s, background=BACKGROUND))
+    config = ClassicalConfig(optimiser=replace(CLASSICAL, budget_s=budget_s, background=BACKGROUND))
     start = time.perf_counter()
     g, stats = classical_gaussians(images, cameras, torch.from_numpy(points), config,
                                    torch.Generator().manual_seed(seed))

@@ -13,8 +13,10 @@ configs (DA3-L + the 2Xplat MVP) by default, 6 context + 6 target views at 224²
 * CUDA (``--device cuda``, when a GPU is present): bf16 autocast for MVP as in training; peak memory is
   ``torch.cuda.max_memory_allocated``.
 
-FLOPs come from ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, convolutions and SDPA; the recomputed
-forward of checkpointed blocks included; the rasteriser's numba kernels are not counted). Prints a table and writes
+Time and peak memory are those of a plain step. FLOPs come from a second step under
+``torch.utils.flop_counter.FlopCounterMode`` (matmuls, convolutions and SDPA; the recomputed forward of checkpointed
+blocks included; the rasteriser's numba kernels are not counted): the counter's dispatch mode makes a step several
+times slower and keeps far more memory alive, so it never runs inside the measured step. Prints a table and writes
 ``benchmarks/results/train_step.json``.
 
     python benchmarks/train_step.py                    # full size, CPU, both settings (minutes each)
@@ -146,25 +148,30 @@ def run_one(args: argparse.Namespace, checkpointing: bool) -> dict:
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    counter = FlopCounterMode(display=False)
     start = time.perf_counter()
-    with counter:
-        terms = step()
+    terms = step()
     if device.type == "cuda":
         torch.cuda.synchronize()
     seconds = time.perf_counter() - start
+    peak = (torch.cuda.max_memory_allocated() if device.type == "cuda"
+            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 2**10) / 2**30
+    tflop = None
+    if not args.no_flops:  # a second step: the counter's dispatch mode slows the step and inflates its memory
+        counter = FlopCounterMode(display=False)
+        with counter:
+            step()
+        tflop = counter.get_total_flops() / 1e12
     result = {
         "device": str(device), "config": args.config, "geometry": geometry, "appearance": appearance,
         "parameters": params, "activation_checkpointing": checkpointing, "views": args.views,
         "targets": args.targets, "size": args.size, "optimizer_step": args.optimizer,
-        "perceptual": perceptual is not None, "seconds": seconds, "tflop": counter.get_total_flops() / 1e12,
-        "loss": terms["total"],
+        "perceptual": perceptual is not None, "seconds": seconds, "tflop": tflop, "loss": terms["total"],
     }
     if device.type == "cuda":
-        result["peak_gib"] = torch.cuda.max_memory_allocated() / 2**30
+        result["peak_gib"] = peak
         result["gpu"] = torch.cuda.get_device_name(device)
     else:
-        result["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+        result["peak_rss_gib"] = peak
         result["rss_before_step_gib"] = rss_before
         result["threads"] = torch.get_num_threads()
     return result
@@ -180,6 +187,7 @@ def main() -> None:
     parser.add_argument("--modes", default="checkpointing,no-checkpointing")
     parser.add_argument("--optimizer", action="store_true", help="include the AdamW step and the EMA update")
     parser.add_argument("--no-perceptual", action="store_true")
+    parser.add_argument("--no-flops", action="store_true", help="skip the FLOP-counting step (minutes on the CPU)")
     parser.add_argument("--min-free-gib", type=float, default=20.0,
                         help="skip the step without checkpointing (fp32, CPU) below this much available memory")
     parser.add_argument("--max-rss-gib", type=float, default=None,
@@ -208,6 +216,7 @@ def main() -> None:
             child = [sys.executable, __file__, "--only", mode, "--result", str(out), "--config", args.config,
                      "--views", str(args.views), "--targets", str(args.targets), "--size", str(args.size),
                      "--device", args.device] + ["--optimizer"] * args.optimizer + ["--no-perceptual"] * args.no_perceptual
+            child += ["--no-flops"] * args.no_flops
             limit = args.max_rss_gib or max(1.0, free - 3.0)
             child += ["--max-rss-gib", str(limit)]
             # Large blocks through mmap, so that freed memory goes back to the OS and the peak RSS is the peak of
@@ -231,7 +240,8 @@ def main() -> None:
             continue
         peak = r.get("peak_gib", r.get("peak_rss_gib"))
         note = "GPU allocated" if "peak_gib" in r else f"peak RSS, {r['threads']} threads"
-        print(f"{str(r['activation_checkpointing']):>14} {r['seconds']:9.2f} {r['tflop']:8.3f} {peak:9.2f}  {note}")
+        tflop = "-" if r["tflop"] is None else f"{r['tflop']:.3f}"
+        print(f"{str(r['activation_checkpointing']):>14} {r['seconds']:9.2f} {tflop:>8} {peak:9.2f}  {note}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     previous = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     key = f"{args.config}-{args.device}-{args.views}+{args.targets}-{args.size}" + ("-opt" if args.optimizer else "")

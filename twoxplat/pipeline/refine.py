@@ -20,10 +20,9 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -31,12 +30,13 @@ from torch import Tensor
 from twoxplat import __version__, console
 from twoxplat.cameras import Cameras, camera_centers
 from twoxplat.errors import MissingWeightsError, UsageError, bad_input
-from twoxplat.gaussians import SH_C0, Gaussians
+from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import read_model, write_model
 from twoxplat.io.images import load_image, load_views, write_image
 from twoxplat.io.ply import read_ply, write_ply
 from twoxplat.metrics.image import finite_or_none
+from twoxplat.optimise import POST_OPTIMISATION, optimise_gaussians
 from twoxplat.pose_alignment import (
     LOSSES,
     VARIANTS,
@@ -44,7 +44,6 @@ from twoxplat.pose_alignment import (
     align_cameras,
     image_loss,
     parameter_frame,
-    perturb_left,
     pose_change,
 )
 from twoxplat.render.scene import render_gaussians
@@ -222,111 +221,24 @@ def _extent(cameras: Cameras) -> float:
 
 
 # ----------------------------------------------------------------------------------------- post-optimisation
-@dataclass
-class PostOptConfig:
-    """Learning rates of the Gaussian post-optimisation (3DGS's, the position one times the camera extent)."""
-
-    iterations: int = 300
-    budget_s: float | None = None
-    loss: str = "l1+ssim"
-    lpips_weight: float = 0.05
-    ssim_weight: float = 0.2
-    lr_means: float = 1.6e-4
-    lr_quats: float = 1e-3
-    lr_scales: float = 5e-3
-    lr_opacity: float = 2.5e-2
-    lr_sh: float = 2.5e-3
-    with_poses: bool = False
-    pose_lr: float = 1e-3
-
-
-def post_optimise(
-    gaussians: Gaussians,
-    cameras: Cameras,
-    images: Sequence[Tensor],
-    config: PostOptConfig,
-    perceptual=None,
-    background: Sequence[float] = (1.0, 1.0, 1.0),
-    backend: str = "auto",
-    generator: torch.Generator | None = None,
-) -> tuple[Gaussians, Cameras, dict]:
-    """Optimise Gaussians (and optionally every camera) against ``images`` (``[3, H_i, W_i]`` at the cameras' sizes).
-
-    One view per step, in seeded random passes over the views. Optimised: means, quats, log-scales, colour SH and
-    the opacity (``opacity_sh`` when present, so view-dependent opacity is kept and ``opacity_logits`` is reset to
-    its sphere average ``SH_C0·a_0`` afterwards; else ``opacity_logits``). With ``with_poses`` each camera gets a
-    left se(3) twist per step (folded into its w2c and reset, as in YoNoSplat's EPA; translation in units of the
-    camera extent). Stops after ``iterations`` steps or ``budget_s`` seconds. Returns the Gaussians (metadata kept),
-    the cameras and stats (``iterations``, ``seconds``, ``loss_curve``).
-    """
-    generator = generator or torch.Generator().manual_seed(0)
-    device, dtype = gaussians.means.device, gaussians.means.dtype
-    extent = _extent(cameras) if len(cameras) > 1 else 1.0
-    opacity_key = "opacity_sh" if gaussians.opacity_sh is not None else "opacity_logits"
-    lrs = {"means": config.lr_means * extent, "quats": config.lr_quats, "log_scales": config.lr_scales,
-           opacity_key: config.lr_opacity, "sh": config.lr_sh}
-    params = {k: getattr(gaussians, k).detach().clone().requires_grad_(True) for k in lrs}
-    groups = [{"params": [params[k]], "lr": lr, "name": k} for k, lr in lrs.items()]
-    optimizer = torch.optim.Adam(groups, eps=1e-15)
-    w2c = cameras.w2c.to(device=device, dtype=dtype).clone()
-    tau = torch.zeros(len(cameras), 6, dtype=dtype, device=device, requires_grad=True)
-    pose_opt = torch.optim.Adam([tau], lr=config.pose_lr) if config.with_poses else None
-    scale = torch.tensor([extent] * 3 + [1.0] * 3, dtype=dtype, device=device)
-    K = cameras.K.to(device=device, dtype=dtype)
-    images = [img.to(device=device, dtype=dtype) for img in images]
-
-    def scene() -> Gaussians:
-        return replace(gaussians, **params)
-
-    order: list[int] = []
-    losses: list[float] = []
-    start = time.perf_counter()
-    step = 0
-    while step < config.iterations and (config.budget_s is None or time.perf_counter() - start < config.budget_s):
-        if not order:
-            order = torch.randperm(len(cameras), generator=generator).tolist()
-        v = order.pop()
-        view_w2c = perturb_left(w2c[v : v + 1], tau[v : v + 1] * scale) if pose_opt else w2c[v : v + 1]
-        view = Cameras([cameras.names[v]], view_w2c, K[v : v + 1], cameras.width[v : v + 1], cameras.height[v : v + 1])
-        out = render_gaussians(scene(), view, background=background, render_mode="RGB", backend=backend)
-        loss, _ = image_loss([out["rgb"][0].permute(2, 0, 1)], [images[v]], config.loss, perceptual,
-                             config.lpips_weight, config.ssim_weight)
-        optimizer.zero_grad(set_to_none=True)
-        if pose_opt:
-            pose_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        if pose_opt:
-            pose_opt.step()
-            with torch.no_grad():
-                w2c[v : v + 1] = perturb_left(w2c[v : v + 1], tau[v : v + 1] * scale)
-                tau.zero_()
-        losses.append(float(loss.detach()))
-        step += 1
-    final = replace(gaussians, **{k: p.detach() for k, p in params.items()})
-    if final.opacity_sh is not None:
-        final = replace(final, opacity_logits=SH_C0 * final.opacity_sh[:, 0])
-    out_cams = replace(cameras, w2c=w2c.detach().double().cpu()) if config.with_poses else cameras
-    return final, out_cams, {"iterations": step, "seconds": time.perf_counter() - start, "loss_curve": losses}
-
-
 def run_gaussians(gaussians: Gaussians, cameras: Cameras, views: list[str], images: Path, config: RefineConfig,
                   device: torch.device) -> tuple[Gaussians, Cameras, list[Tensor], dict]:
     """Post-optimise on ``views``; returns the Gaussians, all cameras, final renders and the record."""
     cams = cameras.select_names(views)
     gt, working = load_working_views(images, cams, config.size)
-    post = PostOptConfig(
-        iterations=300 if config.iterations is None else config.iterations, budget_s=config.budget_s,
-        loss=config.loss or "l1+ssim", lpips_weight=0.05 if config.lpips_weight is None else config.lpips_weight,
-        with_poses=config.with_poses, pose_lr=config.pose_lr,
+    post = replace(
+        POST_OPTIMISATION, iterations=POST_OPTIMISATION.iterations if config.iterations is None else config.iterations,
+        budget_s=config.budget_s, loss=config.loss or POST_OPTIMISATION.loss,
+        lpips_weight=POST_OPTIMISATION.lpips_weight if config.lpips_weight is None else config.lpips_weight,
+        with_poses=config.with_poses, pose_lr=config.pose_lr, background=tuple(config.background),
+        backend=config.backend, device=str(device),
     )
     perceptual, used_loss, lpips_reason = load_perceptual(post.loss, config, device)
     requested = post.loss
     post = replace(post, loss=used_loss)
-    g = gaussians.to(device, torch.float32)
     generator = torch.Generator().manual_seed(config.seed)
-    refined, new_working, stats = post_optimise(g, working, gt, post, perceptual, config.background,
-                                                config.backend, generator)
+    refined, new_working, stats = optimise_gaussians(gaussians, gt, working, post, generator, perceptual)
+    refined = refined.to(device, torch.float32)
     w2c = cameras.w2c.clone()
     for i, name in enumerate(views):
         w2c[cameras.index(name)] = new_working.w2c[i]
@@ -341,10 +253,11 @@ def run_gaussians(gaussians: Gaussians, cameras: Cameras, views: list[str], imag
         "post_optimisation": {
             **asdict(post), "loss_requested": requested, "lpips_unavailable": lpips_reason,
             "optimised": ["means", "quats", "log_scales", "sh",
-                          "opacity_sh" if g.opacity_sh is not None else "opacity_logits"]
+                          "opacity_sh" if gaussians.opacity_sh is not None else "opacity_logits"]
                          + (["poses (all views)"] if config.with_poses else []),
             "intrinsics": "fixed", "schedule": "one view per step, seeded random passes; Adam",
-            "lr_means_definition": "lr_means x largest distance between two camera centres",
+            "lr_means_definition": "lr_means x 1.1 x largest distance of a camera centre from their mean (3DGS)",
+            "ssim": "7x7 box window (training loss)",
         },
         "iterations": stats["iterations"], "seconds": stats["seconds"], "loss_curve": stats["loss_curve"],
         "per_view": [

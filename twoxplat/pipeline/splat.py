@@ -345,7 +345,7 @@ def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: Sp
 
 def _run_classical(images: torch.Tensor, cameras: Cameras, points, config: SplatConfig):
     from twoxplat.experts.classical import ClassicalConfig, classical_gaussians
-    from twoxplat.experts.classical.optimise import OptimiseConfig
+    from twoxplat.optimise import CLASSICAL
 
     if not config.budget_s >= 0 or (config.iterations is not None and config.iterations < 0):
         raise UsageError("--budget-s and --iterations must be non-negative")
@@ -353,8 +353,8 @@ def _run_classical(images: torch.Tensor, cameras: Cameras, points, config: Splat
         raise UsageError(f"--mvs-scale {config.mvs_scale}: expected a value in (0, 1]")
     classical = ClassicalConfig(
         mvs_scale=config.mvs_scale, optimise=config.optimise,
-        optimiser=OptimiseConfig(
-            budget_s=config.budget_s, iterations=config.iterations, prune_opacity=config.prune_opacity,
+        optimiser=replace(
+            CLASSICAL, budget_s=config.budget_s, iterations=config.iterations, prune_opacity=config.prune_opacity,
             background=tuple(config.background),
             device=str(resolve_device(config.device)),
         ),

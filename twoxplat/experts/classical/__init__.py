@@ -3,8 +3,9 @@
 1. Plane-sweep MVS (:mod:`.mvs`) over the context views at ``mvs_scale`` × the working resolution: a depth map
    per view with confidence and cross-view consistency filtering; holes are filled by push-pull interpolation.
 2. Pixel-aligned Gaussians (:mod:`.init`): confident pixels first, then filled pixels where nothing covers them.
-3. Unless disabled, a short photometric optimisation (:mod:`.optimise`) against the context images at the working
-   resolution, within a wall-clock budget.
+3. Unless disabled, a short photometric optimisation (:func:`twoxplat.optimise.optimise_gaussians`, settings
+   :data:`twoxplat.optimise.CLASSICAL`) against the context images at the working resolution, within a wall-clock
+   budget.
 
 Everything runs in the world frame of the input cameras, so the Gaussians need no transform on export.
 """
@@ -21,8 +22,8 @@ from torch import Tensor
 from twoxplat.cameras import Cameras, camera_centers, scale_intrinsics
 from twoxplat.experts.classical.init import gaussians_from_depths
 from twoxplat.experts.classical.mvs import MVSConfig, fill_depth, plane_sweep_mvs, textured, to_gray
-from twoxplat.experts.classical.optimise import OptimiseConfig, optimise_gaussians
 from twoxplat.gaussians import Gaussians
+from twoxplat.optimise import CLASSICAL, OptimiseConfig, optimise_gaussians
 
 
 @dataclass
@@ -33,7 +34,7 @@ class ClassicalConfig:
     opacity: float = 0.8  #: initial opacity
     optimise: bool = True  #: run the photometric optimisation after the initialisation
     mvs: MVSConfig = field(default_factory=MVSConfig)
-    optimiser: OptimiseConfig = field(default_factory=OptimiseConfig)
+    optimiser: OptimiseConfig = CLASSICAL
 
 
 def contribution_order(cameras: Cameras) -> list[int]:
@@ -54,7 +55,7 @@ def classical_gaussians(
 
     ``points`` ``[P, 3]`` (optional sparse world points) bound the MVS depth range. Returns the Gaussians (SH degree
     0, the cameras' world frame) and stats: ``mvs_seconds``, ``init_seconds``, ``optimise`` (see
-    :func:`~twoxplat.experts.classical.optimise.optimise_gaussians`), ``matched_fraction``, ``initial_gaussians``.
+    :func:`~twoxplat.optimise.optimise_gaussians`, without the loss curve), ``matched_fraction``, ``initial_gaussians``.
     """
     config = config or ClassicalConfig()
     H, W = images.shape[-2:]
@@ -86,5 +87,7 @@ def classical_gaussians(
         "initial_gaussians": len(gaussians),
     }
     if config.optimise:
-        gaussians, stats["optimise"] = optimise_gaussians(gaussians, images, cameras, config.optimiser, generator)
+        gaussians, _, stats["optimise"] = optimise_gaussians(gaussians, list(images), cameras, config.optimiser,
+                                                             generator)
+        del stats["optimise"]["loss_curve"]
     return gaussians, stats

@@ -1,0 +1,247 @@
+"""Photometric optimisation of Gaussians (and optionally of the cameras) against posed images, through our rasteriser.
+
+One loop serves the classical appearance expert (a short fit from its MVS start, :data:`CLASSICAL`) and
+``2xplat refine --mode gaussians`` (the post-optimisation of pose-free methods, :data:`POST_OPTIMISATION`); they
+differ only in their settings.
+
+3DGS-style: Adam on means, log-scales, rotations, opacity and colour SH; one view per step, the views in seeded
+random passes; the position learning rate (times the camera extent) decays exponentially to ``lr_means_final`` of
+its start. Optional: a coarse first part of the run at ``1/coarse_factor`` resolution (a step there costs about a
+quarter), pruning of near-transparent Gaussians at fixed points of the run, and a per-camera left se(3) twist per
+step (``with_poses``; folded into the camera and reset, as YoNoSplat's EPA does).
+
+View-dependent opacity (``opacity_sh``) is optimised as such and re-evaluated from the camera centre at every step;
+``opacity_logits`` is reset to its sphere average ``SH_C0·a_0`` afterwards so that ordinary viewers see it.
+
+The run stops after ``iterations`` steps or when the wall-clock ``budget_s`` is spent, whichever comes first; only
+a step limit makes the result reproducible bit for bit. The clock starts after the first step, which may include
+compiling the CPU kernels. The loop runs with one torch thread (restored afterwards): its tensors are small, and the
+rasteriser's numba threads share the cores.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from twoxplat.cameras import Cameras, camera_centers, scale_intrinsics
+from twoxplat.gaussians import SH_C0, Gaussians
+from twoxplat.pose_alignment import image_loss, perturb_left
+from twoxplat.render.scene import render_gaussians
+
+LOSSES = ("l1+ssim", "mse", "mse+lpips")
+
+
+@dataclass(frozen=True)
+class OptimiseConfig:
+    """Settings of :func:`optimise_gaussians`; the defaults are :data:`CLASSICAL`'s."""
+
+    iterations: int | None = None  #: step limit (None: until the budget is spent)
+    budget_s: float | None = 60.0  #: wall-clock limit in seconds (None: no limit)
+    #: ``l1+ssim``: (1-λ)·L1 + λ·(1-SSIM) with a 7×7 box-window SSIM (cheap to differentiate on a CPU);
+    #: ``mse``; ``mse+lpips``: + ``lpips_weight``·LPIPS (a perceptual model is required).
+    loss: str = "l1+ssim"
+    ssim_weight: float = 0.2
+    lpips_weight: float = 0.05
+    # Far above the usual 3DGS rates: the classical runs are a few hundred steps from an MVS start, not 30k from
+    # SfM points. On fern (256x192, 17 views), held-out PSNR after 150 / 500 steps: 25.2 / 27.1 dB with these,
+    # 23.6 / 25.9 dB with a quarter of the means/scales/colour rates and half the opacity rate.
+    lr_means: float = 2e-3  #: times the camera extent (:func:`camera_extent`)
+    lr_means_final: float = 0.01  #: fraction of ``lr_means`` reached at the end of the run (exponential decay)
+    lr_quats: float = 1e-3
+    lr_scales: float = 4e-2
+    lr_opacity: float = 1e-1
+    lr_sh: float = 4e-2
+    coarse_fraction: float = 0.5  #: the first part of the run renders at 1/coarse_factor resolution
+    coarse_factor: int = 2
+    prune_opacity: float = 0.005  #: Gaussians below this opacity are dropped at the pruning points
+    prune_at: tuple[float, ...] = (0.5,)  #: fractions of the run at which pruning happens
+    with_poses: bool = False  #: optimise every camera jointly (a left se(3) twist per step)
+    pose_lr: float = 1e-3  #: Adam lr of the twists (radians; translation in camera-extent units)
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    backend: str = "auto"
+    device: str = "cpu"  #: where the Gaussians and images live during the optimisation
+
+
+#: The classical appearance expert's fit (the defaults).
+CLASSICAL = OptimiseConfig()
+#: ``refine --mode gaussians``: 3DGS's learning rates, constant, full resolution, no pruning, 300 steps.
+POST_OPTIMISATION = OptimiseConfig(
+    iterations=300, budget_s=None, lr_means=1.6e-4, lr_means_final=1.0, lr_quats=1e-3, lr_scales=5e-3,
+    lr_opacity=2.5e-2, lr_sh=2.5e-3, coarse_fraction=0.0, prune_at=(),
+)
+
+
+def camera_extent(cameras: Cameras) -> float:
+    """3DGS's scene extent: 1.1 × the largest distance of a camera centre from their mean (1 for one camera)."""
+    if len(cameras) < 2:
+        return 1.0
+    centers = camera_centers(cameras.w2c)
+    return max(1.1 * float((centers - centers.mean(0)).norm(dim=-1).max()), 1e-6)
+
+
+def box_ssim(x: Tensor, y: Tensor, window: int = 7) -> Tensor:
+    """Mean SSIM of ``[C, H, W]`` images with a uniform ``window²`` window (float32, "same" size, edge-clipped).
+
+    A training loss only: the box window is several times cheaper to differentiate on a CPU than the 11-tap
+    Gaussian of the reported metric (:func:`twoxplat.metrics.image.ssim`).
+    """
+    # One pooling call over all five moment images: a third of the time of five separate calls on a CPU.
+    moments = torch.cat([x, y, x * x, y * y, x * y])[None]
+    mx, my, mxx, myy, mxy = F.avg_pool2d(
+        moments, window, stride=1, padding=window // 2, count_include_pad=False
+    )[0].chunk(5)
+    vx = mxx - mx * mx
+    vy = myy - my * my
+    cxy = mxy - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+    return s.mean()
+
+
+def optimise_gaussians(
+    gaussians: Gaussians,
+    images: Sequence[Tensor],
+    cameras: Cameras,
+    config: OptimiseConfig = CLASSICAL,
+    generator: torch.Generator | None = None,
+    perceptual=None,
+) -> tuple[Gaussians, Cameras, dict]:
+    """Fit ``gaussians`` to ``images`` (``[3, H_i, W_i]`` in ``[0, 1]`` at the cameras' sizes) seen by ``cameras``.
+
+    Returns the Gaussians (same frame, SH degree and metadata), the cameras (optimised with ``with_poses``, else
+    unchanged) and stats: ``iterations``, ``seconds``, ``pruned``, ``final_loss`` (mean of the last 10 steps) and
+    ``loss_curve``.
+    """
+    if config.loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {config.loss!r}")
+    generator = generator or torch.Generator().manual_seed(0)
+    device = torch.device(config.device)
+    extent = camera_extent(cameras)
+    opacity_key = "opacity_sh" if gaussians.opacity_sh is not None else "opacity_logits"
+    lrs = {"means": config.lr_means * extent, "quats": config.lr_quats, "log_scales": config.lr_scales,
+           opacity_key: config.lr_opacity, "sh": config.lr_sh}
+    params = {k: getattr(gaussians, k).detach().to(device, torch.float32).clone().requires_grad_(True) for k in lrs}
+    optimizer = _adam(params, lrs)
+    w2c = cameras.w2c.to(device, torch.float32).clone()
+    tau = torch.zeros(len(cameras), 6, device=device, requires_grad=True)
+    pose_opt = torch.optim.Adam([tau], lr=config.pose_lr) if config.with_poses else None
+    twist_scale = torch.tensor([extent] * 3 + [1.0] * 3, device=device)
+    full = [img.to(device, torch.float32) for img in images]
+    levels = [(full, cameras.K.to(device, torch.float32))]  # (targets, intrinsics): full, then coarse
+    if config.coarse_fraction > 0 and config.coarse_factor > 1:
+        small = [F.avg_pool2d(img[None], config.coarse_factor)[0] for img in full]
+        K = torch.stack([scale_intrinsics(cameras.K[v], s.shape[-1] / f.shape[-1], s.shape[-2] / f.shape[-2])
+                         for v, (s, f) in enumerate(zip(small, full))])
+        levels.append((small, K.to(device, torch.float32)))
+
+    prune_points = sorted(config.prune_at)
+    order: list[int] = []
+    losses: list[float] = []
+    pruned = step = 0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        first = start = time.perf_counter()
+        while True:
+            progress, done = _progress(step, time.perf_counter() - start, config)
+            if done:
+                break
+            if prune_points and progress >= prune_points[0]:
+                prune_points.pop(0)
+                keep = torch.sigmoid(_opacity_logit(params, opacity_key)) >= config.prune_opacity
+                if not keep.all():
+                    pruned += int((~keep).sum())
+                    params, optimizer = _prune(params, optimizer, lrs, keep)
+                    gaussians = gaussians.subset(keep.to(gaussians.means.device))  # the fields not optimised
+            for group in optimizer.param_groups:
+                if group["name"] == "means":
+                    group["lr"] = lrs["means"] * config.lr_means_final**progress
+            if not order:
+                order = torch.randperm(len(cameras), generator=generator).tolist()
+            v = order.pop()
+            targets, K = levels[-1] if progress < config.coarse_fraction else levels[0]
+            gt = targets[v]
+            view_w2c = perturb_left(w2c[v : v + 1], tau[v : v + 1] * twist_scale) if pose_opt else w2c[v : v + 1]
+            view = Cameras([cameras.names[v]], view_w2c, K[v : v + 1], torch.tensor([gt.shape[-1]]),
+                           torch.tensor([gt.shape[-2]]))
+            out = render_gaussians(replace(gaussians, **params), view, background=config.background,
+                                   render_mode="RGB", backend=config.backend)
+            loss = _loss(out["rgb"][0].permute(2, 0, 1), gt, config, perceptual)
+            optimizer.zero_grad(set_to_none=True)
+            if pose_opt:
+                pose_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            if pose_opt:
+                pose_opt.step()
+                with torch.no_grad():
+                    w2c[v : v + 1] = perturb_left(w2c[v : v + 1], tau[v : v + 1] * twist_scale)
+                    tau.zero_()
+            losses.append(float(loss.detach()))
+            step += 1
+            if step == 1:
+                start = time.perf_counter()
+    finally:
+        torch.set_num_threads(threads)
+    result = replace(gaussians, **{k: p.detach().cpu() for k, p in params.items()})
+    if result.opacity_sh is not None:
+        result = replace(result, opacity_logits=SH_C0 * result.opacity_sh[:, 0])
+    out_cams = replace(cameras, w2c=w2c.detach().to(cameras.w2c)) if config.with_poses else cameras
+    stats = {"iterations": step, "seconds": time.perf_counter() - first, "pruned": pruned,
+             "final_loss": sum(losses[-10:]) / max(len(losses[-10:]), 1), "loss_curve": losses}
+    return result, out_cams, stats
+
+
+def _loss(pred: Tensor, gt: Tensor, config: OptimiseConfig, perceptual) -> Tensor:
+    if config.loss != "l1+ssim":
+        return image_loss([pred], [gt], config.loss, perceptual, config.lpips_weight)[0]
+    loss = (1 - config.ssim_weight) * (pred - gt).abs().mean()
+    if config.ssim_weight > 0:
+        loss = loss + config.ssim_weight * (1 - box_ssim(pred, gt))
+    return loss
+
+
+def _progress(step: int, elapsed: float, config: OptimiseConfig) -> tuple[float, bool]:
+    """Fraction of the run done (by steps when a step limit is set, so schedules stay reproducible; else by time)
+    and whether to stop (step limit reached or budget spent)."""
+    budget = math.inf if config.budget_s is None else config.budget_s
+    by_time = elapsed / budget if budget > 0 else math.inf
+    if config.iterations is None:
+        return min(by_time, 1.0), by_time >= 1.0
+    return step / max(config.iterations, 1), step >= config.iterations or by_time >= 1.0
+
+
+def _opacity_logit(params: dict[str, Tensor], key: str) -> Tensor:
+    """The opacity logit the pruning looks at: the sphere average for view-dependent opacity."""
+    p = params[key].detach()
+    return SH_C0 * p[:, 0] if key == "opacity_sh" else p
+
+
+def _adam(params: dict[str, Tensor], lrs: dict[str, float]) -> torch.optim.Adam:
+    return torch.optim.Adam([{"params": [p], "lr": lrs[k], "name": k} for k, p in params.items()], eps=1e-15)
+
+
+def _prune(params: dict[str, Tensor], optimizer: torch.optim.Adam, lrs: dict[str, float],
+           keep: Tensor) -> tuple[dict[str, Tensor], torch.optim.Adam]:
+    """Keep rows ``keep`` of every parameter; a new Adam continues from the kept rows of the moments."""
+    new_params, states = {}, {}
+    for group in optimizer.param_groups:
+        old = group["params"][0]
+        new = old.detach()[keep].clone().requires_grad_(True)
+        state = optimizer.state.get(old)
+        if state:
+            states[group["name"]] = {k: (v[keep] if torch.is_tensor(v) and v.ndim > 0 else v) for k, v in state.items()}
+        new_params[group["name"]] = new
+    new_opt = _adam(new_params, lrs)
+    for group in new_opt.param_groups:
+        group["lr"] = next(g["lr"] for g in optimizer.param_groups if g["name"] == group["name"])
+        if group["name"] in states:
+            new_opt.state[group["params"][0]] = states[group["name"]]
+    return new_params, new_opt
