@@ -1,8 +1,8 @@
 """Rasteriser benchmark: CPU backend vs the dense oracle (REFERENCE.md §8.2 setting).
 
 50k random Gaussians at 224×224, RGB + expected depth (4 channels), SH degree 1 (the 2Xplat colour degree), 1 and 8
-views, forward and forward+backward (loss on colours and alphas), medians over repeats; 200k Gaussians on the CPU
-backend; a stage breakdown of one CPU iteration; peak RSS. Prints a table and writes
+views, forward and forward+backward (loss on colours and alphas), medians (and the best run) over repeats; 200k
+Gaussians on the CPU backend; a stage breakdown of one CPU iteration; peak RSS. Prints a table and writes
 ``benchmarks/results/raster.json``.
 
     python benchmarks/raster.py                      # full run (the oracle takes several minutes)
@@ -72,12 +72,15 @@ def run(scene: dict, backend: str, backward: bool) -> tuple[float, float]:
     return time.perf_counter() - start, time.process_time() - cpu_start
 
 
-def median_time(scene: dict, backend: str, backward: bool, repeats: int, warmup: bool = True) -> tuple[float, float]:
-    """Median wall and median CPU seconds over ``repeats`` runs (after one warm-up run if ``warmup``)."""
+def median_time(scene: dict, backend: str, backward: bool, repeats: int,
+                warmup: bool = True) -> tuple[float, float, float]:
+    """Median wall, median CPU and best (minimum) wall seconds over ``repeats`` runs (after one warm-up run if
+    ``warmup``)."""
     if warmup:
         run(scene, backend, backward)  # numba cache load, allocator
     times = [run(scene, backend, backward) for _ in range(repeats)]
-    return statistics.median(t[0] for t in times), statistics.median(t[1] for t in times)
+    return (statistics.median(t[0] for t in times), statistics.median(t[1] for t in times),
+            min(t[0] for t in times))
 
 
 def breakdown(scene: dict, repeats: int) -> dict:
@@ -124,7 +127,7 @@ def scene_stats(scene: dict) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="fewer repeats, skip the 8-view oracle")
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--threads", type=int, default=None, help="numba and torch threads (default: all cores)")
     parser.add_argument("--no-reference", action="store_true", help="skip the (slow) dense oracle")
     parser.add_argument("--output", type=Path, default=RESULTS)
@@ -146,13 +149,14 @@ def main() -> None:
 
     def add(name: str, scene: dict, backend: str, views: int, reps: int, backward: bool = True) -> None:
         warm = backend == "cpu"  # the oracle has nothing to warm up and takes minutes per run
-        fwd, fwd_cpu = median_time(scene, backend, False, reps, warm)
-        fb, fb_cpu = median_time(scene, backend, True, reps, warm) if backward else (None, None)
+        fwd, fwd_cpu, _ = median_time(scene, backend, False, reps, warm)
+        fb, fb_cpu, fb_best = median_time(scene, backend, True, reps, warm) if backward else (None, None, None)
         rows.append({"case": name, "backend": backend, "views": views, "repeats": reps, "forward_s": fwd,
                      "forward_backward_s": fb, "fb_per_view_ms": None if fb is None else 1e3 * fb / views,
-                     "forward_cpu_s": fwd_cpu, "forward_backward_cpu_s": fb_cpu})
+                     "forward_backward_best_s": fb_best, "forward_cpu_s": fwd_cpu, "forward_backward_cpu_s": fb_cpu})
         fb_text = "skipped" if fb is None else (
-            f"{1e3 * fb:9.1f} ms ({1e3 * fb / views:8.1f} ms/view), CPU time {1e3 * fb_cpu:9.1f} ms")
+            f"{1e3 * fb:9.1f} ms ({1e3 * fb / views:8.1f} ms/view; best {1e3 * fb_best / views:6.1f}), "
+            f"CPU time {1e3 * fb_cpu:9.1f} ms")
         print(f"{name:>5} {backend:>9} views={views}  fwd {1e3 * fwd:9.1f} ms (CPU time {1e3 * fwd_cpu:9.1f} ms)  "
               f"fwd+bwd {fb_text}", flush=True)
 
