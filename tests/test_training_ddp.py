@@ -1,8 +1,9 @@
-"""Data parallelism: ``torchrun --nproc_per_node 2`` (gloo, CPU) averages the same gradients as one process that
-sees the whole batch. This file is also the worker script that torchrun runs."""
+"""Data parallelism: under ``torchrun --nproc_per_node 2`` (gloo, CPU) the DistributedDataParallel model averages
+the same gradients as one process that sees the whole batch. This file is also the worker script that torchrun runs."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -28,13 +29,13 @@ def _batch_and_model(scene_dir: Path, weights: str):
 
 
 def _gradients(model, batch, par) -> dict[str, torch.Tensor]:
-    from twoxplat.training.trainer import TrainConfig, average_gradients, objective
+    from twoxplat.training.trainer import TrainConfig, data_parallel, objective
 
     config = TrainConfig(perceptual_weight=0.0, opacity_weight=0.0)  # the regulariser's directions are per rank
-    terms = objective(model(batch), batch, config, None, torch.Generator().manual_seed(0))
+    network = data_parallel(model, par)
+    assert isinstance(network, torch.nn.parallel.DistributedDataParallel) == (par.world_size > 1)
+    terms = objective(network(batch), batch, config, None, torch.Generator().manual_seed(0))
     terms["total"].backward()
-    params = [p for p in model.parameters() if p.requires_grad]
-    average_gradients(params, par)
     return {n: (p.grad if p.grad is not None else torch.zeros_like(p)).clone() for n, p in model.named_parameters()}
 
 
@@ -81,6 +82,30 @@ def test_two_processes_average_the_single_process_gradients(tmp_path):
         # theory (e.g. cam_dec.fc_t.bias: a common shift of all predicted cameras is normalised away) and are
         # rounding noise (~1e-6), hence the floor relative to the largest gradient.
         assert (parallel[name] - g).abs().max() <= 1e-3 * g.abs().max() + 1e-5 * total.abs().max(), name
+
+
+def test_finetune_command_under_torchrun(tmp_path):
+    """``torchrun --nproc_per_node 2 -m twoxplat finetune``: both ranks train, rank 0 writes the run folder."""
+    from safetensors.torch import save_file
+
+    from twoxplat.synthetic import generate, write_example
+    from twoxplat.training.model import tiny_model
+
+    weights = str(tmp_path / "tiny.safetensors")
+    save_file(tiny_model(0).state_dict(), weights)
+    write_example(generate(num_views=10, size=48, supersample=1, num_points=200), tmp_path / "scene")
+    run = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "twoxplat",
+           "finetune", str(tmp_path / "scene"), "-o", str(run), "--init", weights, "--steps", "2", "--resolution",
+           str(SIZE), "--views", "2", "--targets", "2", "--batch", "1", "--window", "2-5", "--perceptual-weight", "0",
+           "--device", "cpu", "--quiet"]
+    result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2] and all(r["batch"] == 2 for r in log)
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["ckpt_0000000000000002.pt"]
 
 
 if __name__ == "__main__":

@@ -114,7 +114,8 @@ def register(app: typer.Typer) -> None:
         seed: Seed = 777, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
-        """Fine-tune the geometry and appearance experts jointly (one process, or many with torchrun)."""
+        """Fine-tune the geometry and appearance experts jointly: one process, or data-parallel with torchrun
+        (``torchrun --nproc_per_node N -m twoxplat finetune ...``; --batch is per process)."""
         options = dict(locals())
         for key in ("debug", "quiet", "seed"):
             options.pop(key)

@@ -3,9 +3,9 @@ clipping, EMA, NaN/Inf skipping, activation checkpointing, bf16 autocast on CUDA
 ``torchrun``, atomic resumable checkpoints and a JSON-lines + CSV log.
 
 Data parallelism: when ``WORLD_SIZE > 1`` (set by ``torchrun``) the process group is initialised (NCCL for CUDA,
-gloo for CPU), rank 0's weights are broadcast, and after every backward pass the gradients are averaged with one
-``all_reduce`` over a flat buffer, which is what DDP computes (without its bucketed overlap); parameters without
-a gradient (e.g. DA3's final norm, which the pruned camera path never reads) count as zero on every rank.
+gloo for CPU) and the model runs inside ``DistributedDataParallel`` (rank 0's weights broadcast, gradients averaged
+in buckets during the backward pass). ``find_unused_parameters`` is on because DA3's final norm, which the pruned
+camera path never reads, gets no gradient; its gradient stays empty on every rank.
 
 Determinism: the batch and the opacity-regulariser directions of step ``s`` on rank ``r`` are drawn from
 generators seeded by ``(seed, s, r)``, so a resumed run replays exactly the same steps; the global torch and
@@ -90,35 +90,18 @@ def init_parallel(device: torch.device) -> Parallel:
     return Parallel(rank=dist.get_rank(), world_size=dist.get_world_size(), device=device)
 
 
-def broadcast_parameters(model: nn.Module, par: Parallel) -> None:
-    """Give every rank rank 0's weights and buffers."""
-    if par.world_size > 1:
-        for tensor in model.state_dict().values():
-            dist.broadcast(tensor, src=0)
+def data_parallel(model: nn.Module, par: Parallel) -> nn.Module:
+    """``model`` inside ``DistributedDataParallel`` when ``par`` has several ranks, else ``model`` itself.
 
-
-def average_gradients(params: list[nn.Parameter], par: Parallel, bucket: int = 2**25) -> None:
-    """Average the gradients over ranks, all-reducing flat buckets of at most ``bucket`` elements (missing
-    gradients count as zero)."""
+    Wrapping broadcasts rank 0's parameters and buffers. ``gradient_as_bucket_view`` keeps a single copy of the
+    gradients (they live in DDP's buckets).
+    """
     if par.world_size <= 1:
-        return
-    for p in params:
-        if p.grad is None:
-            p.grad = torch.zeros_like(p)
-    start = 0
-    while start < len(params):
-        end, size = start, 0
-        while end < len(params) and (size == 0 or size + params[end].numel() <= bucket):
-            size += params[end].numel()
-            end += 1
-        flat = torch.cat([p.grad.reshape(-1) for p in params[start:end]])
-        dist.all_reduce(flat)
-        flat /= par.world_size
-        offset = 0
-        for p in params[start:end]:
-            p.grad.copy_(flat[offset : offset + p.numel()].view_as(p))
-            offset += p.numel()
-        start = end
+        return model
+    from torch.nn.parallel import DistributedDataParallel
+
+    return DistributedDataParallel(model, device_ids=[par.device.index] if par.device.type == "cuda" else None,
+                                   find_unused_parameters=True, gradient_as_bucket_view=True)
 
 
 def average_scalars(values: dict[str, float], par: Parallel) -> dict[str, float]:
@@ -207,10 +190,10 @@ class Trainer:
         self.perceptual = perceptual.to(par.device) if perceptual is not None else None
         self.run_record = run_record or {}
         model.to(par.device).train()
-        broadcast_parameters(model, par)
-        self.ema = ema_state(model)
         if config.activation_checkpointing:
             enable_activation_checkpointing(model)
+        self.network = data_parallel(model, par)  # what the steps call; self.model is what checkpoints hold
+        self.ema = ema_state(model)
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(parameter_groups(model, config.weight_decay), lr=config.lr,
                                            betas=config.betas)
@@ -271,10 +254,9 @@ class Trainer:
         c, par = self.config, self.par
         start = time.perf_counter()
         batch = (batch if batch is not None else self.batches(self.step)).to(par.device)
-        out = self.model(batch, autocast_dtype=self.autocast, dpt_chunk=c.dpt_chunk)
+        out = self.network(batch, autocast_dtype=self.autocast, dpt_chunk=c.dpt_chunk)
         terms = objective(out, batch, c, self.perceptual, _step_generator(c.seed, self.step, par.rank))
-        terms["total"].backward()
-        average_gradients(self.params, par)
+        terms["total"].backward()  # under DDP, the gradients arrive averaged over the ranks
         grad_norm = float(torch.nn.utils.clip_grad_norm_(self.params, c.grad_clip if c.grad_clip > 0 else math.inf))
         values = average_scalars({k: float(v.detach()) for k, v in terms.items()}, par)
         finite = math.isfinite(values["total"]) and math.isfinite(grad_norm)
