@@ -250,8 +250,8 @@ def load_joint_state(model: TwoExpertModel, state: dict[str, Tensor], source: st
 
 
 # ------------------------------------------------------------------------------------ activation checkpoints
-#: Modules recomputed in the backward pass: every transformer block of both experts and the MVP DPT fusion blocks.
-#: (Checkpointing the whole DPT head instead measured 10.38 vs 10.23 GiB peak RSS and +1.3 % FLOPs: not better.)
+#: Modules recomputed in the backward pass: every transformer block of both experts and the MVP DPT fusion blocks
+#: (full-size DA3-L + MVP step, 6 + 6 views at 224², fp32 CPU: 5.1 GiB peak RSS instead of 12.6 GiB).
 CHECKPOINTED = (da3.Block, mvp.Block, mvp.FusionBlock)
 
 
