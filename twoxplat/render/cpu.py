@@ -205,21 +205,20 @@ def _bin_tiles(means2d, conics, opacities, radii, width, height):
 
 @njit(cache=True)
 def _schedule(offsets, n_slots):
-    """Split all tiles, in raster order, into ``n_slots`` contiguous bands of about equal cost (intersections,
-    plus one per tile for writing its pixels). Contiguous bands keep neighbouring tiles, which share Gaussians, on
-    the same core's cache."""
+    """First tile ``[n_slots + 1]`` of each of ``n_slots`` contiguous bands of tiles (raster order, views one after
+    another) of about equal cost: intersections plus one per tile for writing its pixels. Contiguous bands keep
+    neighbouring tiles, which share Gaussians, on the same core's cache."""
     cost = offsets[1:] - offsets[:-1] + 1
-    items = np.arange(cost.shape[0]).astype(np.int64)
     cum = np.cumsum(cost)
     total = cum[-1] if cum.shape[0] > 0 else 0
     slot_offsets = np.zeros(n_slots + 1, np.int64)
     j = 0
     for s in range(1, n_slots):
-        while j < items.shape[0] and cum[j] * n_slots <= total * s:
+        while j < cost.shape[0] and cum[j] * n_slots <= total * s:
             j += 1
         slot_offsets[s] = j
-    slot_offsets[n_slots] = items.shape[0]
-    return slot_offsets, items
+    slot_offsets[n_slots] = cost.shape[0]
+    return slot_offsets
 
 
 # ----------------------------------------------------------------------------------------------- kernels
@@ -346,9 +345,9 @@ def _tile_box(item, tiles_x, n_tiles, width, height):
 
 
 @njit(parallel=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
-def _forward(rec, D, offsets, ids, slot_offsets, items, width, height, backgrounds, colors_out, alphas_out, t_out,
+def _forward(rec, D, offsets, ids, slot_offsets, width, height, backgrounds, colors_out, alphas_out, t_out,
              last_out, lanes):
-    """Front-to-back compositing of packed records ``[G, R]`` (:func:`_pack`) over every tile of ``items``.
+    """Front-to-back compositing of packed records ``[G, R]`` (:func:`_pack`), every tile of every view.
     Writes the colours ``[C, H, W, D]`` (accumulated features + T·background ``[C, D]``), alphas ``[C, H, W, 1]``
     = 1 − T, the final transmittance T ``[C, H, W]`` and the intersection index of the last contributing
     Gaussian per pixel ``[C, H, W]`` (-1 if none). ``lanes`` must be 16 (see the note above the kernels)."""
@@ -363,7 +362,7 @@ def _forward(rec, D, offsets, ids, slot_offsets, items, width, height, backgroun
         # constant distances between the reads and writes of the channel loop instead of two unrelated pointers.
         acc = np.empty(TILE + D * TILE * TILE, np.float32)
         for j in range(slot_offsets[s], slot_offsets[s + 1]):
-            cam, px0, py0, px1, py1 = _tile_box(items[j], tiles_x, n_tiles, width, height)
+            cam, px0, py0, px1, py1 = _tile_box(j, tiles_x, n_tiles, width, height)
             T[:] = _ONE
             last[:] = -1
             acc[:] = _ZERO
@@ -373,8 +372,8 @@ def _forward(rec, D, offsets, ids, slot_offsets, items, width, height, backgroun
                     live[_lane_index(row, col)] = 1
             fx0 = _F32(px0) + _HALF
             fy0 = _F32(py0) + _HALF
-            start = offsets[items[j]]
-            for k in range(start, offsets[items[j] + 1]):
+            start = offsets[j]
+            for k in range(start, offsets[j + 1]):
                 if (k - start) % _EXIT_CHECK == 0:
                     n_live = 0
                     for blk in range(TILE):
@@ -445,7 +444,7 @@ _B_GF = np.uint64(12) * _NL
 
 
 @njit(parallel=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
-def _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final, last_in, backgrounds, v_colors,
+def _backward(rec, D, offsets, ids, slot_offsets, width, height, t_final, last_in, backgrounds, v_colors,
               v_alphas, grads, v_bg_parts):
     """Back-to-front replay of :func:`_forward` given ∂L/∂colours ``v_colors [C, H, W, D]`` and ∂L/∂alphas
     ``v_alphas [C, H, W, 1]``. Adds (∂mx, ∂my, ∂a, ∂b, ∂c, ∂o, ∂feats...) of every Gaussian into
@@ -465,7 +464,7 @@ def _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final,
         buf = np.empty(int(be0 + np.uint64(D) * _NP), np.float32)
         g_sums, g_end = int(_B_G6), int(vo0)  # the per-lane gradient sums: 6 parameters then D features
         for j in range(slot_offsets[s], slot_offsets[s + 1]):
-            cam, px0, py0, px1, py1 = _tile_box(items[j], tiles_x, n_tiles, width, height)
+            cam, px0, py0, px1, py1 = _tile_box(j, tiles_x, n_tiles, width, height)
             last[:] = -1
             T[:] = _ONE
             vt[:] = _ZERO
@@ -489,7 +488,7 @@ def _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final,
                 block_last[blk] = last[blk * TILE:(blk + 1) * TILE].max()
             fx0 = _F32(px0) + _HALF
             fy0 = _F32(py0) + _HALF
-            for k in range(k_max, offsets[items[j]] - 1, -1):
+            for k in range(k_max, offsets[j] - 1, -1):
                 g = ids[k]
                 mx, my, a, b, c, o = rec[g, 0], rec[g, 1], rec[g, 2], rec[g, 3], rec[g, 4], rec[g, 5]
                 lx0 = max(rec[g, 6] - _F32(px0), _ZERO)
@@ -1058,29 +1057,29 @@ class _Rasterize(torch.autograd.Function):
             width, height,
         )
         rec[:, 6:10] = bbox  # pixel indices: exact in float32
-        slot_offsets, items = _schedule(offsets, numba.get_num_threads())
+        slot_offsets = _schedule(offsets, numba.get_num_threads())
 
         bg = _np32(backgrounds)
         colors = torch.empty(C, height, width, D)
         alphas = torch.empty(C, height, width, 1)
         t_final = np.empty((C, height, width), np.float32)
         last = np.empty((C, height, width), np.int32)
-        _forward(rec, D, offsets, ids, slot_offsets, items, width, height, bg, colors.numpy(), alphas.numpy(),
+        _forward(rec, D, offsets, ids, slot_offsets, width, height, bg, colors.numpy(), alphas.numpy(),
                  t_final, last, _NL)
-        ctx.kernel_inputs = (rec, offsets, ids, slot_offsets, items, t_final, last, bg, order)
+        ctx.kernel_inputs = (rec, offsets, ids, slot_offsets, t_final, last, bg, order)
         ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, features.dtype, backgrounds.dtype)
         return colors.to(features.dtype), alphas.to(features.dtype)
 
     @staticmethod
     def backward(ctx, v_colors, v_alphas):
-        rec, offsets, ids, slot_offsets, items, t_final, last, bg, order = ctx.kernel_inputs
+        rec, offsets, ids, slot_offsets, t_final, last, bg, order = ctx.kernel_inputs
         C, N = order.shape
         D = bg.shape[1]
         height, width = t_final.shape[1:]
         slots = slot_offsets.shape[0] - 1
         grads = np.zeros((slots, C * N, 6 + D), np.float32)
         v_bg = np.zeros((slots, C, D))
-        _backward(rec, D, offsets, ids, slot_offsets, items, width, height, t_final, last, bg, _np32(v_colors),
+        _backward(rec, D, offsets, ids, slot_offsets, width, height, t_final, last, bg, _np32(v_colors),
                   _np32(v_alphas), grads, v_bg)
         out = (torch.empty(C, N, 2), torch.empty(C, N, 3), torch.empty(C, N), torch.empty(C, N, D))
         _unpack_grads(grads, order, *(t.numpy() for t in out))  # fixed slot order: deterministic
