@@ -115,7 +115,7 @@ def optimise_gaussians(
 ) -> tuple[Gaussians, Cameras, dict]:
     """Fit ``gaussians`` to ``images`` (``[3, H_i, W_i]`` in ``[0, 1]`` at the cameras' sizes) seen by ``cameras``.
 
-    Returns the Gaussians (same frame, SH degree and metadata), the cameras (optimised with ``with_poses``, else
+    Returns the Gaussians (float32 on the CPU; same frame, SH degree and metadata), the cameras (optimised with ``with_poses``, else
     unchanged) and stats: ``iterations``, ``seconds``, ``pruned``, ``final_loss`` (mean of the last 10 steps) and
     ``loss_curve``.
     """
@@ -123,11 +123,12 @@ def optimise_gaussians(
         raise ValueError(f"loss must be one of {LOSSES}, got {config.loss!r}")
     generator = generator or torch.Generator().manual_seed(0)
     device = torch.device(config.device)
+    gaussians = gaussians.to(device, torch.float32)  # the fields that are not optimised ride along
     extent = camera_extent(cameras)
     opacity_key = "opacity_sh" if gaussians.opacity_sh is not None else "opacity_logits"
     lrs = {"means": config.lr_means * extent, "quats": config.lr_quats, "log_scales": config.lr_scales,
            opacity_key: config.lr_opacity, "sh": config.lr_sh}
-    params = {k: getattr(gaussians, k).detach().to(device, torch.float32).clone().requires_grad_(True) for k in lrs}
+    params = {k: getattr(gaussians, k).detach().clone().requires_grad_(True) for k in lrs}
     optimizer = _adam(params, lrs)
     w2c = cameras.w2c.to(device, torch.float32).clone()
     tau = torch.zeros(len(cameras), 6, device=device, requires_grad=True)
@@ -159,7 +160,7 @@ def optimise_gaussians(
                 if not keep.all():
                     pruned += int((~keep).sum())
                     params, optimizer = _prune(params, optimizer, lrs, keep)
-                    gaussians = gaussians.subset(keep.to(gaussians.means.device))  # the fields not optimised
+                    gaussians = gaussians.subset(keep)
             for group in optimizer.param_groups:
                 if group["name"] == "means":
                     group["lr"] = lrs["means"] * config.lr_means_final**progress
@@ -190,7 +191,7 @@ def optimise_gaussians(
                 start = time.perf_counter()
     finally:
         torch.set_num_threads(threads)
-    result = replace(gaussians, **{k: p.detach().cpu() for k, p in params.items()})
+    result = replace(gaussians, **{k: p.detach() for k, p in params.items()}).to("cpu")
     if result.opacity_sh is not None:
         result = replace(result, opacity_logits=SH_C0 * result.opacity_sh[:, 0])
     out_cams = replace(cameras, w2c=w2c.detach().to(cameras.w2c)) if config.with_poses else cameras
