@@ -140,17 +140,21 @@ def rasterization(
         if bg is not None:
             bg = torch.cat([bg, bg.new_zeros(C, 1)], dim=-1)
 
-    if name == "cpu":
+    expected = render_mode in ("ED", "RGB+ED")
+    if name == "cpu":  # the kernels divide by alpha themselves (fewer passes over the images)
         from twoxplat.render.cpu import rasterize_to_pixels
-    elif name == "gsplat":
-        from twoxplat.render.gsplat_backend import rasterize_to_pixels
-    else:
-        from twoxplat.render.reference import reference_rasterize as rasterize_to_pixels
-    render, alphas = rasterize_to_pixels(means2d, conics, opac, feats, radii, depths, width, height, bg)
 
-    if render_mode in ("ED", "RGB+ED"):
-        expected = render[..., -1:] / alphas.clamp_min(1e-10)
-        render = torch.cat([render[..., :-1], expected], dim=-1)
+        render, alphas = rasterize_to_pixels(means2d, conics, opac, feats, radii, depths, width, height, bg,
+                                             expected_depth=expected)
+    else:
+        if name == "gsplat":
+            from twoxplat.render.gsplat_backend import rasterize_to_pixels
+        else:
+            from twoxplat.render.reference import reference_rasterize as rasterize_to_pixels
+        render, alphas = rasterize_to_pixels(means2d, conics, opac, feats, radii, depths, width, height, bg)
+        if expected:
+            depth = render[..., -1:] / alphas.clamp_min(1e-10)
+            render = torch.cat([render[..., :-1], depth], dim=-1)
     meta = {
         "means2d": means2d, "radii": radii, "depths": depths, "conics": conics, "opacities": opac,
         "width": width, "height": height, "backend": name,

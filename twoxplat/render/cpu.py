@@ -1043,9 +1043,45 @@ def project_gaussians_cpu(
                      radii=None if opacities is None else radii)
 
 
+#: Expected depth divides by ``max(alpha, 1e-10)`` (as ``render / alphas.clamp_min(1e-10)`` in torch).
+_ED_EPS = _F32(1e-10)
+
+
+@njit(parallel=True, cache=True)
+def _expected_depth(colors, alphas, raw):
+    """In place: the last channel of ``colors`` ``[C, H, W, D]`` becomes itself / max(alpha, 1e-10) (the
+    expected depth); its value before is kept in ``raw`` ``[C, H, W]``. No fastmath: the same rounding as torch."""
+    C, H, W, D = colors.shape
+    for task in prange(C * H):
+        c, y = task // H, task % H
+        for x in range(W):
+            v = colors[c, y, x, D - 1]
+            raw[c, y, x] = v
+            colors[c, y, x, D - 1] = v / max(alphas[c, y, x, 0], _ED_EPS)
+
+
+@njit(parallel=True, cache=True)
+def _expected_depth_vjp(v_colors, v_alphas, raw, t_final):
+    """Gradients with respect to the colours and alphas before :func:`_expected_depth`, given those after it
+    (new arrays): ∂/∂raw = g / α', ∂/∂α += −g·raw / α'² where α ≥ 1e-10 (torch's division and clamp_min rules)."""
+    C, H, W, D = v_colors.shape
+    vc = v_colors.copy()
+    va = v_alphas.copy()
+    for task in prange(C * H):
+        c, y = task // H, task % H
+        for x in range(W):
+            alpha = _ONE - t_final[c, y, x]
+            a = max(alpha, _ED_EPS)
+            g = v_colors[c, y, x, D - 1]
+            vc[c, y, x, D - 1] = g / a
+            if alpha >= _ED_EPS:
+                va[c, y, x, 0] -= g * raw[c, y, x] / (a * a)
+    return vc, va
+
+
 class _Rasterize(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, features, backgrounds, radii, depths, width, height):
+    def forward(ctx, means2d, conics, opacities, features, backgrounds, radii, depths, width, height, expected):
         C, N = depths.shape
         D = features.shape[-1]
         radii_np = _np(radii.to(torch.int32))
@@ -1066,25 +1102,32 @@ class _Rasterize(torch.autograd.Function):
         last = np.empty((C, height, width), np.int32)
         _forward(rec, D, offsets, ids, slot_offsets, width, height, bg, colors.numpy(), alphas.numpy(),
                  t_final, last, _NL)
-        ctx.kernel_inputs = (rec, offsets, ids, slot_offsets, t_final, last, bg, order)
+        raw = None
+        if expected:
+            raw = np.empty((C, height, width), np.float32)
+            _expected_depth(colors.numpy(), alphas.numpy(), raw)
+        ctx.kernel_inputs = (rec, offsets, ids, slot_offsets, t_final, last, bg, order, raw)
         ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, features.dtype, backgrounds.dtype)
         return colors.to(features.dtype), alphas.to(features.dtype)
 
     @staticmethod
     def backward(ctx, v_colors, v_alphas):
-        rec, offsets, ids, slot_offsets, t_final, last, bg, order = ctx.kernel_inputs
+        rec, offsets, ids, slot_offsets, t_final, last, bg, order, raw = ctx.kernel_inputs
         C, N = order.shape
         D = bg.shape[1]
         height, width = t_final.shape[1:]
         slots = slot_offsets.shape[0] - 1
         grads = np.zeros((slots, C * N, 6 + D), np.float32)
         v_bg = np.zeros((slots, C, D))
-        _backward(rec, D, offsets, ids, slot_offsets, width, height, t_final, last, bg, _np32(v_colors),
-                  _np32(v_alphas), grads, v_bg)
+        v_colors, v_alphas = _np32(v_colors), _np32(v_alphas)
+        if raw is not None:
+            v_colors, v_alphas = _expected_depth_vjp(v_colors, v_alphas, raw, t_final)
+        _backward(rec, D, offsets, ids, slot_offsets, width, height, t_final, last, bg, v_colors, v_alphas, grads,
+                  v_bg)
         out = (torch.empty(C, N, 2), torch.empty(C, N, 3), torch.empty(C, N), torch.empty(C, N, D))
         _unpack_grads(grads, order, *(t.numpy() for t in out))  # fixed slot order: deterministic
         v_bg = torch.from_numpy(v_bg.sum(0))
-        return (*(g.to(dt) for g, dt in zip((*out, v_bg), ctx.dtypes)), None, None, None, None)
+        return (*(g.to(dt) for g, dt in zip((*out, v_bg), ctx.dtypes)), None, None, None, None, None)
 
 
 def rasterize_to_pixels(
@@ -1097,6 +1140,7 @@ def rasterize_to_pixels(
     width: int,
     height: int,
     backgrounds: Tensor | None = None,
+    expected_depth: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """Composite projected Gaussians front to back on the CPU (exact, gsplat "classic" semantics).
 
@@ -1107,6 +1151,8 @@ def rasterize_to_pixels(
         radii: ``[C, N, 2]`` int footprint radii, 0 = culled (:func:`~twoxplat.render.projection.compute_radii`).
         depths: ``[C, N]`` camera z used for the front-to-back order (ties keep the Gaussian order).
         backgrounds: ``[C, D]`` or None (zeros).
+        expected_depth: divide the last channel by ``max(alpha, 1e-10)`` (gsplat's "ED" modes) in the kernels
+            instead of in torch ops.
     Returns:
         ``colors [C, H, W, D]`` (accumulated features + T·background) and ``alphas [C, H, W, 1]`` = 1 − T.
         Differentiable w.r.t. means2d, conics, opacities, features and backgrounds; computed in float32.
@@ -1116,5 +1162,5 @@ def rasterize_to_pixels(
         backgrounds = features.new_zeros(C, features.shape[-1])
     return _Rasterize.apply(
         means2d, conics, opacities.expand(C, N), features, backgrounds.to(features.dtype), radii, depths,
-        int(width), int(height),
+        int(width), int(height), bool(expected_depth),
     )
