@@ -51,7 +51,8 @@ def _worker(scene_dir: str, weights: str, out: str) -> None:
     torch.distributed.destroy_process_group()
 
 
-def test_two_processes_average_the_single_process_gradients(tmp_path):
+def _tiny_weights_and_scene(tmp_path: Path) -> tuple[str, Path]:
+    """A tiny two-expert checkpoint and a 10-view synthetic COLMAP scene."""
     from safetensors.torch import save_file
 
     from twoxplat.synthetic import generate, write_example
@@ -61,13 +62,22 @@ def test_two_processes_average_the_single_process_gradients(tmp_path):
     save_file(tiny_model(0).state_dict(), weights)
     scene_dir = tmp_path / "scene"
     write_example(generate(num_views=10, size=48, supersample=1, num_points=200), scene_dir)
-    out = tmp_path / "grads.pt"
+    return weights, scene_dir
+
+
+def _torchrun(*args: str) -> None:
+    """``torchrun --standalone --nproc_per_node 2 ARGS`` with one thread per rank; fails the test on error."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1",
            "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           str(Path(__file__).resolve()), str(scene_dir), weights, str(out)]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", *args]
     result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
+
+
+def test_two_processes_average_the_single_process_gradients(tmp_path):
+    weights, scene_dir = _tiny_weights_and_scene(tmp_path)
+    out = tmp_path / "grads.pt"
+    _torchrun(str(Path(__file__).resolve()), str(scene_dir), weights, str(out))
 
     from twoxplat.training.trainer import Parallel
 
@@ -86,23 +96,11 @@ def test_two_processes_average_the_single_process_gradients(tmp_path):
 
 def test_finetune_command_under_torchrun(tmp_path):
     """``torchrun --nproc_per_node 2 -m twoxplat finetune``: both ranks train, rank 0 writes the run folder."""
-    from safetensors.torch import save_file
-
-    from twoxplat.synthetic import generate, write_example
-    from twoxplat.training.model import tiny_model
-
-    weights = str(tmp_path / "tiny.safetensors")
-    save_file(tiny_model(0).state_dict(), weights)
-    write_example(generate(num_views=10, size=48, supersample=1, num_points=200), tmp_path / "scene")
+    weights, scene_dir = _tiny_weights_and_scene(tmp_path)
     run = tmp_path / "run"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1",
-           "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "twoxplat",
-           "finetune", str(tmp_path / "scene"), "-o", str(run), "--init", weights, "--steps", "2", "--resolution",
-           str(SIZE), "--views", "2", "--targets", "2", "--batch", "1", "--window", "2-5", "--perceptual-weight", "0",
-           "--device", "cpu", "--quiet"]
-    result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr[-3000:]
+    _torchrun("-m", "twoxplat", "finetune", str(scene_dir), "-o", str(run), "--init", weights, "--steps", "2",
+              "--resolution", str(SIZE), "--views", "2", "--targets", "2", "--batch", "1", "--window", "2-5",
+              "--perceptual-weight", "0", "--device", "cpu", "--quiet")
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2] and all(r["batch"] == 2 for r in log)
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["ckpt_0000000000000002.pt"]
