@@ -135,4 +135,8 @@ def test_errors(workspace, tmp_path):
     assert _refine(*args, "-o", tmp_path / "a", "--mode", "bogus").exit_code == 2
     assert _refine(*args, "-o", tmp_path / "a", "--epa", "bogus").exit_code == 2
     (tmp_path / "exists").mkdir()
-    assert _refine(*args, "-o", tmp_path / "exists").exit_code == 4
+    (tmp_path / "exists" / "thesis.txt").write_text("not ours")
+    for extra in ([], ["--overwrite"]):  # a folder holding files 2xplat did not write is never replaced
+        refused = _refine(*args, "-o", tmp_path / "exists", *extra)
+        assert refused.exit_code == 4 and "thesis.txt" in refused.output, refused.output
+    assert (tmp_path / "exists" / "thesis.txt").read_text() == "not ours"

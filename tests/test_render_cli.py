@@ -70,7 +70,8 @@ def test_render_subset_refuses_existing_output_and_bad_names(tmp_path):
     _scene(tmp_path)
     args = ["render", str(tmp_path / "scene.ply"), "--poses", str(tmp_path / "ws"), "-o", str(tmp_path / "r")]
     assert runner.invoke(app, args + ["--names", "a.jpg", "-q"]).exit_code == 0
-    assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["a.png"]
+    # The renders and the manifest of what 2xplat wrote there (so --overwrite knows what it may replace).
+    assert sorted(p.name for p in (tmp_path / "r").iterdir()) == [".2xplat-manifest.json", "a.png"]
     again = runner.invoke(app, args + ["-q"])
     assert again.exit_code == 4 and "--overwrite" in again.output
     assert runner.invoke(app, args + ["--overwrite", "-q"]).exit_code == 0

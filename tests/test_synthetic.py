@@ -50,7 +50,7 @@ def _depth_points(cameras, depth: torch.Tensor, view: int) -> tuple[torch.Tensor
 def test_layout_and_model_read_back(written, example):
     names = [f"{i:04d}.png" for i in range(VIEWS)]
     assert sorted(p.name for p in (written / "images").iterdir()) == names
-    assert sorted(p.name for p in written.iterdir()) == ["SOURCE.md", "images", "sparse", "split.json"]
+    assert sorted(p.name for p in written.iterdir()) == [".2xplat-manifest.json", "SOURCE.md", "images", "sparse", "split.json"]
     assert {"cameras.txt", "images.txt", "points3D.txt"} <= {p.name for p in (written / "sparse" / "0").iterdir()}
     for i, name in enumerate(names):
         assert np.array_equal(np.asarray(Image.open(written / "images" / name)), example.images[i].numpy())
@@ -116,7 +116,7 @@ def test_ray_caster_agrees_with_sphere_tracing(written, example):
         assert torch.isinf(depth[escaped]).all()
         assert torch.isfinite(depth[hit]).all()
         z = t * (dirs @ cameras.c2w[view, :3, 2])
-        torch.testing.assert_close(z[hit], depth[hit], rtol=1e-6, atol=0)  # float32 depth
+        torch.testing.assert_close(z[hit], depth[hit], rtol=1e-5, atol=0)  # float32 depth (a float32 chain)
 
 
 def test_scene_points_project_onto_pixels_with_matching_depth(written, example):

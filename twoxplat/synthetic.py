@@ -673,7 +673,7 @@ def make_example(
     supersample: int = DEFAULT_SUPERSAMPLE,
 ) -> SyntheticExample:
     """Generate the example and write it to ``out_dir``; refuses an existing ``out_dir`` before rendering."""
-    check_writable(out_dir, overwrite)
+    check_writable(out_dir, overwrite, is_dir=True)
     example = generate(num_views, size, seed, supersample)
     write_example(example, out_dir, overwrite)
     return example

@@ -1,23 +1,142 @@
-"""Atomic outputs: write to a temporary sibling, then rename, so nothing is ever half-written."""
+"""Outputs that never destroy what is not ours and are never half-written.
+
+* :func:`check_writable` runs before any work: the output must be of the right kind (a file where a file is
+  written, a folder where a folder is), must not be or contain one of the command's inputs, must be writable,
+  and an existing one is replaced only with ``overwrite`` and only when it holds nothing 2xplat did not write.
+* :func:`atomic_path` writes into a temporary sibling (prefix :data:`TMP_PREFIX`) and renames it onto the output.
+  A folder written this way gets a manifest (:data:`MANIFEST`) of the files in it, so a later ``--overwrite``
+  knows which files are ours. Temporary leftovers of killed runs are removed by the next write to that output.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import json
 import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterable, Iterator
 
-from twoxplat.errors import OutputExistsError
+from twoxplat.errors import OutputExistsError, UsageError, bad_input
+
+#: Every temporary file or folder of an output ``NAME`` is ``.2xplat-tmp.NAME.<pid>.<random>``, in its directory.
+TMP_PREFIX = ".2xplat-tmp."
+#: Written into every output folder: the relative paths of the files 2xplat wrote there.
+MANIFEST = ".2xplat-manifest.json"
+
+#: ``owned(relative_posix_path) -> bool``: whether a file in an existing output folder is one the command writes.
+Owned = Callable[[str], bool]
 
 
-def check_writable(path: str | os.PathLike, overwrite: bool) -> Path:
-    """Refuse to replace an existing output unless ``overwrite``; return the path."""
+def _files(folder: Path) -> list[str]:
+    """Relative POSIX paths of every non-folder entry below ``folder`` (links are not followed)."""
+    out = []
+    for root, dirs, files in os.walk(folder):
+        rel = Path(root).relative_to(folder)
+        out += [(rel / f).as_posix() for f in files]
+        out += [(rel / d).as_posix() for d in dirs if (Path(root) / d).is_symlink()]
+    return sorted(out)
+
+
+def _manifest(folder: Path) -> set[str]:
+    try:
+        names = json.loads((folder / MANIFEST).read_text())["files"]
+        return {str(n) for n in names}
+    except (OSError, ValueError, KeyError, TypeError):
+        return set()
+
+
+def foreign_files(folder: Path, owned: Owned | None = None) -> list[str]:
+    """Files in the existing output ``folder`` that 2xplat did not write: neither in its manifest nor ``owned``."""
+    ours = _manifest(folder) | {MANIFEST}
+    return [f for f in _files(folder) if f not in ours and not (owned and owned(f))]
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    return path == folder or folder in path.parents
+
+
+def _writable_location(path: Path) -> None:
+    """The nearest existing ancestor of ``path`` must be a folder we can create entries in (probed for real:
+    read-only mounts and full disks are seen too)."""
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UsageError(f"{path}: {parent} is a file, not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=TMP_PREFIX + "probe.", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        reason = "read-only file system" if exc.errno == errno.EROFS else (exc.strerror or str(exc))
+        raise bad_input(parent, f"cannot write the output here ({reason})") from None
+
+
+def check_writable(path: str | os.PathLike, overwrite: bool, *, is_dir: bool = False,
+                 inputs: Iterable[str | os.PathLike | None] = (), owned: Owned | None = None) -> Path:
+    """Check an output before any work is done; return it as a :class:`Path`.
+
+    Raises :class:`UsageError` (exit 2) for a folder where a file is expected or the reverse, and for an output
+    that is, contains or lies inside one of ``inputs`` (when replacing it could touch them); :class:`BadInputError`
+    (exit 3) when its location cannot be written; :class:`OutputExistsError` (exit 4) when it exists and
+    ``overwrite`` is off (an empty folder counts as absent), or when an existing folder holds a file 2xplat did
+    not write (``owned`` names the files the command itself writes, for folders made by other tools or older
+    versions, e.g. a COLMAP model).
+    """
     path = Path(path)
-    if path.exists() and not overwrite:
-        raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
+    real = Path(os.path.realpath(path))
+    for item in inputs:
+        if item is None:
+            continue
+        src = Path(os.path.realpath(item))
+        if _inside(src, real):
+            raise UsageError(f"{path}: the output would replace the input {item}; choose another output path")
+    empty_folder = is_dir and path.is_dir() and not path.is_symlink() and not any(path.iterdir())
+    if (path.exists() or path.is_symlink()) and not empty_folder:
+        if is_dir and not path.is_dir():
+            raise UsageError(f"{path}: exists and is not a folder (this output is a folder)")
+        if not is_dir and path.is_dir():
+            raise UsageError(f"{path}: is a folder (this output is a file)")
+        foreign = foreign_files(path, owned) if is_dir else []
+        if foreign:  # named first: --overwrite would not help
+            raise OutputExistsError(
+                f"{path}: holds files 2xplat did not write (e.g. {foreign[0]!r}; {len(foreign)} in all); "
+                "--overwrite replaces only 2xplat's own outputs: move them or choose another output folder")
+        if not overwrite:
+            raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
+    _writable_location(path)
     return path
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temporaries(dest: Path) -> list[Path]:
+    """Remove the temporaries of ``dest`` left by runs that no longer exist (killed mid-write); return them."""
+    removed = []
+    parent = dest.parent
+    if not parent.is_dir():
+        return removed
+    for entry in parent.glob(f"{TMP_PREFIX}{dest.name}.*"):
+        pid_text = entry.name[len(TMP_PREFIX) + len(dest.name) + 1:].split(".", 1)[0]
+        if not pid_text.isdigit() or int(pid_text) == os.getpid() or _pid_alive(int(pid_text)):
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
+        removed.append(entry)
+    return removed
 
 
 def _umask() -> int:
@@ -28,7 +147,7 @@ def _umask() -> int:
 
 def _replace(tmp: Path, dest: Path) -> None:
     if dest.is_dir() and not dest.is_symlink():
-        old = dest.with_name(f".{dest.name}.old-{os.getpid()}")
+        old = dest.with_name(f"{TMP_PREFIX}{dest.name}.{os.getpid()}.old")
         dest.rename(old)
         tmp.rename(dest)
         shutil.rmtree(old, ignore_errors=True)
@@ -37,23 +156,30 @@ def _replace(tmp: Path, dest: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_path(dest: str | os.PathLike, overwrite: bool = False, is_dir: bool = False) -> Iterator[Path]:
+def atomic_path(dest: str | os.PathLike, overwrite: bool = False, is_dir: bool = False,
+                owned: Owned | None = None) -> Iterator[Path]:
     """Yield a temporary path next to ``dest``; on success it is renamed onto ``dest``.
 
-    On an exception the temporary file or folder is removed and ``dest`` is untouched.
+    ``dest`` is checked as by :func:`check_writable` (again, in case it changed while the command worked). A
+    folder gets a :data:`MANIFEST` of its files before the rename. On an exception the temporary is removed and ``dest``
+    is untouched.
     """
-    dest = check_writable(dest, overwrite)
+    dest = check_writable(dest, overwrite, is_dir=is_dir, owned=owned)
     dest.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(dest)
+    prefix = f"{TMP_PREFIX}{dest.name}.{os.getpid()}."
     if is_dir:
-        tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
+        tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=dest.parent))
     else:
-        fd, name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp" + dest.suffix, dir=dest.parent)
+        fd, name = tempfile.mkstemp(prefix=prefix, suffix=dest.suffix, dir=dest.parent)
         os.close(fd)
         tmp = Path(name)
     # mkstemp/mkdtemp create private (0600/0700) entries; outputs get the usual umask-based permissions.
     tmp.chmod((0o777 if is_dir else 0o666) & ~_umask())
     try:
         yield tmp
+        if is_dir:
+            (tmp / MANIFEST).write_text(json.dumps({"files": _files(tmp)}, indent=1) + "\n")
         _replace(tmp, dest)
     except BaseException:
         if tmp.is_dir():

@@ -18,6 +18,7 @@ from twoxplat.errors import BadInputError, UsageError, bad_input
 from twoxplat.io import convert as formats
 from twoxplat.io.atomic import check_writable
 from twoxplat.io.colmap import SparseModel, find_model_dir, read_model, write_model
+from twoxplat.io.layout import model_file
 
 FORMATS = ("colmap", "transforms", "llff")
 
@@ -112,7 +113,8 @@ def main(input: Path, output: Path, config: ConvertConfig | None = None) -> dict
         dest = _output_file(output, formats.TRANSFORMS_FILE, ".json")
     else:
         dest = _output_file(output, formats.POSES_BOUNDS_FILE, ".npy")
-    check_writable(dest, config.overwrite)
+    check_writable(dest, config.overwrite, is_dir=config.target == "colmap", inputs=[input, config.images],
+                   owned=model_file if config.target == "colmap" else None)
 
     model, bounds, images = _read(input, source, config)
     cameras, points = model.cameras, model.points if len(model.points) else None

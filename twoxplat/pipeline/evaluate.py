@@ -45,17 +45,20 @@ def match_images(renders: Path, images: Path) -> tuple[list[tuple[str, str]], li
     """Pair files of two folders by relative path without extension (``a.png`` matches ``a.jpg``).
 
     Returns ``[(render_name, gt_name)]`` in ground-truth name order, unmatched render names, unmatched GT names.
+    The ``alpha/`` and ``depth/`` side outputs of ``2xplat render`` in the renders folder are not renders.
     """
-    def by_stem(folder: Path) -> dict[str, str]:
+    def by_stem(folder: Path, skip: tuple[str, ...] = ()) -> dict[str, str]:
         stems: dict[str, str] = {}
         for name in list_images(folder):
+            if name.startswith(skip):
+                continue
             stem = str(PurePosixPath(name).with_suffix(""))
             if stem in stems:
                 raise bad_input(folder, f"{stems[stem]!r} and {name!r} have the same name; keep only one")
             stems[stem] = name
         return stems
 
-    pred, gt = by_stem(renders), by_stem(images)
+    pred, gt = by_stem(renders, skip=("alpha/", "depth/")), by_stem(images)
     pairs = [(pred[s], gt[s]) for s in sorted(gt, key=gt.get) if s in pred]
     unmatched_pred = sorted(pred[s] for s in pred if s not in gt)
     unmatched_gt = sorted(gt[s] for s in gt if s not in pred)
@@ -84,11 +87,11 @@ def _stats(values: list[float]) -> dict[str, float | None]:
 def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str, Any]:
     """Per-image and aggregate PSNR/SSIM/LPIPS of the renders against the ground truth (matched by name)."""
     pairs, unmatched_pred, unmatched_gt = match_images(renders, images)
-    if unmatched_pred or unmatched_gt:
-        console.warn(
-            f"not evaluated, no counterpart: {len(unmatched_pred)} render(s) {_some(unmatched_pred)} and "
-            f"{len(unmatched_gt)} ground-truth image(s) {_some(unmatched_gt)} (all listed in the metrics JSON)"
-        )
+    if unmatched_pred:  # a render without its photo is a mistake; photos without renders are usual (held out)
+        console.warn(f"not evaluated: {len(unmatched_pred)} render(s) {_some(unmatched_pred)} have no ground-truth "
+                     f"image of the same name in {images} (listed in the metrics JSON)")
+    if unmatched_gt:
+        console.log(f"{len(pairs)} render(s) scored; {len(unmatched_gt)} other ground-truth image(s) have no render")
     device = resolve_device(config.device)
     lpips_model, lpips_reason = None, None
     if not config.lpips:
@@ -101,7 +104,7 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str
             console.warn(f"LPIPS is not computed: {lpips_reason}")
     per_image, sizes = [], set()
     with torch.no_grad():
-        for pred_name, gt_name in console.track(pairs, "image metrics"):
+        for pred_name, gt_name in console.track(pairs, "image metrics", unit="images"):
             pred = torch.from_numpy(load_image(renders / pred_name)).permute(2, 0, 1)
             gt = torch.from_numpy(load_image(images / gt_name)).permute(2, 0, 1)
             if pred.shape != gt.shape:
@@ -252,7 +255,7 @@ def main(
     if renders is None and poses is None:
         raise UsageError("nothing to evaluate: give --renders DIR --images DIR and/or --poses MODEL --reference MODEL")
     if output is not None:
-        check_writable(output, config.overwrite)
+        check_writable(output, config.overwrite, inputs=[renders, images, poses, reference])
     metrics: dict[str, Any] = {"seed": config.seed, "versions": _versions(), "timings": {}}
     if renders is not None:
         with console.stage("image metrics") as timing:

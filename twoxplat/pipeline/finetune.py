@@ -21,8 +21,8 @@ from pathlib import Path
 import torch
 
 from twoxplat import __version__, console
-from twoxplat.errors import MissingWeightsError, OutputExistsError, UsageError
-from twoxplat.io.atomic import atomic_path
+from twoxplat.errors import MissingWeightsError, OutputExistsError, UsageError, bad_input
+from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.runtime import resolve_device
 from twoxplat.training.losses import CameraLossWeights
 from twoxplat.training.trainer import TrainConfig
@@ -99,6 +99,10 @@ def _validate(config: FinetuneConfig) -> None:
         raise UsageError(f"--resolution {config.resolution}: too small")
     if config.perceptual_weight < 0:
         raise UsageError("--perceptual-weight must be >= 0")
+
+
+def _check_perceptual_weights(config: FinetuneConfig) -> None:
+    """Checked after the data, in the order a user fixes things: the data first, then the extra weights."""
     if config.perceptual_weight > 0 and config.vgg_weights is None:
         from twoxplat.training.losses import VGG_HINT
 
@@ -154,6 +158,10 @@ def main(data: str | Path, output: str | Path, config: FinetuneConfig | None = N
     config = _resolve_preset(config or FinetuneConfig())
     _validate(config)
     output = Path(output)
+    if not Path(data).exists():
+        raise bad_input(data, "no such file or folder (the training data)")
+    # The run folder may hold other files: finetune writes and replaces only its own names in it.
+    check_writable(output, True, is_dir=True, inputs=[data, config.scene_list], owned=lambda _: True)
     settings = training_data.parse_settings(config.views, config.targets, config.batch, config.window)
     par = init_parallel(resolve_device(config.device))
     if not par.main:
@@ -167,9 +175,10 @@ def main(data: str | Path, output: str | Path, config: FinetuneConfig | None = N
         torch.backends.cuda.matmul.allow_tf32 = False
         torch.backends.cudnn.allow_tf32 = False
 
-    perceptual = VGGPerceptualLoss.from_file(config.vgg_weights) if config.perceptual_weight > 0 else None
     scene_list = training_data.read_scene_list(config.scene_list) if config.scene_list else None
     scenes = training_data.find_scenes(data, config.data_format, scene_list)
+    _check_perceptual_weights(config)
+    perceptual = VGGPerceptualLoss.from_file(config.vgg_weights) if config.perceptual_weight > 0 else None
     sampler = training_data.FrameWindowSampler(scenes, settings, config.resolution, seed=config.seed,
                                                rank=par.rank, reverse_prob=config.reverse_prob,
                                                target_has_input=config.target_has_input)

@@ -417,7 +417,7 @@ def run_protocol(
     protocol = PROTOCOLS[name]
     size = config.resolution or protocol.resolution
     if output is not None:
-        check_writable(output, config.overwrite)
+        check_writable(output, config.overwrite, inputs=[index, data_root])
     scenes = load_index(index, protocol)
     dataset = Dataset(data_root)
     keys = list(scenes)[: config.max_scenes] if config.max_scenes else list(scenes)
@@ -447,7 +447,7 @@ def run_protocol(
 
     rows = []
     start = time.perf_counter()
-    for key in console.track(dataset.order(present), f"{name} scenes"):
+    for key in console.track(dataset.order(present), f"{name} scenes", unit="scenes"):
         item = scenes[key]
         frames = dataset.frames(key, item["context"] + item["target"])
         rows.append(evaluate_scene(key, frames, item["context"], item["target"], models, config, size,

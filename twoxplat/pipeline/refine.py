@@ -46,6 +46,7 @@ from twoxplat.pose_alignment import (
     parameter_frame,
     pose_change,
 )
+from twoxplat.render import pick_backend
 from twoxplat.render.scene import render_gaussians
 from twoxplat.runtime import resolve_device
 
@@ -54,6 +55,11 @@ FRAMES = ("context", "world")
 #: Metadata key (list of image names) under which a producer records the views the Gaussians were made from.
 CONTEXT_KEY = "context_views"
 SIDECAR = "2xplat.json"
+
+
+def _owned(relative: str) -> bool:
+    """The files ``refine`` writes in its output folder (an existing one holding others is not replaced)."""
+    return relative in (SIDECAR, "scene.ply") or relative.startswith(("sparse/0/", "renders/"))
 
 
 @dataclass
@@ -279,12 +285,13 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
     config = config or RefineConfig()
     _validate(config)
     ply, poses, images, output = Path(ply), Path(poses), Path(images), Path(output)
-    check_writable(output, config.overwrite)
+    check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses, images], owned=_owned)
+    device = resolve_device(config.device)
+    pick_backend(config.backend, device)
     gaussians = read_ply(ply)
     model = read_model(poses)
     cameras = model.cameras
     targets = choose_targets(gaussians, cameras, config, poses)
-    device = resolve_device(config.device)
     torch.manual_seed(config.seed)
     with console.stage(f"refine ({config.mode})") as timing:
         if config.mode == "epa":
@@ -298,7 +305,7 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
         "background": list(config.background), "versions": {"twoxplat": __version__, "torch": torch.__version__},
         **record, "total_seconds": timing["seconds"],
     }
-    with atomic_path(output, overwrite=config.overwrite, is_dir=True) as tmp:
+    with atomic_path(output, overwrite=config.overwrite, is_dir=True, owned=_owned) as tmp:
         write_model(out_cams, tmp / "sparse" / "0", points=model.points, colors=model.colors)
         if refined is not None:
             refined = replace(refined, metadata={**gaussians.metadata, "refine": {

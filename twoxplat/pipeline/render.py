@@ -10,10 +10,11 @@ import torch
 
 from twoxplat import console
 from twoxplat.errors import bad_input
-from twoxplat.io.atomic import atomic_path
+from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import read_cameras
 from twoxplat.io.images import write_image
 from twoxplat.io.ply import read_ply
+from twoxplat.render import pick_backend
 from twoxplat.render.scene import render_gaussians
 from twoxplat.runtime import resolve_device
 
@@ -37,20 +38,29 @@ def output_name(image_name: str, suffix: str = ".png") -> str:
 def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = None) -> dict:
     """Render ``ply`` at the cameras of the COLMAP model ``poses`` into the folder ``output``.
 
-    Returns a summary dict (``images``, ``gaussians``, ``seconds``, ``output``).
+    Returns a summary dict (``images``, ``gaussians``, ``seconds``, ``output``). An existing ``output`` is replaced
+    (with ``overwrite``) only when it holds nothing but renders: files 2xplat wrote there, or the names this call
+    writes.
     """
     config = config or RenderConfig()
-    gaussians = read_ply(ply)
+    output = check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses])
     cameras = read_cameras(poses)
     if config.names:
         missing = [n for n in config.names if n not in cameras.names]
         if missing:
             raise bad_input(poses, f"no camera named {missing[0]!r} in the model ({len(missing)} names not found)")
         cameras = cameras.select_names(config.names)
+    ours = set()
+    for n in cameras.names:
+        ours |= {output_name(n), f"depth/{output_name(n, '.exr')}", f"alpha/{output_name(n)}"}
+    check_writable(output, config.overwrite, is_dir=True, owned=ours.__contains__)
     device = resolve_device(config.device)
+    pick_backend(config.backend, device)  # an explicit backend that cannot run fails before any work
+    gaussians = read_ply(ply)
     gaussians = gaussians.to(device, torch.float32)
-    with console.stage("render") as timing, atomic_path(output, overwrite=config.overwrite, is_dir=True) as tmp:
-        for i in console.track(range(len(cameras)), "render", total=len(cameras)):
+    with console.stage("render") as timing, atomic_path(output, overwrite=config.overwrite, is_dir=True,
+                                                        owned=ours.__contains__) as tmp:
+        for i in console.track(range(len(cameras)), "render", total=len(cameras), unit="views"):
             view = cameras.select([i])
             out = render_gaussians(
                 gaussians, view, background=config.background,

@@ -38,19 +38,26 @@ def _features(
     raise ValueError(f"colors must be [N, D] or [C, N, D] without sh_degree, got {tuple(colors.shape)}")
 
 
-def _pick_backend(backend: str, device: torch.device) -> str:
+def pick_backend(backend: str, device: torch.device) -> str:
+    """The rasteriser that renders tensors on ``device``: ``auto`` takes gsplat on CUDA when it works, else the
+    CPU one (a failing gsplat warns); an explicit ``gsplat`` that cannot run raises
+    :class:`~twoxplat.errors.NotAvailableError` (exit 7) with the reason, never falling back silently."""
     if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        from twoxplat.errors import UsageError
+
+        raise UsageError(f"--backend {backend}: expected one of {', '.join(BACKENDS)}")
     if backend in ("cpu", "reference"):
         return backend
     from twoxplat.render.gsplat_backend import gsplat_available
 
-    if device.type == "cuda" and gsplat_available(device, warn_on_failure=True):
+    if device.type == "cuda" and gsplat_available(device, warn_on_failure=backend == "auto"):
         return "gsplat"
-    if backend == "gsplat" and device.type != "cuda":  # (a failing gsplat on CUDA has warned already)
-        from twoxplat.console import warn
+    if backend == "gsplat":
+        from twoxplat.errors import NotAvailableError
+        from twoxplat.render.gsplat_backend import gsplat_failure
 
-        warn(f"backend='gsplat' needs CUDA tensors, got {device.type}; using the CPU rasteriser")
+        reason = gsplat_failure(device) if device.type == "cuda" else f"it needs CUDA tensors, not {device.type}"
+        raise NotAvailableError(f"--backend gsplat cannot run: {reason} (use --backend auto or cpu)")
     return "cpu"
 
 
@@ -104,7 +111,7 @@ def rasterization(
     if opacities.shape not in ((N,), (C, N)):
         raise ValueError(f"opacities must be [N] or [C, N], got {tuple(opacities.shape)}")
     width, height = int(width), int(height)
-    name = _pick_backend(backend, means.device)
+    name = pick_backend(backend, means.device)
     opac = opacities.expand(C, N)
 
     if name == "reference":

@@ -17,6 +17,7 @@ from twoxplat.console import warn
 
 TILE_SIZE = 16
 _status: dict[str, bool] = {}
+_failures: dict[str, str] = {}  #: device -> why gsplat could not be used there
 
 
 def _kernels():
@@ -69,6 +70,11 @@ def _smoke_test(device: torch.device) -> None:
         raise RuntimeError("one-Gaussian render disagrees with the CPU backend")
 
 
+def gsplat_failure(device: torch.device) -> str:
+    """Why :func:`gsplat_available` said no for ``device`` (after it was asked)."""
+    return _failures.get(str(device), "gsplat is not usable")
+
+
 def gsplat_available(device: torch.device, warn_on_failure: bool = True) -> bool:
     """True when ``device`` is CUDA, gsplat imports (and JIT-builds) and the smoke render passes. Cached."""
     if device.type != "cuda":
@@ -82,6 +88,7 @@ def gsplat_available(device: torch.device, warn_on_failure: bool = True) -> bool
             _status[key] = True
         except Exception as exc:  # ImportError, JIT build errors, CUDA errors: all mean "use the CPU backend"
             _status[key] = False
+            _failures[key] = f"gsplat is not usable on {key} ({type(exc).__name__}: {exc})"
             if warn_on_failure:
                 warn(f"gsplat is not usable on {key} ({type(exc).__name__}: {exc}); using the CPU rasteriser")
     return _status[key]

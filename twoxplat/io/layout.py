@@ -1,0 +1,17 @@
+"""Names of the files other tools also write into our output folders, so ``--overwrite`` may replace them.
+
+Kept free of torch: the SfM path imports it.
+"""
+
+from __future__ import annotations
+
+from pathlib import PurePosixPath
+
+#: The files of a COLMAP sparse model (COLMAP 3 and 4, text or binary).
+COLMAP_MODEL_STEMS = ("cameras", "images", "points3D", "rigs", "frames")
+
+
+def model_file(relative: str) -> bool:
+    """Whether ``relative`` (a path inside a model folder) is a file of a COLMAP sparse model."""
+    path = PurePosixPath(relative)
+    return len(path.parts) == 1 and path.stem in COLMAP_MODEL_STEMS and path.suffix in (".bin", ".txt")
