@@ -62,8 +62,11 @@ def test_round_trip_bit_exact(tmp_path, degree, opacity_sh, layout):
 @pytest.mark.parametrize("layout", ["inria", "compact"])
 def test_empty_round_trip(tmp_path, layout):
     g = _gaussians(n=0, degree=0, opacity_sh=False)
-    back = read_ply(write_ply(tmp_path / "g.ply", g, layout=layout))
+    path = write_ply(tmp_path / "g.ply", g, layout=layout)
+    back = read_ply(path, allow_empty=True)
     assert len(back) == 0 and back.sh.shape == (0, 1, 3)
+    with pytest.raises(BadInputError, match="no Gaussians"):  # nothing to render: refused unless asked for
+        read_ply(path)
 
 
 def test_inria_header_and_size(tmp_path):
@@ -221,3 +224,31 @@ def test_read_errors_are_one_line_and_name_the_file(tmp_path):
         with pytest.raises(BadInputError, match=message) as exc:
             read_ply(tmp_path / name)
         assert str(exc.value).startswith(str(tmp_path / name)) and "\n" not in str(exc.value), name
+
+
+def test_unusable_rows_dropped_with_one_warning(tmp_path, capsys):
+    # Another tool's file: NaN, Inf, a float64 value beyond float32 and an all-zero quaternion in four rows.
+    g = _gaussians(n=8, degree=1, opacity_sh=False)
+    cols = {k: v.astype(np.float64) for k, v in _gsplat_columns(g, 3).items()}
+    cols["x"][1] = np.nan
+    cols["f_rest_4"][3] = -np.inf
+    cols["opacity"][5] = 1e300  # inf once stored as float32
+    for i in range(4):
+        cols[f"rot_{i}"][6] = 0.0
+    back = read_ply(_foreign_ply(tmp_path / "scene.ply", cols, dtype="<f8"))
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1
+    assert f"{tmp_path / 'scene.ply'}: dropped 4 of 8 Gaussians with non-finite values or zero quaternions" in err
+    keep = torch.tensor([True, False, True, False, True, False, False, True])
+    _assert_same(Gaussians(g.means, g.quats, g.log_scales, g.opacity_logits, g.sh).subset(keep), back)
+
+
+def test_only_unusable_rows_is_bad_input(tmp_path, capsys):
+    g = _gaussians(n=3, degree=0, opacity_sh=True)
+    cols = _gsplat_columns(g, 0)
+    cols.update({f"opacity_sh_{i}": g.opacity_sh[:, i].numpy() for i in range(9)})
+    cols["opacity_sh_8"][:] = np.nan  # the view-dependent opacity is read too, so it is checked too
+    with pytest.raises(BadInputError, match="no usable Gaussian: all 3 have non-finite values") as exc:
+        read_ply(_foreign_ply(tmp_path / "nan.ply", cols))
+    assert str(exc.value).startswith(str(tmp_path / "nan.ply")) and "\n" not in str(exc.value)
+    assert len(read_ply(tmp_path / "nan.ply", allow_empty=True)) == 0

@@ -27,6 +27,7 @@ import numpy as np
 import pycolmap
 
 from twoxplat.errors import ReconstructionError, UsageError, bad_input
+from twoxplat.io.images import verify_images
 
 if TYPE_CHECKING:  # torch stays unimported for classical SfM
     from twoxplat.cameras import Cameras
@@ -156,8 +157,10 @@ def extract_features(database: Path, image_dir: Path, names: Sequence[str], opti
 
     Known intrinsics give fixed PINHOLE cameras; otherwise SIMPLE_PINHOLE (one focal length, principal point at
     the centre), initialised from EXIF or COLMAP's 1.2 × max(W, H). Raises :class:`BadInputError` naming an image
-    that pycolmap could not read.
+    that does not decode completely (:func:`twoxplat.io.images.verify_images`) or that pycolmap could not read.
     """
+    # pycolmap extracts features from a truncated JPEG without complaint; refuse what every other stage refuses.
+    verify_images(image_dir, names)
     reader = pycolmap.ImageReaderOptions()
     if options.intrinsics is not None:
         reader.camera_model = "PINHOLE"

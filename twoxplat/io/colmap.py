@@ -9,19 +9,27 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 import pycolmap
 import torch
 
 from twoxplat.cameras import Cameras
-from twoxplat.errors import bad_input
+from twoxplat.console import warn
+from twoxplat.errors import UsageError, bad_input
 from twoxplat.io.atomic import atomic_path
 
 pycolmap.logging.minloglevel = 2
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 _MODEL_FILES = ("cameras", "images")
+#: A rotation quaternion whose norm differs from 1 by more than this (relative) is reported when normalised.
+QUAT_NORM_TOLERANCE = 1e-3
+#: Quaternions shorter than this have no direction: refused as zero.
+_MIN_QUAT_NORM = 1e-12
+#: Image sides are stored unsigned; a negative one in a text file wraps around to a huge value.
+_MAX_SIDE = 2**31 - 1
 
 
 @dataclass
@@ -55,24 +63,103 @@ def find_model_dir(path: str | Path) -> Path:
     raise bad_input(path, "no COLMAP model here (need cameras.{bin,txt} and images.{bin,txt}, or sparse/0/)")
 
 
-def _pinhole_K(cam: pycolmap.Camera, model_dir: Path, image_name: str) -> np.ndarray:
+def _model_file(model_dir: Path, stem: str) -> Path:
+    """The file pycolmap reads ``stem`` from: binary when ``cameras.bin`` exists, else text."""
+    return model_dir / f"{stem}.{'bin' if (model_dir / 'cameras.bin').exists() else 'txt'}"
+
+
+def _pose_file(model_dir: Path) -> Path:
+    """The file that holds the poses: ``frames.*`` in the COLMAP 4 layout, ``images.*`` in the COLMAP 3 one."""
+    frames = _model_file(model_dir, "frames")
+    return frames if frames.exists() else _model_file(model_dir, "images")
+
+
+def _pinhole_K(cam: pycolmap.Camera, cameras_file: Path, image_name: str) -> np.ndarray:
     name = cam.model.name
     if name not in PINHOLE_MODELS:
-        # Name the file pycolmap read the camera from (it prefers .bin over .txt).
-        cameras_file = model_dir / ("cameras.bin" if (model_dir / "cameras.bin").exists() else "cameras.txt")
         raise bad_input(
             cameras_file,
             f"camera {cam.camera_id} of image {image_name!r} is {name}; only PINHOLE and SIMPLE_PINHOLE are "
             "supported (undistort first, e.g. `colmap image_undistorter`)",
         )
+    _check_intrinsics(cam, cameras_file, image_name)
     return np.asarray(cam.calibration_matrix(), dtype=np.float64)
+
+
+def _check_intrinsics(cam: pycolmap.Camera, cameras_file: Path, image_name: str) -> None:
+    """Refuse a camera that would render garbage: a size or focal length <= 0, a non-finite parameter.
+
+    pycolmap's binary reader accepts all of these, its text reader some of them.
+    """
+    what = f"camera {cam.camera_id} of image {image_name!r}"
+    # Show a wrapped-around negative side as the negative number the file holds.
+    w, h = (v - 2**64 if v >= 2**63 else v for v in (cam.width, cam.height))
+    if not (0 < w <= _MAX_SIDE and 0 < h <= _MAX_SIDE):
+        raise bad_input(cameras_file, f"{what} has size {w}x{h}; width and height must be positive")
+    params = np.asarray(cam.params, dtype=np.float64)
+    if not np.isfinite(params).all():
+        raise bad_input(cameras_file, f"{what} has non-finite parameters {params.tolist()}")
+    focal = params[list(cam.focal_length_idxs())]
+    if (focal <= 0).any():
+        raise bad_input(cameras_file, f"{what} has focal length {', '.join(f'{f:g}' for f in focal)}; "
+                        "focal lengths must be positive")
 
 
 def _open(model_dir: Path) -> pycolmap.Reconstruction:
     try:
         return pycolmap.Reconstruction(str(model_dir))
     except Exception as exc:  # pycolmap raises plain RuntimeErrors on malformed files
+        explained = _explain_text_failure(model_dir)
+        if explained is not None:
+            raise explained from None
         raise bad_input(model_dir, f"cannot read the COLMAP model ({str(exc).splitlines()[0] if str(exc) else exc})")
+
+
+def _text_records(path: Path, stride: int) -> Iterable[list[str]]:
+    """Fields of the data lines of a COLMAP text file; ``stride=2`` skips the line after each (images.txt's
+    POINTS2D line, which may be empty)."""
+    lines = iter(path.read_text(errors="replace").splitlines()) if path.is_file() else iter(())
+    for line in lines:
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        yield line.split()
+        for _ in range(stride - 1):
+            next(lines, None)
+
+
+def _nonfinite(fields: list[str]) -> bool:
+    def bad(token: str) -> bool:
+        try:
+            return not np.isfinite(float(token))
+        except ValueError:
+            return False
+
+    return any(bad(t) for t in fields)
+
+
+def _explain_text_failure(model_dir: Path) -> Exception | None:
+    """A precise error for a text model that pycolmap refused because of a NaN/Inf value (its own message names
+    no image or camera), or None. Poses are looked for where :func:`_pose_file` says they are read from."""
+    if (model_dir / "cameras.bin").exists():
+        return None
+    names = {f[0]: f[9] for f in _text_records(model_dir / "images.txt", 2) if len(f) > 9}
+    for stem, stride, span in (("frames", 1, slice(2, 9)), ("images", 2, slice(1, 8))):
+        path = model_dir / f"{stem}.txt"
+        for fields in _text_records(path, stride):
+            if not _nonfinite(fields[span]):
+                continue
+            if stem == "images":
+                who = f"image {fields[9]!r}" if len(fields) > 9 else f"image {fields[0]}"
+            else:  # FRAME_ID RIG_ID QW..TZ NUM_DATA_IDS, then SENSOR_TYPE SENSOR_ID DATA_ID triples
+                ids = [fields[i + 2] for i in range(10, len(fields) - 2, 3) if fields[i] == "CAMERA"]
+                who = ", ".join(f"image {names[i]!r}" for i in ids if i in names) or f"frame {fields[0]}"
+            return bad_input(path, f"{who} has a non-finite pose ({' '.join(fields[span])})")
+    path = model_dir / "cameras.txt"
+    for fields in _text_records(path, 1):
+        if _nonfinite(fields[4:]):
+            return bad_input(path, f"camera {fields[0]} has non-finite parameters ({' '.join(fields[4:])})")
+    return None
 
 
 def _registered(rec: pycolmap.Reconstruction, model_dir: Path) -> list:
@@ -82,10 +169,37 @@ def _registered(rec: pycolmap.Reconstruction, model_dir: Path) -> list:
     return images
 
 
-def _w2c(im) -> np.ndarray:
-    T = np.eye(4)
-    T[:3] = im.cam_from_world().matrix()
-    return T
+def _checked_w2c(images: list, model_dir: Path) -> list[np.ndarray]:
+    """``[4, 4]`` w2c of each image, its rotation from the unit quaternion.
+
+    Quaternions are normalised: the rotation matrix of a quaternion scaled by 2 is scaled by 4, so a model written
+    with unnormalised quaternions would silently shear every camera. A norm off by more than
+    :data:`QUAT_NORM_TOLERANCE` is reported in one warning for the whole model; a zero or non-finite quaternion or
+    a non-finite translation raises :class:`BadInputError` naming the pose file and the image.
+    """
+    pose_file = _pose_file(model_dir)
+    out, off = [], []
+    for im in images:
+        pose = im.cam_from_world()
+        q, t = np.asarray(pose.rotation.quat, dtype=np.float64), np.asarray(pose.translation, dtype=np.float64)
+        qw_first = " ".join(f"{v:g}" for v in q[[3, 0, 1, 2]])  # the files' QW QX QY QZ order
+        if not (np.isfinite(q).all() and np.isfinite(t).all()):
+            raise bad_input(pose_file, f"image {im.name!r} has a non-finite pose (quaternion {qw_first}, "
+                            f"translation {' '.join(f'{v:g}' for v in t)})")
+        norm = float(np.linalg.norm(q))
+        if norm < _MIN_QUAT_NORM:
+            raise bad_input(pose_file, f"image {im.name!r} has a zero rotation quaternion ({qw_first})")
+        if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+            off.append((im.name, norm))
+        T = np.eye(4)
+        T[:3, :3] = pycolmap.Rotation3d(q / norm if norm != 1.0 else q).matrix()
+        T[:3, 3] = t
+        out.append(T)
+    if off:
+        name, norm = max(off, key=lambda item: abs(item[1] - 1.0))
+        warn(f"{pose_file}: normalised the rotation quaternions of {len(off)} of {len(images)} images whose norm "
+             f"is not 1 (the farthest: {name!r}, norm {norm:.6g})")
+    return out
 
 
 def read_poses(path: str | Path) -> dict[str, torch.Tensor]:
@@ -94,22 +208,26 @@ def read_poses(path: str | Path) -> dict[str, torch.Tensor]:
     Pose metrics do not need intrinsics, and SfM baselines are usually SIMPLE_RADIAL, so nothing is refused here.
     """
     model_dir = find_model_dir(path)
-    return {im.name: torch.from_numpy(_w2c(im)) for im in _registered(_open(model_dir), model_dir)}
+    images = _registered(_open(model_dir), model_dir)
+    return {im.name: torch.from_numpy(T) for im, T in zip(images, _checked_w2c(images, model_dir))}
 
 
 def read_model(path: str | Path) -> SparseModel:
     """Read a COLMAP model folder (``.bin`` preferred over ``.txt``) into :class:`SparseModel`.
 
-    Unregistered images are skipped. Raises :class:`BadInputError` on a missing, unreadable or unsupported model.
+    Unregistered images are skipped. Raises :class:`BadInputError` on a missing, unreadable or unsupported model,
+    and on values that would give a silently wrong result: zero or non-finite poses, sizes or focal lengths <= 0,
+    non-finite intrinsics (rotation quaternions that are not unit length are normalised with a warning).
     """
     model_dir = find_model_dir(path)
     rec = _open(model_dir)
     images = _registered(rec, model_dir)
-    w2c, K, width, height, ids = [], [], [], [], []
+    cameras_file = _model_file(model_dir, "cameras")
+    w2c = _checked_w2c(images, model_dir)
+    K, width, height, ids = [], [], [], []
     for im in images:
         cam = rec.cameras[im.camera_id]
-        K.append(_pinhole_K(cam, model_dir, im.name))
-        w2c.append(_w2c(im))
+        K.append(_pinhole_K(cam, cameras_file, im.name))
         width.append(cam.width)
         height.append(cam.height)
         ids.append(im.camera_id)
@@ -145,6 +263,21 @@ def _camera_groups(cameras: Cameras, camera_mode: str) -> list[int]:
         key = (int(cameras.width[i]), int(cameras.height[i]), *np.round(cameras.K[i].numpy().ravel(), 9).tolist())
         ids.append(keys.setdefault(key, len(keys) + 1))
     return ids
+
+
+def check_text_names(names: Iterable[str]) -> None:
+    """Raise :class:`UsageError` for an image name that COLMAP's text format cannot hold.
+
+    ``images.txt`` separates its fields by whitespace, so ``my photo.jpg`` is read back as ``my``: refuse such
+    names before anything is computed rather than write a model that names other files.
+    """
+    for name in names:
+        if any(c.isspace() for c in name):
+            first = name.split()[0] if name.split() else ""
+            raise UsageError(
+                f"image name {name!r} contains whitespace, which COLMAP's text format cannot store (images.txt "
+                f"would name it {first!r}); use the binary format (drop --text) or rename the image"
+            )
 
 
 def build_reconstruction(
@@ -187,8 +320,11 @@ def write_model(
 ) -> Path:
     """Write a COLMAP model into ``model_dir`` (typically ``WORKSPACE/sparse/0``), binary unless ``text``.
 
-    The folder is written atomically: it appears complete or not at all. Returns ``model_dir``.
+    The folder is written atomically: it appears complete or not at all. Returns ``model_dir``. With ``text``, an
+    image name with whitespace raises :class:`UsageError` (:func:`check_text_names`).
     """
+    if text:
+        check_text_names(cameras.names)
     rec = build_reconstruction(cameras, points, colors, camera_mode)
     with atomic_path(model_dir, overwrite=overwrite, is_dir=True) as tmp:
         if text:

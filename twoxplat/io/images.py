@@ -7,6 +7,10 @@ Decoding conventions (the same for every stage):
   once per process when a non-identity orientation is seen).
 * Grayscale is replicated to three channels; palettes are expanded; alpha is composited on a **white** background
   (NeRF convention), taking straight (PNG) or premultiplied (TIFF ``RGBa``/``La``, EXR) alpha into account.
+* A file is decoded completely or refused (a truncated JPEG is an error, not a grey bottom half). Every stage
+  decodes its inputs with :func:`load_image`: directly, through :func:`load_views`, or through
+  :func:`verify_images` where another library reads the pixels (pycolmap in SfM), so a file is accepted or
+  refused the same way everywhere.
 * 8-bit files are decoded with Pillow, the library the official 2Xplat loader uses, so 8-bit pixels are identical
   to the official pipeline's. Files with more than 8 bits per channel, float files and EXR/HDR are decoded with
   OpenImageIO, because Pillow silently truncates 16-bit RGB(A) PNGs to their high byte.
@@ -49,6 +53,8 @@ _OIIO_ONLY = frozenset({".exr", ".hdr"})
 _EXIF_ORIENTATION = 0x0112
 _PIL_ERRORS = (OSError, UnidentifiedImageError, SyntaxError, ValueError, Image.DecompressionBombError)
 _state = {"orientation_warned": False}
+#: ``(height, width)`` of the files :func:`load_image` decoded completely, by :func:`_file_key`.
+_decoded: dict[tuple[str, int, int], tuple[int, int]] = {}
 
 
 # ------------------------------------------------------------------------------------------------- listing
@@ -103,13 +109,21 @@ def _check_decodable(path: Path) -> None:
 def load_image(path: str | os.PathLike) -> np.ndarray:
     """Decode one image to float32 ``[H, W, 3]`` RGB in ``[0, 1]`` (conventions in the module docstring).
 
-    Raises :class:`BadInputError` naming the file when it is missing or cannot be decoded.
+    Raises :class:`BadInputError` naming the file when it is missing or cannot be decoded completely (a truncated
+    file is refused, never padded).
     """
     path = Path(path)
     if not path.is_file():
         raise bad_input(path, "image file not found")
     if path.suffix.lower() in _OIIO_ONLY or _stored_bits_above_8(path):
-        return _load_oiio(path)
+        pixels = _load_oiio(path)
+    else:
+        pixels = _load_pil(path)
+    _decoded[_file_key(path)] = pixels.shape[:2]
+    return pixels
+
+
+def _load_pil(path: Path) -> np.ndarray:
     try:
         with Image.open(path) as im:
             im.load()
@@ -117,6 +131,29 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
             return _pil_to_rgb(im)
     except _PIL_ERRORS as exc:
         raise bad_input(path, f"cannot decode image ({_one_line(exc)})") from None
+
+
+def _file_key(path: Path) -> tuple[str, int, int]:
+    """Identifies a file's content for :data:`_decoded`: a rewritten file changes its size or mtime."""
+    stat = path.stat()
+    return str(path.resolve()), stat.st_size, stat.st_mtime_ns
+
+
+def verify_images(folder: str | os.PathLike, names: Sequence[str]) -> list[tuple[int, int]]:
+    """``(height, width)`` of every ``folder/name``, each decoded completely by :func:`load_image`.
+
+    The one image check of every stage, so that a file is accepted or refused the same everywhere: headers alone
+    (:func:`list_images`) and pycolmap (which decodes a truncated JPEG without complaint) would accept files that
+    :func:`load_image` refuses. Raises :class:`BadInputError` naming the first file that does not decode. A file
+    already decoded by this process and unchanged since is not decoded again.
+    """
+    folder = Path(folder)
+    sizes = []
+    for name in track(names, "checking images", unit="images"):
+        path = folder / name
+        known = _decoded.get(_file_key(path)) if path.is_file() else None
+        sizes.append(known if known is not None else load_image(path).shape[:2])
+    return sizes
 
 
 def _stored_bits_above_8(path: Path) -> bool:
@@ -190,7 +227,7 @@ def _note_orientation(path: Path, orientation: int) -> None:
 def load_images(folder: str | os.PathLike, names: Sequence[str]) -> list[np.ndarray]:
     """Decode ``folder/name`` for every name (with a progress bar); each ``[H_i, W_i, 3]`` float32 in ``[0, 1]``."""
     folder = Path(folder)
-    return [load_image(folder / name) for name in track(names, "loading images")]
+    return [load_image(folder / name) for name in track(names, "loading images", unit="images")]
 
 
 def check_same_size(
@@ -443,7 +480,7 @@ def load_views(
     cameras = views if isinstance(views, Cameras) else None
     names = list(cameras.names if cameras is not None else views)
     images, Ks, plans = [], [], []
-    for i, name in enumerate(track(names, "loading images")):
+    for i, name in enumerate(track(names, "loading images", unit="images")):
         pixels = load_image(image_dir / name)
         K = None
         if cameras is not None:

@@ -105,13 +105,16 @@ def write_ply(
     return path
 
 
-def read_ply(path: str | os.PathLike) -> Gaussians:
+def read_ply(path: str | os.PathLike, *, allow_empty: bool = False) -> Gaussians:
     """Read a 3DGS PLY (ours or another tool's) into float32 :class:`Gaussians`.
 
     Properties are found by name, numbered ones ordered by their numeric suffix, so property order and extra
     properties (normals or not, gsplat's 59-float files) do not matter. The SH degree comes from our header comment,
     else from the ``f_rest`` count (0/9/24/45 -> degree 0-3; a zero-padded foreign file stays degree 3).
-    Raises :class:`BadInputError` naming the file for a missing file, a non-PLY file, or missing properties.
+    Rows that would poison a render (a NaN/Inf in any property read, after conversion to float32, or an all-zero
+    quaternion) are dropped with one warning giving the count. Raises :class:`BadInputError` naming the file for a
+    missing file, a non-PLY file, missing properties, or, unless ``allow_empty``, no usable Gaussian (zero
+    vertices, or every row dropped).
     """
     path = Path(path)
     if not path.is_file():
@@ -133,7 +136,8 @@ def read_ply(path: str | os.PathLike) -> Gaussians:
         raise bad_input(path, f"not a Gaussian splat PLY: missing properties {' '.join(missing)}")
 
     def cols(names: list[str]) -> torch.Tensor:
-        return torch.from_numpy(np.stack([np.asarray(vertex[k], dtype=np.float32) for k in names], axis=1))
+        with np.errstate(over="ignore"):  # float64 values beyond float32 become Inf: dropped by _usable
+            return torch.from_numpy(np.stack([np.asarray(vertex[k], dtype=np.float32) for k in names], axis=1))
 
     header = _read_comments(path, ply.comments)
     f_rest = _numbered(path, props, "f_rest_")
@@ -148,7 +152,7 @@ def read_ply(path: str | os.PathLike) -> Gaussians:
     rest = cols(f_rest).reshape(n, 3, stored).permute(0, 2, 1) if stored else torch.zeros(n, 0, 3)
     sh = torch.cat([cols(["f_dc_0", "f_dc_1", "f_dc_2"])[:, None], rest[:, : (degree + 1) ** 2 - 1]], dim=1)
     opacity_sh_names = _numbered(path, props, "opacity_sh_")
-    return Gaussians(
+    gaussians = Gaussians(
         means=cols(["x", "y", "z"]),
         quats=cols(["rot_0", "rot_1", "rot_2", "rot_3"]),
         log_scales=cols(["scale_0", "scale_1", "scale_2"]),
@@ -157,6 +161,26 @@ def read_ply(path: str | os.PathLike) -> Gaussians:
         opacity_sh=cols(opacity_sh_names) if opacity_sh_names else None,
         metadata=header.get("metadata", {}),
     )
+    return _usable(path, gaussians, allow_empty)
+
+
+def _usable(path: Path, g: Gaussians, allow_empty: bool) -> Gaussians:
+    """``g`` without rows holding NaN/Inf or an all-zero quaternion (one NaN renders a black image; a zero
+    quaternion has no rotation); refuses a file left without Gaussians unless ``allow_empty``."""
+    n = len(g)
+    values = [g.means, g.quats, g.log_scales, g.opacity_logits[:, None], g.sh.flatten(1)]
+    if g.opacity_sh is not None:
+        values.append(g.opacity_sh)
+    keep = torch.cat(values, dim=1).isfinite().all(dim=1) & (g.quats != 0).any(dim=1)
+    dropped = n - int(keep.sum())
+    if (n == 0 or dropped == n) and not allow_empty:
+        problem = "no Gaussians (the vertex element is empty)" if n == 0 else (
+            f"no usable Gaussian: all {n} have non-finite values or zero quaternions")  # fmt: skip
+        raise bad_input(path, problem)
+    if dropped:
+        warn(f"{path}: dropped {dropped} of {n} Gaussians with non-finite values or zero quaternions")
+        g = g.subset(keep)
+    return g
 
 
 def _numbered(path: Path, props: set[str], prefix: str) -> list[str]:
