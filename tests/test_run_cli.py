@@ -44,7 +44,7 @@ def test_run_with_ground_truth_poses_scores_held_out_views_and_skips_done_stages
         assert (ws / path).exists(), path
     summary = json.loads((ws / "run.json").read_text())
     assert summary["held_out"] == ["0000.png", "0008.png"] and summary["context_views"] == 14
-    assert [s["status"] for s in summary["stages"]] == ["skipped", "ran", "ran", "ran"]
+    assert [s["status"] for s in summary["stages"]] == ["provided", "computed", "computed", "computed"]
     # Held-out views are never seen by the splat; a splat that generalises to new viewpoints must beat the best
     # constant prediction, the context views' mean colour, clearly (measured: 14.1 dB against 12.4 dB at 60 steps).
     assert summary["metrics"]["psnr"] > _mean_colour_psnr(example, summary["held_out"]) + 1.5, summary["metrics"]
@@ -52,7 +52,32 @@ def test_run_with_ground_truth_poses_scores_held_out_views_and_skips_done_stages
     again = runner.invoke(app, args)
     assert again.exit_code == 0
     summary = json.loads((ws / "run.json").read_text())
-    assert [s["status"] for s in summary["stages"]] == ["skipped"] * 4
+    assert [s["status"] for s in summary["stages"]] == ["provided", "reused", "reused", "reused"]
+
+
+def test_run_never_scores_views_it_trained_on(example, tmp_path):
+    """Issue 9 §2: a .ply trained with another --holdout is not reused to score views it has seen."""
+    ws = tmp_path / "ws"
+    shutil.copytree(example / "sparse", ws / "sparse")
+    base = ["run", str(example / "images"), "-o", str(ws), "--iterations", "5"]
+    first = runner.invoke(app, base + ["--holdout", "8"])
+    assert first.exit_code == 0, first.output
+    assert "no counterpart" not in first.output  # the training views are not "missing" renders
+    ply = (ws / "scene.ply").read_bytes()
+
+    refused = runner.invoke(app, base + ["--holdout", "4", "-q"])
+    assert refused.exit_code == 4, refused.output
+    assert "scene.ply" in refused.output and "changed: images, options" in refused.output
+    assert (ws / "scene.ply").read_bytes() == ply  # nothing replaced
+
+    redone = runner.invoke(app, base + ["--holdout", "4", "--overwrite", "-q"])
+    assert redone.exit_code == 0, redone.output
+    summary = json.loads((ws / "run.json").read_text())
+    assert summary["held_out"] == ["0000.png", "0004.png", "0008.png", "0012.png"] and summary["context_views"] == 12
+    assert [s["status"] for s in summary["stages"]] == ["provided", "computed", "computed", "computed"]
+    splat_row = summary["stages"][1]
+    used = {p.rsplit("/", 1)[-1] for p, _, _ in splat_row["inputs"]["images"]}
+    assert used.isdisjoint(summary["held_out"]) and len(used) == 12
 
 
 def test_run_refuses_an_empty_folder(tmp_path):
