@@ -6,6 +6,7 @@ The CLI only parses arguments: each command builds a small config and calls one 
 from __future__ import annotations
 
 import json
+import math
 import sys
 import traceback
 from typing import Annotated, Any, Callable
@@ -13,7 +14,7 @@ from typing import Annotated, Any, Callable
 import typer
 
 from twoxplat import console
-from twoxplat.errors import EXIT_INTERNAL, EXIT_OUT_OF_MEMORY, TwoxplatError, UsageError
+from twoxplat.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_OUT_OF_MEMORY, TwoxplatError, UsageError
 from twoxplat.runtime import seed_everything
 
 Seed = Annotated[int, typer.Option("--seed", help="Random seed; the same seed gives the same outputs on CPU.")]
@@ -24,15 +25,53 @@ Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and er
 Json = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout. (default: off)")]
 
 
-def parse_floats(text: str, count: int, option: str, meaning: str) -> tuple[float, ...]:
-    """``"1,0.5,0"`` -> ``(1.0, 0.5, 0.0)``; a :class:`UsageError` naming ``option`` unless ``count`` numbers."""
+def parse_floats(text: str, count: int, option: str, meaning: str,
+                 lo: float = -math.inf, hi: float = math.inf) -> tuple[float, ...]:
+    """``"1,0.5,0"`` -> ``(1.0, 0.5, 0.0)``; a :class:`UsageError` naming ``option`` unless ``count`` finite
+    numbers in ``[lo, hi]``."""
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
         values = ()
-    if len(values) != count:
+    if len(values) != count or not all(lo <= v <= hi for v in values):
         raise UsageError(f"{option} {text!r}: expected {count} comma-separated numbers ({meaning})")
     return values
+
+
+def check_range(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
+                hi_open: bool = False) -> Callable[[Any], Any]:
+    """A typer ``callback`` refusing numbers outside the range at parse time (exit 2); ``None`` (not given)
+    passes. For open bounds, which typer's ``min``/``max`` cannot express; state the range in the option's help."""
+    def callback(value):
+        if value is None:
+            return value
+        bad = not math.isfinite(value) if isinstance(value, float) else False
+        if lo is not None:
+            bad |= value <= lo if lo_open else value < lo
+        if hi is not None:
+            bad |= value >= hi if hi_open else value > hi
+        if bad:
+            left = "" if lo is None else f"{lo:g} {'<' if lo_open else '<='} "
+            right = "" if hi is None else f" {'<' if hi_open else '<='} {hi:g}"
+            raise typer.BadParameter(f"{value:g} is outside {left}x{right}")
+        return value
+
+    return callback
+
+
+def zero_or_at_least(low: int) -> Callable[[Any], Any]:
+    """A typer ``callback`` for counts where 0 means "off": 0 or at least ``low`` (exit 2 otherwise)."""
+    def callback(value):
+        if value is not None and value != 0 and value < low:
+            raise typer.BadParameter(f"{value} is neither 0 (off) nor >= {low}")
+        return value
+
+    return callback
+
+
+def background_option(value: str) -> tuple[float, float, float]:
+    """``--background R,G,B`` with each channel in [0, 1]."""
+    return parse_floats(value, 3, "--background", "RGB, each in [0, 1], e.g. 1,1,1", 0.0, 1.0)
 
 
 def execute(fn: Callable[..., Any], *, seed: int, debug: bool, quiet: bool, **kwargs: Any) -> Any:
@@ -54,6 +93,12 @@ def execute(fn: Callable[..., Any], *, seed: int, debug: bool, quiet: bool, **kw
     except KeyboardInterrupt:
         print("2xplat: interrupted", file=sys.stderr)
         raise typer.Exit(130) from None
+    except OSError as exc:  # the file system failed us mid-way (disk full, read-only, permissions)
+        if debug:
+            traceback.print_exc()
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"2xplat: error: {where}{exc.strerror or exc} (nothing was written there)", file=sys.stderr)
+        raise typer.Exit(EXIT_BAD_INPUT) from None
     except Exception as exc:  # noqa: BLE001 - the last line of defence of a CLI
         if debug:
             traceback.print_exc()

@@ -50,14 +50,14 @@ def register(app: typer.Typer) -> None:
             "--epa", help="EPA variant of the pose-free + EPA row: 2xplat | yonosplat.",
             rich_help_panel="Benchmark protocols")] = "2xplat",
         epa_iters: Annotated[int, typer.Option(
-            "--epa-iters", help="EPA steps.", rich_help_panel="Benchmark protocols")] = 100,
+            "--epa-iters", min=1, help="EPA steps.", rich_help_panel="Benchmark protocols")] = 100,
         pose_free_intrinsics: Annotated[str, typer.Option(
             "--pose-free-intrinsics", help="pred (paper default) | gt.", rich_help_panel="Benchmark protocols")] = "pred",
         max_scenes: Annotated[Optional[int], typer.Option(
-            "--max-scenes", help="Only the first N scenes of the index.", show_default="all",
+            "--max-scenes", min=1, help="Only the first N scenes of the index.", show_default="all",
             rich_help_panel="Benchmark protocols")] = None,
         resolution: Annotated[Optional[int], typer.Option(
-            "--resolution", help="Override the protocol's 224 (multiples of 112 work for both experts).",
+            "--resolution", min=16, help="Override the protocol's 224 (multiples of 112 work for both experts).",
             show_default="224", rich_help_panel="Benchmark protocols")] = None,
         precision: Annotated[str, typer.Option(
             "--precision", help="MVP autocast on CUDA: bf16 (official inference) | fp32.",

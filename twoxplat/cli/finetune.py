@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, print_json
+from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, print_json
 
 _D = "Data"
 _M = "Model"
@@ -56,7 +56,7 @@ def register(app: typer.Typer) -> None:
                                                  rich_help_panel=_D)] = "auto",
         scene_list: Annotated[Optional[Path], typer.Option(help="Train only on the scenes listed (one per line).",
                                                            rich_help_panel=_D)] = None,
-        resolution: Annotated[int, typer.Option(help="Square model resolution (resize to cover, centre crop).",
+        resolution: Annotated[int, typer.Option(min=16, help="Square model resolution (resize to cover, centre crop).",
                                                 rich_help_panel=_D)] = 224,
         views: Annotated[str, typer.Option(help="Context-view counts of the mixed schedule.",
                                            rich_help_panel=_D)] = "6,12,24,32",
@@ -65,49 +65,51 @@ def register(app: typer.Typer) -> None:
                                            rich_help_panel=_D)] = "4,2,1,1",
         window: Annotated[str, typer.Option(help="Frame-window length ranges LO-HI, per setting.",
                                             rich_help_panel=_D)] = "30-50,50-100,100-150,150-200",
-        reverse_prob: Annotated[float, typer.Option(help="Probability of reversing the context order.",
+        reverse_prob: Annotated[float, typer.Option(min=0.0, max=1.0, help="Probability of reversing the context order.",
                                                     rich_help_panel=_D)] = 0.5,
         target_has_input: Annotated[bool, typer.Option(help="Targets may be context frames.",
                                                        rich_help_panel=_D)] = True,
         preset: Annotated[str, typer.Option(help="code | paper: defaults of the perceptual weight (0.2 | 0.5) and "
                                             "AdamW beta2 (0.95 | 0.99).", rich_help_panel=_L)] = "code",
-        perceptual_weight: Annotated[Optional[float], typer.Option(help="VGG-19 perceptual-loss weight (default: "
+        perceptual_weight: Annotated[Optional[float], typer.Option(min=0.0, help="VGG-19 perceptual-loss weight (default: "
                                                                    "from --preset; 0 disables it).",
                                                                    rich_help_panel=_L)] = None,
         vgg_weights: Annotated[Optional[Path], typer.Option(help="VGG-19 weights for the perceptual loss "
                                                             "(torchvision vgg19 .pth or MatConvNet "
                                                             "imagenet-vgg-verydeep-19.mat); not bundled.",
                                                             rich_help_panel=_L)] = None,
-        opacity_weight: Annotated[float, typer.Option(help="View-dependent-opacity regulariser weight.",
+        opacity_weight: Annotated[float, typer.Option(min=0.0, help="View-dependent-opacity regulariser weight.",
                                                       rich_help_panel=_L)] = 0.001,
-        translation_weight: Annotated[float, typer.Option(help="Relative-translation Huber weight.",
+        translation_weight: Annotated[float, typer.Option(min=0.0, help="Relative-translation Huber weight.",
                                                           rich_help_panel=_L)] = 10.0,
-        rotation_weight: Annotated[float, typer.Option(help="Relative-rotation geodesic weight.",
+        rotation_weight: Annotated[float, typer.Option(min=0.0, help="Relative-rotation geodesic weight.",
                                                        rich_help_panel=_L)] = 0.1,
-        intrinsics_weight: Annotated[float, typer.Option(help="Focal-length MSE (f/224) weight.",
+        intrinsics_weight: Annotated[float, typer.Option(min=0.0, help="Focal-length MSE (f/224) weight.",
                                                          rich_help_panel=_L)] = 0.5,
-        steps: Annotated[int, typer.Option(help="Training steps (cosine schedule length).",
+        steps: Annotated[int, typer.Option(min=1, help="Training steps (cosine schedule length).",
                                            rich_help_panel=_O)] = 5000,
-        lr: Annotated[float, typer.Option(help="AdamW learning rate.", rich_help_panel=_O)] = 2e-5,
-        beta1: Annotated[float, typer.Option(help="AdamW beta1.", rich_help_panel=_O)] = 0.9,
-        beta2: Annotated[Optional[float], typer.Option(help="AdamW beta2 (default: from --preset).",
+        lr: Annotated[float, typer.Option(help="AdamW learning rate (> 0).", callback=check_range(0, lo_open=True), rich_help_panel=_O)] = 2e-5,
+        beta1: Annotated[float, typer.Option(help="AdamW beta1 (0 <= x < 1).", callback=check_range(0, 1, hi_open=True), rich_help_panel=_O)] = 0.9,
+        beta2: Annotated[Optional[float], typer.Option(help="AdamW beta2 (0 <= x < 1; default: from --preset).",
+                                                       callback=check_range(0, 1, hi_open=True),
                                                        rich_help_panel=_O)] = None,
-        weight_decay: Annotated[float, typer.Option(help="AdamW weight decay (none on 1-D parameters).",
+        weight_decay: Annotated[float, typer.Option(min=0.0, help="AdamW weight decay (none on 1-D parameters).",
                                                     rich_help_panel=_O)] = 0.05,
-        warmup: Annotated[int, typer.Option(help="Linear warmup steps.", rich_help_panel=_O)] = 0,
-        grad_clip: Annotated[float, typer.Option(help="Gradient-norm clip (0: off).", rich_help_panel=_O)] = 1.0,
-        ema_decay: Annotated[float, typer.Option(help="EMA decay (the EMA weights are the released ones).",
+        warmup: Annotated[int, typer.Option(min=0, help="Linear warmup steps.", rich_help_panel=_O)] = 0,
+        grad_clip: Annotated[float, typer.Option(min=0.0, help="Gradient-norm clip (0: off).", rich_help_panel=_O)] = 1.0,
+        ema_decay: Annotated[float, typer.Option(help="EMA decay (0 <= x < 1; the EMA weights are the released ones).",
+                                                 callback=check_range(0, 1, hi_open=True),
                                                  rich_help_panel=_O)] = 0.999,
         activation_checkpointing: Annotated[bool, typer.Option(help="Recompute block activations in the backward "
                                                                "pass (saves memory).", rich_help_panel=_O)] = True,
         bf16: Annotated[bool, typer.Option(help="bf16 autocast of the appearance expert on CUDA.",
                                            rich_help_panel=_O)] = True,
-        dpt_chunk: Annotated[Optional[int], typer.Option(help="Run MVP's DPT head on this many views at a time.",
+        dpt_chunk: Annotated[Optional[int], typer.Option(min=1, help="Run MVP's DPT head on this many views at a time.",
                                                          rich_help_panel=_O)] = None,
         render_backend: Annotated[str, typer.Option(help="auto | cpu | gsplat.", rich_help_panel=_O)] = "auto",
-        save_every: Annotated[int, typer.Option(help="Checkpoint every N steps (and at the end).",
+        save_every: Annotated[int, typer.Option(min=1, help="Checkpoint every N steps (and at the end).",
                                                 rich_help_panel=_R)] = 1000,
-        log_every: Annotated[int, typer.Option(help="Plain-log progress line every N steps (non-terminal).",
+        log_every: Annotated[int, typer.Option(min=1, help="Plain-log progress line every N steps (non-terminal).",
                                                rich_help_panel=_R)] = 10,
         resume: Annotated[bool, typer.Option("--resume", help="Continue from the last checkpoint in OUTPUT.",
                                              rich_help_panel=_R)] = False,

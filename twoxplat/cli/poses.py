@@ -44,9 +44,9 @@ def register(app: typer.Typer) -> None:
         focal_prior: Annotated[bool, typer.Option(
             help="Use EXIF focal lengths as priors when the images have them.")] = True,
         max_views: Annotated[Optional[int], typer.Option(
-            help="Use at most this many images, evenly spaced over the sorted names.", show_default="all")] = None,
+            min=2, help="Use at most this many images, evenly spaced over the sorted names.", show_default="all")] = None,
         resolution: Annotated[Optional[int], typer.Option(
-            help="da3: network input side (upstream DA3 files: the long side, sides rounded to multiples of 14; "
+            min=16, help="da3: network input side (upstream DA3 files: the long side, sides rounded to multiples of 14; "
                  "2Xplat expert: the square crop side); sfm: largest image side SIFT works at.",
             show_default="da3: 504 upstream, 224 2Xplat; sfm: COLMAP's default")] = None,
         ref_view: Annotated[str, typer.Option(
@@ -70,7 +70,7 @@ def register(app: typer.Typer) -> None:
             help="sfm: COLMAP vocabulary tree file; enables loop detection in sequential matching.",
             show_default="none: no loop detection")] = None,
         threads: Annotated[int, typer.Option(
-            help="sfm: pycolmap CPU threads; more is faster, but the same seed no longer gives the same model.")] = 1,
+            min=1, help="sfm: pycolmap CPU threads; more is faster, but the same seed no longer gives the same model.")] = 1,
         text: Annotated[bool, typer.Option("--text", help="Write the text format instead of binary. (default: off)")] = False,
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,

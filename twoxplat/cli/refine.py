@@ -7,7 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, print_json
+from twoxplat.cli.common import (
+    Debug, Device, Json, Overwrite, Quiet, Seed, background_option, check_range, execute, print_json, zero_or_at_least,
+)
 
 _EPILOG = (
     "Output workspace: OUT/sparse/0 (every camera of SPARSE, the optimised ones replaced), OUT/renders/*.png "
@@ -38,27 +40,30 @@ def register(app: typer.Typer) -> None:
             show_default="epa: every camera that is not a context view of the .ply; gaussians: every camera")] = None,
         epa: Annotated[str, typer.Option(help="EPA parametrisation and defaults: 2xplat | yonosplat.")] = "2xplat",
         iters: Annotated[Optional[int], typer.Option(
-            "--iters", help="Optimisation steps.", show_default="epa 100, gaussians 300")] = None,
+            "--iters", min=1, help="Optimisation steps.", show_default="epa 100, gaussians 300")] = None,
         lr: Annotated[Optional[float], typer.Option(
-            help="EPA Adam learning rate.", show_default="2xplat 1e-4, yonosplat 5e-3")] = None,
+            help="EPA Adam learning rate (> 0).", show_default="2xplat 1e-4, yonosplat 5e-3",
+            callback=check_range(0, lo_open=True))] = None,
         loss: Annotated[Optional[str], typer.Option(
             help="mse | mse+lpips | l1+ssim.", show_default="2xplat mse, yonosplat mse+lpips, gaussians l1+ssim")] = None,
         lpips_weight: Annotated[Optional[float], typer.Option(
-            help="Weight of LPIPS in mse+lpips.", show_default="0.05")] = None,
+            min=0.0, help="Weight of LPIPS in mse+lpips.", show_default="0.05")] = None,
         size: Annotated[int, typer.Option(
-            help="Work on the paper's resize + centre crop to SIZE x SIZE (the pixels the Gaussians were predicted "
-            "from); 0 = the stored images.")] = 224,
+            callback=zero_or_at_least(16), help="Work on the paper's resize + centre crop to SIZE x SIZE (the pixels the Gaussians were predicted "
+            "from); 0 = the stored images, else at least 16.")] = 224,
         frame: Annotated[str, typer.Option(
             help="EPA parameter frame: context (the variant's official normalisation of the context cameras, so "
             "the learning rates mean what they do in the paper) | world.")] = "context",
         budget_s: Annotated[Optional[float], typer.Option(
-            "--budget-s", help="gaussians: stop after this many seconds (or --iters steps, whichever first).",
+            "--budget-s", help="gaussians: stop after this many seconds (> 0; or --iters steps, whichever first).",
+            callback=check_range(0, lo_open=True),
             show_default="no limit")] = None,
         with_poses: Annotated[bool, typer.Option(
             "--with-poses", help="gaussians: optimise every camera jointly with the Gaussians. (default: off)")] = False,
         pose_lr: Annotated[float, typer.Option(
-            help="gaussians --with-poses: Adam lr of the per-step camera twists (rad; camera-extent units).")] = 1e-3,
-        background: Annotated[str, typer.Option(help="Background RGB in [0, 1].")] = "1,1,1",
+            help="gaussians --with-poses: Adam lr of the per-step camera twists (rad; camera-extent units; > 0).",
+            callback=check_range(0, lo_open=True))] = 1e-3,
+        background: Annotated[str, typer.Option(help="Background RGB, each channel in [0, 1].")] = "1,1,1",
         lpips_weights: Annotated[Optional[Path], typer.Option(
             "--lpips-weights", help="LPIPS v0.1 VGG heads vgg.pth (file or folder; env TWOXPLAT_LPIPS_WEIGHTS).",
         )] = None,
@@ -79,7 +84,7 @@ def register(app: typer.Typer) -> None:
             config = stage.RefineConfig(
                 mode=mode, targets=[n for n in targets.split(",") if n] if targets else None, epa=epa,
                 iterations=iters, lr=lr, loss=loss, lpips_weight=lpips_weight, size=size or None, frame=frame,
-                budget_s=budget_s, with_poses=with_poses, pose_lr=pose_lr, background=parse_floats(background, 3, "--background", "RGB in [0, 1], e.g. 1,1,1"),
+                budget_s=budget_s, with_poses=with_poses, pose_lr=pose_lr, background=background_option(background),
                 lpips_weights=lpips_weights, vgg_weights=vgg_weights, write_renders=renders, backend=backend,
                 device=device, overwrite=overwrite, seed=seed,
             )

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, print_json
+from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, background_option, execute, print_json
 
 
 def register(app: typer.Typer) -> None:
@@ -15,11 +15,12 @@ def register(app: typer.Typer) -> None:
     def render(
         ply: Annotated[Path, typer.Argument(help="Gaussians (.ply, INRIA layout).")],
         poses: Annotated[Path, typer.Option("--poses", help="COLMAP model whose cameras are rendered.")],
-        output: Annotated[Path, typer.Option("-o", "--output", help="Output folder (PNG per camera).")],
+        output: Annotated[Path, typer.Option("-o", "--output", help="Output folder (PNG per camera). With --overwrite an existing one is "
+                                              "replaced only if it holds nothing but 2xplat renders.")],
         names: Annotated[Optional[str], typer.Option(help="Comma-separated image names to render (default: all).")] = None,
         depth: Annotated[bool, typer.Option("--depth", help="Also write expected depth (camera z) to depth/*.exr. (default: off)")] = False,
         alpha: Annotated[bool, typer.Option("--alpha", help="Also write alpha masks to alpha/*.png. (default: off)")] = False,
-        background: Annotated[str, typer.Option(help="Background RGB in [0, 1].")] = "1,1,1",
+        background: Annotated[str, typer.Option(help="Background RGB, each channel in [0, 1].")] = "1,1,1",
         backend: Annotated[str, typer.Option(help="Rasterizer: auto | cpu | gsplat.")] = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
@@ -31,7 +32,7 @@ def register(app: typer.Typer) -> None:
 
             config = stage.RenderConfig(
                 names=[n for n in names.split(",") if n] if names else None, depth=depth, alpha=alpha,
-                background=parse_floats(background, 3, "--background", "RGB in [0, 1], e.g. 1,1,1"), backend=backend, device=device, overwrite=overwrite,
+                background=background_option(background), backend=backend, device=device, overwrite=overwrite,
             )
             return stage.main(ply, poses, output, config)
 

@@ -7,7 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, print_json
+from twoxplat.cli.common import (
+    Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, print_json, zero_or_at_least,
+)
 
 
 def register(app: typer.Typer) -> None:
@@ -20,17 +22,28 @@ def register(app: typer.Typer) -> None:
         appearance: Annotated[str, typer.Option(help="Splat expert: auto | mvp | classical.")] = "auto",
         appearance_checkpoint: Annotated[Optional[str], typer.Option(help="MVP checkpoint path or hub id.")] = None,
         holdout: Annotated[int, typer.Option(
-            help="Hold every N-th image (0, N, 2N, ...) out of the splat and score it in metrics.json (0: none).")] = 0,
+            callback=zero_or_at_least(2),
+            help="Hold every N-th image (0, N, 2N, ...) out of the splat and score it in metrics.json (0: none; "
+                 "else N >= 2).")] = 0,
         refine: Annotated[bool, typer.Option(
             "--refine", help="Align the held-out cameras to their images (EPA) before scoring them. (default: off)")] = False,
-        budget_s: Annotated[float, typer.Option(help="Classical splat: optimisation budget in seconds.")] = 60.0,
+        budget_s: Annotated[Optional[float], typer.Option(
+            "--budget-s", callback=check_range(0, lo_open=True),
+            help="Classical splat: optional wall-clock cap of the optimisation, seconds (> 0); the step schedule "
+                 "is the default.", show_default="no cap")] = None,
         iterations: Annotated[Optional[int], typer.Option(
-            help="Classical splat: step limit, for reproducible results (default: until the budget).")] = None,
-        resolution: Annotated[int, typer.Option(help="Splat working resolution (long side, pixels).")] = 256,
+            min=0, help="Classical splat: optimisation steps.", show_default="the classical expert's schedule")] = None,
+        resolution: Annotated[Optional[int], typer.Option(
+            min=16, help="Splat working resolution (pixels, as `2xplat splat --resolution`).",
+            show_default="the appearance expert's: 224 mvp, 256 classical")] = None,
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
-        """Run the whole chain on a folder of photos; stages whose outputs exist are skipped unless --overwrite."""
+        """Run the whole chain on a folder of photos into a workspace.
+
+        A stage whose output exists is reused only when it was made from the same inputs and options (recorded in
+        WORKSPACE/run.json); if they differ the run stops (exit 4) unless --overwrite, which recomputes it.
+        """
 
         def go() -> dict:
             from twoxplat.pipeline import run as stage  # lazy: keeps --help fast

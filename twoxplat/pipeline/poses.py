@@ -43,6 +43,7 @@ from twoxplat import __version__, console
 from twoxplat.errors import BadInputError, MissingWeightsError, OutOfMemoryError, UsageError, bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.images import list_images, write_image
+from twoxplat.io.layout import model_file
 from twoxplat.sfm import CAMERA_MODES, MAPPERS, MATCHERS, SfMOptions, camera_centers, reconstruct
 
 if TYPE_CHECKING:  # torch is imported only when the learned backend runs
@@ -152,7 +153,8 @@ def _check_intrinsics(intrinsics: Sequence[float], size: tuple[int, int]) -> Non
         )
 
 
-def _validate(config: PosesConfig) -> None:
+def validate(config: PosesConfig) -> None:
+    """Refuse bad options (exit 2) and a missing vocabulary tree (exit 3) before any work."""
     for flag, value, allowed in (
         ("expert", config.expert, EXPERTS), ("ref-view", config.ref_view, REF_VIEWS),
         ("camera-mode", config.camera_mode, CAMERA_MODES), ("matcher", config.matcher, MATCHERS),
@@ -510,9 +512,13 @@ def _write_sidecar(workspace: Path, record: dict) -> Path:
     return path
 
 
+def _depth_file(relative: str) -> bool:
+    return relative.endswith(".exr")
+
+
 def _write_depth(depth_dir: Path, depth: dict[str, np.ndarray], scale: float, overwrite: bool) -> None:
     """``depth_dir/<name>.exr`` for every map, multiplied by ``scale`` (the model's), written as one folder."""
-    with atomic_path(depth_dir, overwrite=overwrite, is_dir=True) as tmp:
+    with atomic_path(depth_dir, overwrite=overwrite, is_dir=True, owned=_depth_file) as tmp:
         for name, z in depth.items():
             path = tmp / f"{name}.exr"
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -532,11 +538,12 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
     start = time.perf_counter()
     image_dir, workspace = Path(images), Path(workspace)
     model_dir = workspace / "sparse" / "0"
-    _validate(config)
-    check_writable(model_dir, config.overwrite)  # fail before minutes of work
+    validate(config)
+    # Fail before minutes of work; only the model (and depth) folders are replaced, never the workspace.
+    check_writable(model_dir, config.overwrite, is_dir=True, inputs=[image_dir], owned=model_file)
     depth_dir = workspace / DEPTH_DIR
     if config.depth:
-        check_writable(depth_dir, config.overwrite)
+        check_writable(depth_dir, config.overwrite, is_dir=True, inputs=[image_dir], owned=_depth_file)
     names = list_images(image_dir)
     if len(names) < 2:
         raise bad_input(image_dir, f"found {len(names)} image ({names[0]}); poses need at least 2 images")
@@ -564,7 +571,7 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         + ("scale: the camera centre farthest from it is at distance 1" if out.unit_scale else "scale: the expert's")
     )
     write_start = time.perf_counter()
-    with atomic_path(model_dir, overwrite=config.overwrite, is_dir=True) as tmp:
+    with atomic_path(model_dir, overwrite=config.overwrite, is_dir=True, owned=model_file) as tmp:
         if config.text:
             rec.write_text(str(tmp))
         else:
