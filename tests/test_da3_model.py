@@ -148,13 +148,24 @@ def test_prune_matches_pruned_construction():
     assert full.prune().state_dict().keys() == DA3Net("da3-tiny-l", prune=True).state_dict().keys()
 
 
-def test_bf16_option_only_applies_on_cuda():
-    geometry = build(DepthAnything3, "da3-tiny-g")
+def test_bf16_autocast_is_honoured_on_the_cpu():
+    """autocast_dtype=bf16 really runs the backbone in bf16 on the CPU (the per-layer dtypes are checked in
+    conformance/test_dtype_flows.py): float32 outputs at bf16 distance from the float32 run, valid cameras."""
+    geometry = build(DepthAnything3, "da3-tiny-full", prune=False)
     images = random_images(6)
     with torch.no_grad():
-        reference = geometry(images)["pose_encoding"]
+        reference = geometry(images)
         geometry.autocast_dtype = torch.bfloat16
-        assert torch.equal(geometry(images)["pose_encoding"], reference)  # CPU: stays fp32
+        low = geometry(images)
+        geometry.autocast_dtype = None
+        again = geometry(images)
+    for key in ("pose_encoding", "c2w", "w2c", "fxfycxcy", "K", "depth", "ray"):
+        assert low[key].dtype == torch.float32, key
+    assert all(t.dtype == torch.float32 for t in low["features"].cam_tokens + low["features"].patch_tokens)
+    diff = (low["pose_encoding"] - reference["pose_encoding"]).abs().max()
+    assert 0 < diff < 0.05 * reference["pose_encoding"].abs().max()  # it ran in bf16, not silently in fp32
+    assert_valid_cameras(low["c2w"], low["fxfycxcy"])
+    assert torch.equal(again["pose_encoding"], reference["pose_encoding"])  # the float32 default is unchanged
 
 
 # ----------------------------------------------------------------------------------------- memory

@@ -42,3 +42,24 @@ def resolve_device(device: str = "auto") -> "torch.device":
             raise UsageError(f"--device {device}: no CUDA device is available (use --device cpu)")
         return torch.device(device)
     raise UsageError(f"--device {device}: expected auto, cpu, cuda or cuda:N")
+
+
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def resolve_precision(precision: str, device: "torch.device | str") -> "torch.dtype | None":
+    """The autocast dtype of the learned experts for ``--precision`` on ``device`` (None: no autocast, fp32).
+
+    ``auto`` -> ``torch.bfloat16`` on CUDA (the official inference setting, ``use_amp``) and None (fp32) on every
+    other device; ``fp32`` -> None; ``bf16`` -> ``torch.bfloat16`` on any device (CPU autocast included).
+    Pure policy: it never touches CUDA, so it may be called for a device that this machine does not have.
+    """
+    import torch
+
+    if precision not in PRECISIONS:
+        raise UsageError(f"--precision {precision}: expected auto, fp32 or bf16")
+    if precision == "fp32":
+        return None
+    if precision == "bf16":
+        return torch.bfloat16
+    return torch.bfloat16 if torch.device(device).type == "cuda" else None

@@ -598,7 +598,10 @@ class DA3Net(nn.Module):
                 pose-conditioned mode (needs the camera encoder). Normalise them first as the API does
                 (:func:`normalize_extrinsics_like_api`).
             ref_view_strategy: see :func:`select_reference_view` (upstream default ``saddle_balanced``).
-            autocast_dtype: e.g. ``torch.bfloat16`` to autocast the backbone on CUDA (default fp32).
+            autocast_dtype: e.g. ``torch.bfloat16`` to run the backbone under autocast on the images' device,
+                CPU included (default None: float32). As upstream, the camera encoder, the camera decoder and
+                the DualDPT head always run with autocast disabled, on float32 features, so the camera outputs
+                are float32 either way. (2Xplat itself runs DA3 in float32, REFERENCE §1.)
         Returns:
             pose_encoding ``[B, S, 9]``; c2w and w2c ``[B, S, 4, 4]``; K ``[B, S, 3, 3]`` and fxfycxcy
             ``[B, S, 4]`` in pixels at H x W; ref_view ``[B]`` or None; the backbone ``features``; and with a
@@ -609,9 +612,12 @@ class DA3Net(nn.Module):
         if w2c is not None:
             if self.cam_enc is None:
                 raise ValueError("pose-conditioned DA3 needs the camera encoder, which was pruned")
-            cam_token = self.cam_enc(w2c.float(), K.float(), H, W)
-        use_autocast = autocast_dtype is not None and images.device.type == "cuda"
-        ctx = torch.autocast("cuda", dtype=autocast_dtype) if use_autocast else contextlib.nullcontext()
+            with torch.autocast(images.device.type, enabled=False):  # upstream: camera encoder in float32
+                cam_token = self.cam_enc(w2c.float(), K.float(), H, W)
+        ctx = (
+            torch.autocast(images.device.type, dtype=autocast_dtype)
+            if autocast_dtype is not None else contextlib.nullcontext()
+        )
         with ctx:
             feats = self.backbone(images, cam_token, ref_view_strategy)
         feats = replace(feats, patch_tokens=[t.float() for t in feats.patch_tokens],

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
+from twoxplat import console
 from twoxplat.cameras import intrinsics_matrix, invert_se3, pixel_rays, scene_normalization
 from twoxplat.experts.checkpoints import LoadReport, load_into, read_state_dict
 from twoxplat.experts.gaussian_decode import DecodedGaussians, GaussianHeadConfig, decode_gaussians, unpatchify
@@ -116,7 +117,12 @@ def build_raymap(images: Tensor, c2w: Tensor, fxfycxcy: Tensor) -> tuple[Tensor,
 
 # ------------------------------------------------------------------------------------- transformer blocks
 class RMSNorm(nn.Module):
-    """Per-head RMSNorm over the last axis, computed in float32 (QK-norm)."""
+    """Per-head RMSNorm over the last axis (QK-norm).
+
+    The statistics are computed in float32; the result is cast back to the input dtype and scaled by the weight
+    cast to that dtype too, as the official code does: under bf16 autocast q and k leave the norm (and reach
+    RoPE / PRoPE) in bf16, in float32 they stay float32.
+    """
 
     def __init__(self, dim: int, eps: float = 1e-5) -> None:
         super().__init__()
@@ -126,7 +132,7 @@ class RMSNorm(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         x32 = x.float()
         x32 = x32 * torch.rsqrt(x32.pow(2).mean(-1, keepdim=True) + self.eps)
-        return x32.to(x.dtype) * self.weight
+        return x32.to(x.dtype) * self.weight.to(x.dtype)
 
 
 class Attention(nn.Module):
@@ -402,7 +408,11 @@ class MVP(nn.Module):
 
         tokens = []
         step = dpt_chunk or b * v
-        for i in range(0, b * v, step):
+        chunks = range(0, b * v, step)
+        if len(chunks) > 1:  # the head dominates the run time: report progress over its view chunks
+            chunks = console.track(chunks, f"mvp: DPT head ({step} view{'s' if step > 1 else ''} a chunk)",
+                                   total=len(chunks))
+        for i in chunks:
             feats = self.dpt_head([s[i : i + step] for s in (s1, s2, s3)], grids, (h, w))
             tokens.append(self.gaussian_decoder(feats))
         return torch.cat(tokens)
