@@ -1,4 +1,8 @@
-"""Shared test fixtures: paths to ``../shared`` (skipped with a reason when it is absent)."""
+"""Shared test fixtures: paths to ``../shared`` (skipped with a reason when it is absent).
+
+With ``TWOXPLAT_REQUIRE_SHARED=1`` in the environment (set by ``.ci/run``) a missing shared folder fails the tests
+that need it instead, so that CI cannot pass by skipping every fixture comparison.
+"""
 
 from __future__ import annotations
 
@@ -15,10 +19,23 @@ os.environ.setdefault("NUMBA_CACHE_DIR", str(REPO / ".cache" / "numba"))
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+REQUIRE_SHARED_ENV = "TWOXPLAT_REQUIRE_SHARED"
+
+
 def _require(path: Path) -> Path:
+    """``path`` if it exists; else skip the test, or fail it when ``TWOXPLAT_REQUIRE_SHARED=1``."""
     if not path.exists():
-        pytest.skip(f"{path} not found: the shared fixtures/data live beside the checkout, not in the project")
+        reason = f"{path} not found: the shared fixtures/data live beside the checkout, not in the project"
+        if os.environ.get(REQUIRE_SHARED_ENV, "").strip().lower() in ("1", "true", "yes"):
+            pytest.fail(f"{reason} ({REQUIRE_SHARED_ENV} is set, so this is an error, not a skip)", pytrace=False)
+        pytest.skip(reason)
     return path
+
+
+@pytest.fixture(scope="session")
+def require_shared():
+    """The check behind the shared-folder fixtures below, for tests of the skip / fail policy itself."""
+    return _require
 
 
 @pytest.fixture(scope="session")

@@ -118,10 +118,13 @@ def test_a_perturbed_copy_gives_the_expected_errors(data_dir, tmp_path):
     poses = json.loads(out.read_text())["poses"]
     v1, v2 = poses["auc_v1_yonosplat"], poses["auc_v2_vggt"]
     # V1: one of 7 anchored views is 7.5° off -> scene error 7.5/7°; one scene: AUC@T = 1 - e/(2T).
-    scene_err = 7.5 / 7
-    assert v1["scene_error_deg"] == pytest.approx(scene_err, abs=1e-6)
+    # The six error-free views are not exactly 0: acos near 1 turns each rounding step of the cosine into ~1e-6°,
+    # and how many steps there are depends on the host's kernels (1.0714294 here, 1.0714297 on an AMD EPYC host),
+    # hence 1e-5° and not 1e-6°.
+    scene_err, tol = 7.5 / 7, 1e-5
+    assert v1["scene_error_deg"] == pytest.approx(scene_err, abs=tol)
     for t in (5, 10, 20):
-        assert v1[f"auc@{t}"] == pytest.approx(1 - scene_err / (2 * t), abs=1e-6)
+        assert v1[f"auc@{t}"] == pytest.approx(1 - scene_err / (2 * t), abs=tol / (2 * t))
     # V2: 7 of 28 pairs at 7.5° (bin 7), the rest at 0°.
     assert v2["pairs"] == 28
     assert [v2[f"auc@{t}"] for t in (5, 10, 20)] == pytest.approx([0.75, (7 * 0.75 + 3) / 10, (7 * 0.75 + 13) / 20])

@@ -221,7 +221,8 @@ def test_numba_projection_matches_torch_with_radii(radius_clip):
     assert torch.equal(ours.radii, ref_radii) and (ref_radii > 0).any() and (ref_radii == 0).any()
     assert torch.equal(ours.valid, ref.valid)
     for name in ("means2d", "conics", "depths", "cov2d"):
-        torch.testing.assert_close(getattr(ours, name).double(), getattr(ref, name), rtol=1e-6, atol=1e-5, msg=name)
+        # float32 chains against float64: 1e-5 relative, whatever vector unit the numba kernel was built for
+        torch.testing.assert_close(getattr(ours, name).double(), getattr(ref, name), rtol=1e-5, atol=1e-5, msg=name)
     assert project_gaussians_cpu(*args, W, H).radii is None
 
     g = torch.Generator().manual_seed(41)
