@@ -11,7 +11,10 @@ from contextlib import contextmanager
 from typing import Iterable, Iterator, TypeVar
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn, MofNCompleteColumn, Progress, ProgressColumn, Task, TextColumn, TimeElapsedColumn, TimeRemainingColumn,
+)
+from rich.text import Text
 
 T = TypeVar("T")
 
@@ -49,31 +52,92 @@ def warn(message: str) -> None:
         print(f"[2xplat] warning: {message}", file=sys.stderr, flush=True)
 
 
-def track(items: Iterable[T], description: str, total: int | None = None) -> Iterator[T]:
-    """Iterate with a rich progress bar on a terminal, or about ten plain log lines when piped."""
-    if total is None and hasattr(items, "__len__"):
-        total = len(items)  # type: ignore[arg-type]
+class _Rate(ProgressColumn):
+    """Items per second (or seconds per item when slower than one a second)."""
+
+    def __init__(self, unit: str) -> None:
+        super().__init__()
+        self.unit = unit
+
+    def render(self, task: Task) -> Text:
+        return Text(_rate(task.completed, task.elapsed or 0.0, self.unit), style="progress.data.speed")
+
+
+def _rate(done: float, seconds: float, unit: str) -> str:
+    if not done or seconds <= 0:
+        return f"- {unit}/s"
+    per_second = done / seconds
+    return f"{per_second:.1f} {unit}/s" if per_second >= 1 else f"{seconds / done:.1f} s/{unit}"
+
+
+#: Without a terminal, long work still says it is alive: at most one line this often (seconds).
+HEARTBEAT_S = 60.0
+
+
+class Advance:
+    """``advance(n=1, status="")`` of a :func:`progress` block: ``n`` more items done; ``status`` (e.g. the
+    current loss) is shown beside the bar on a terminal and in the closing line otherwise."""
+
+    def __init__(self, description: str, total: int | None, unit: str, update) -> None:
+        self.description, self.total, self.unit, self._update = description, total, unit, update
+        self.done, self.status, self.start = 0, "", time.perf_counter()
+        self._beat = self.start
+
+    def __call__(self, n: int = 1, status: str | None = None) -> None:
+        self.done += n
+        if status is not None:
+            self.status = status
+        self._update(self)
+
+    def summary(self) -> str:
+        seconds = time.perf_counter() - self.start
+        of = f"/{self.total}" if self.total else ""
+        tail = f", {self.status}" if self.status else ""
+        return (f"{self.description}: {self.done}{of} {self.unit} in {seconds:.1f} s "
+                f"({_rate(self.done, seconds, self.unit)}){tail}")
+
+
+@contextmanager
+def progress(description: str, total: int | None = None, unit: str = "items") -> Iterator[Advance]:
+    """A progress report for one piece of work; yields an :class:`Advance` to call as items finish.
+
+    On a terminal: a rich bar with the count, rate, elapsed time, ETA and status. Otherwise one log line when the
+    work ends (plus a heartbeat line at most every :data:`HEARTBEAT_S` seconds while it runs), never one per item.
+    With ``--quiet``, nothing.
+    """
     if _state["quiet"]:
-        yield from items
+        yield Advance(description, total, unit, lambda a: None)
         return
     if is_interactive():
         columns = (
-            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TimeElapsedColumn(), TimeRemainingColumn(),
+            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), _Rate(unit),
+            TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[status]}"),
         )
-        with Progress(*columns, console=err_console, transient=False) as progress:
-            task = progress.add_task(description, total=total)
-            for item in items:
-                yield item
-                progress.advance(task)
+        with Progress(*columns, console=err_console, transient=False) as bars:
+            task = bars.add_task(description, total=total, status="")
+            yield Advance(description, total, unit,
+                          lambda a: bars.update(task, completed=a.done, status=a.status))
         return
-    step = max(1, (total or 10) // 10)
-    start = time.perf_counter()
-    for i, item in enumerate(items, 1):
-        yield item
-        if i % step == 0 or i == total:
-            of = f"/{total}" if total else ""
-            log(f"{description}: {i}{of} ({time.perf_counter() - start:.1f} s)")
+
+    def heartbeat(a: Advance) -> None:
+        now = time.perf_counter()
+        if now - a._beat >= HEARTBEAT_S and a.done != a.total:
+            a._beat = now
+            log(a.summary().replace(" in ", " so far, ", 1))
+
+    advance = Advance(description, total, unit, heartbeat)
+    yield advance
+    log(advance.summary())
+
+
+def track(items: Iterable[T], description: str, total: int | None = None, unit: str = "items") -> Iterator[T]:
+    """Iterate ``items`` inside a :func:`progress` block, advancing once per item."""
+    if total is None and hasattr(items, "__len__"):
+        total = len(items)  # type: ignore[arg-type]
+    with progress(description, total, unit) as advance:
+        for item in items:
+            yield item
+            advance()
 
 
 @contextmanager
