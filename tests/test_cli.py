@@ -9,6 +9,8 @@ import pytest
 from typer.testing import CliRunner
 
 import typer
+import typer.core
+import typer.main
 
 from twoxplat.cli.common import Debug, execute
 from twoxplat.cli.main import app
@@ -19,10 +21,32 @@ SUBCOMMANDS = ("poses", "splat", "refine", "render", "eval", "finetune", "run", 
 
 
 def test_help_lists_every_subcommand():
-    result = runner.invoke(app, ["--help"])
+    registered = typer.main.get_command(app).commands
+    assert sorted(registered) == sorted(SUBCOMMANDS)
+    result = runner.invoke(app, ["--help"], terminal_width=200)
     assert result.exit_code == 0
+    listed = {line.split()[1]: line for line in result.output.splitlines() if line.startswith("│ ") and
+              len(line.split()) > 2}
     for name in SUBCOMMANDS:
-        assert name in result.output
+        # each on its own row, with the first line of its docstring as the description
+        summary = registered[name].help.split("\n")[0].split(".")[0]
+        assert name in listed and summary[:30] in listed[name], (name, listed.get(name))
+
+
+@pytest.mark.parametrize("name", SUBCOMMANDS)
+def test_every_option_shows_its_default_and_flags_take_no_value(name):
+    command = typer.main.get_command(app).commands[name]
+    ctx = command.context_class(command, info_name=name)
+    for param in command.params:
+        if not isinstance(param, typer.core.TyperOption) or param.name == "help":
+            continue
+        opts, text = param.get_help_record(ctx)
+        assert "[required]" in text or "needed with" in text or "default" in text.lower(), (name, opts, text)
+        if param.is_flag:
+            assert "<" not in opts, (name, opts)  # shown as a plain flag, not "<bool>"
+    help_text = runner.invoke(app, [name, "--help"], terminal_width=200).output
+    assert "<bool>" not in help_text
+    assert runner.invoke(app, [name, "--overwrite", "false"]).exit_code == 2  # flags take no value
 
 
 @pytest.mark.parametrize("name", SUBCOMMANDS)

@@ -9,7 +9,8 @@ import json
 import math
 import sys
 import traceback
-from typing import Annotated, Any, Callable
+from pathlib import Path
+from typing import Annotated, Any, Callable, Optional
 
 import typer
 
@@ -23,6 +24,12 @@ Device = Annotated[str, typer.Option("--device", help="auto | cpu | cuda | cuda:
 Debug = Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors. (default: off)")]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors on stderr. (default: off)")]
 Json = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout. (default: off)")]
+LpipsWeights = Annotated[Optional[Path], typer.Option(
+    "--lpips-weights", help="LPIPS v0.1 VGG heads vgg.pth, file or folder (default: $TWOXPLAT_LPIPS_WEIGHTS, "
+    "else an installed lpips package's copy).", show_default=False)]
+Vgg16Weights = Annotated[Optional[Path], typer.Option(
+    "--vgg-weights", help="torchvision vgg16-397923af.pth, file or folder (default: $TWOXPLAT_VGG16_WEIGHTS, "
+    "else $TORCH_HOME/hub/checkpoints).", show_default=False)]
 
 
 def parse_floats(text: str, count: int, option: str, meaning: str,

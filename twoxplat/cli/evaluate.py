@@ -7,41 +7,39 @@ from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, print_json
+from twoxplat.cli.common import (
+    Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Vgg16Weights, execute, print_json,
+)
 
 
 def register(app: typer.Typer) -> None:
     @app.command("eval")
     def evaluate(
-        renders: Annotated[Optional[Path], typer.Option("--renders", help="Folder of rendered images.")] = None,
+        renders: Annotated[Optional[Path], typer.Option("--renders", help="Folder of rendered images (default: none, no image metrics).")] = None,
         images: Annotated[Optional[Path], typer.Option(
-            "--images", help="Folder of ground-truth images (matched to renders by name, any extension).")] = None,
+            "--images", help="Folder of ground-truth images, matched to renders by name, any extension (needed with --renders).")] = None,
         poses: Annotated[Optional[Path], typer.Option(
-            "--poses", help="Predicted COLMAP model (sparse/0 or a workspace).")] = None,
+            "--poses", help="Predicted COLMAP model, sparse/0 or a workspace (default: none, no pose metrics).")] = None,
         reference: Annotated[Optional[Path], typer.Option(
-            "--reference", help="Reference COLMAP model, matched to --poses by image name.")] = None,
-        output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Write the metrics JSON here.")] = None,
-        lpips_weights: Annotated[Optional[Path], typer.Option(
-            "--lpips-weights", help="LPIPS v0.1 VGG heads vgg.pth (file or folder; env TWOXPLAT_LPIPS_WEIGHTS).",
-        )] = None,
-        vgg_weights: Annotated[Optional[Path], typer.Option(
-            "--vgg-weights", help="torchvision vgg16-397923af.pth (file or folder; default "
-            "$TORCH_HOME/hub/checkpoints; env TWOXPLAT_VGG16_WEIGHTS).")] = None,
+            "--reference", help="Reference COLMAP model, matched to --poses by image name (needed with --poses).")] = None,
+        output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Write the metrics JSON here (default: none, only printed).")] = None,
+        lpips_weights: LpipsWeights = None,
+        vgg_weights: Vgg16Weights = None,
         lpips: Annotated[bool, typer.Option("--lpips/--no-lpips", help="Compute LPIPS-VGG when weights exist.")] = True,
         protocol: Annotated[Optional[str], typer.Option(
             "--protocol", help="Run a paper benchmark instead: dl3dv-6v | dl3dv-12v | dl3dv-24v | re10k-6v "
-            "(needs --data-root, --index, --checkpoint).", rich_help_panel="Benchmark protocols")] = None,
+            "(needs --data-root, --index, --checkpoint; default: none).", rich_help_panel="Benchmark protocols")] = None,
         data_root: Annotated[Optional[Path], typer.Option(
             "--data-root", help="Dataset root: <root>/<scene>/opencv_cameras.json (DL3DV, Long-LRM format) or a "
-            "pixelSplat RE10K folder with index.json + *.torch chunks.", rich_help_panel="Benchmark protocols")] = None,
+            "pixelSplat RE10K folder with index.json + *.torch chunks (needed with --protocol).", rich_help_panel="Benchmark protocols")] = None,
         index: Annotated[Optional[Path], typer.Option(
-            "--index", help="Context/target index JSON of the protocol (or the folder holding the official file).",
+            "--index", help="Context/target index JSON of the protocol (or the folder holding the official file; needed with --protocol).",
             rich_help_panel="Benchmark protocols")] = None,
         checkpoint: Annotated[Optional[str], typer.Option(
-            "--checkpoint", help="2Xplat checkpoint (both experts), or an MVP checkpoint.",
+            "--checkpoint", help="2Xplat checkpoint (both experts), or an MVP checkpoint (needed with --protocol).",
             rich_help_panel="Benchmark protocols")] = None,
         geometry_checkpoint: Annotated[Optional[str], typer.Option(
-            "--geometry-checkpoint", help="DA3 weights when --checkpoint holds only MVP.",
+            "--geometry-checkpoint", help="DA3 weights when --checkpoint holds only MVP (default: the DA3 half of --checkpoint).",
             rich_help_panel="Benchmark protocols")] = None,
         settings: Annotated[str, typer.Option(
             "--settings", help="Comma-separated subset of posed, pose-free, pose-free+epa.",

@@ -34,15 +34,15 @@ def register(app: typer.Typer) -> None:
         output: Annotated[Path, typer.Option("-o", "--output", help="Run folder (checkpoints/, log.jsonl, "
                                              "log.csv, run.json).")],
         geometry: Annotated[Optional[str], typer.Option(help="DA3 weights: HF folder, model.safetensors, "
-                                                        "da3_large.safetensors or a 2xplat .pt.",
+                                                        "da3_large.safetensors or a 2xplat .pt (default: from --init).",
                                                         rich_help_panel=_M)] = None,
-        appearance: Annotated[Optional[str], typer.Option(help="MVP weights (mvp_dl3dv_lr.pt or a 2xplat .pt).",
+        appearance: Annotated[Optional[str], typer.Option(help="MVP weights, mvp_dl3dv_lr.pt or a 2xplat .pt (default: from --init).",
                                                           rich_help_panel=_M)] = None,
         init: Annotated[Optional[str], typer.Option(help="A whole 2Xplat checkpoint (both experts), e.g. "
-                                                    "2xplat_large_dl3dv_lr.pt or a finetune checkpoint.",
+                                                    "2xplat_large_dl3dv_lr.pt or a finetune checkpoint (default: none).",
                                                     rich_help_panel=_M)] = None,
         from_scratch: Annotated[bool, typer.Option("--from-scratch", help="Random initialisation of the experts "
-                                                   "without weights.", rich_help_panel=_M)] = False,
+                                                   "without weights. (default: off)", rich_help_panel=_M)] = False,
         geometry_preset: Annotated[Optional[str], typer.Option(help="DA3 architecture (da3-large, da3-giant, ...; "
                                                                "default: from the weights, else da3-large).",
                                                                rich_help_panel=_M)] = None,
@@ -54,7 +54,7 @@ def register(app: typer.Typer) -> None:
                                                  rich_help_panel=_M)] = "pred_pose_pred_intr",
         data_format: Annotated[str, typer.Option("--format", help="auto | dl3dv | re10k | nerfstudio | colmap.",
                                                  rich_help_panel=_D)] = "auto",
-        scene_list: Annotated[Optional[Path], typer.Option(help="Train only on the scenes listed (one per line).",
+        scene_list: Annotated[Optional[Path], typer.Option(help="Train only on the scenes listed, one per line (default: every scene).",
                                                            rich_help_panel=_D)] = None,
         resolution: Annotated[int, typer.Option(min=16, help="Square model resolution (resize to cover, centre crop).",
                                                 rich_help_panel=_D)] = 224,
@@ -76,7 +76,7 @@ def register(app: typer.Typer) -> None:
                                                                    rich_help_panel=_L)] = None,
         vgg_weights: Annotated[Optional[Path], typer.Option(help="VGG-19 weights for the perceptual loss "
                                                             "(torchvision vgg19 .pth or MatConvNet "
-                                                            "imagenet-vgg-verydeep-19.mat); not bundled.",
+                                                            "imagenet-vgg-verydeep-19.mat); not bundled; needed when --perceptual-weight > 0 (default: none).",
                                                             rich_help_panel=_L)] = None,
         opacity_weight: Annotated[float, typer.Option(min=0.0, help="View-dependent-opacity regulariser weight.",
                                                       rich_help_panel=_L)] = 0.001,
@@ -104,14 +104,14 @@ def register(app: typer.Typer) -> None:
                                                                "pass (saves memory).", rich_help_panel=_O)] = True,
         bf16: Annotated[bool, typer.Option(help="bf16 autocast of the appearance expert on CUDA.",
                                            rich_help_panel=_O)] = True,
-        dpt_chunk: Annotated[Optional[int], typer.Option(min=1, help="Run MVP's DPT head on this many views at a time.",
+        dpt_chunk: Annotated[Optional[int], typer.Option(min=1, help="Run MVP's DPT head on this many views at a time (default: all at once).",
                                                          rich_help_panel=_O)] = None,
         render_backend: Annotated[str, typer.Option(help="auto | cpu | gsplat.", rich_help_panel=_O)] = "auto",
         save_every: Annotated[int, typer.Option(min=1, help="Checkpoint every N steps (and at the end).",
                                                 rich_help_panel=_R)] = 1000,
         log_every: Annotated[int, typer.Option(min=1, help="Plain-log progress line every N steps (non-terminal).",
                                                rich_help_panel=_R)] = 10,
-        resume: Annotated[bool, typer.Option("--resume", help="Continue from the last checkpoint in OUTPUT.",
+        resume: Annotated[bool, typer.Option("--resume", help="Continue from the last checkpoint in OUTPUT. (default: off)",
                                              rich_help_panel=_R)] = False,
         seed: Seed = 777, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,

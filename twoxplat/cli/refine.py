@@ -8,7 +8,8 @@ from typing import Annotated, Optional
 import typer
 
 from twoxplat.cli.common import (
-    Debug, Device, Json, Overwrite, Quiet, Seed, background_option, check_range, execute, print_json, zero_or_at_least,
+    Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Vgg16Weights, background_option, check_range, execute,
+    print_json, zero_or_at_least,
 )
 
 _EPILOG = (
@@ -64,12 +65,8 @@ def register(app: typer.Typer) -> None:
             help="gaussians --with-poses: Adam lr of the per-step camera twists (rad; camera-extent units; > 0).",
             callback=check_range(0, lo_open=True))] = 1e-3,
         background: Annotated[str, typer.Option(help="Background RGB, each channel in [0, 1].")] = "1,1,1",
-        lpips_weights: Annotated[Optional[Path], typer.Option(
-            "--lpips-weights", help="LPIPS v0.1 VGG heads vgg.pth (file or folder; env TWOXPLAT_LPIPS_WEIGHTS).",
-        )] = None,
-        vgg_weights: Annotated[Optional[Path], typer.Option(
-            "--vgg-weights", help="torchvision vgg16-397923af.pth (file or folder; env TWOXPLAT_VGG16_WEIGHTS).",
-        )] = None,
+        lpips_weights: LpipsWeights = None,
+        vgg_weights: Vgg16Weights = None,
         renders: Annotated[bool, typer.Option("--renders/--no-renders", help="Write OUT/renders/*.png.")] = True,
         backend: Annotated[str, typer.Option(help="Rasterizer: auto | cpu | gsplat.")] = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
