@@ -237,3 +237,29 @@ def test_numba_projection_matches_torch_with_radii(radius_clip):
         g.manual_seed(41)
     for name, a, b in zip(("means", "quats", "scales", "viewmats", "Ks"), *grads):
         torch.testing.assert_close(b, a, rtol=1e-8, atol=1e-9, msg=name)
+
+
+def test_first_compilation_is_announced_once(tmp_path, monkeypatch, capsys):
+    """A kernel without a numba cache index is announced before it compiles; once cached, nothing is said."""
+    import importlib.util
+
+    from twoxplat import console
+    from twoxplat.render import cpu
+
+    source = tmp_path / f"kernels_{tmp_path.name}.py"  # a new file: no cache entry can exist for it
+    source.write_text("from numba import njit\n\n@njit(cache=True)\ndef twice(x):\n    return 2 * x\n")
+    spec = importlib.util.spec_from_file_location(source.stem, source)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    console.set_quiet(False)
+    monkeypatch.setattr(cpu, "_compile_state", {"announced": False})
+    assert cpu.uncached_kernels(vars(module)) == ["twice"]
+    cpu.announce_compilation(vars(module))
+    cpu.announce_compilation(vars(module))
+    err = capsys.readouterr().err
+    assert err.count("compiling CPU kernels, once") == 1 and str(cpu.kernel_cache_dir()) in err
+    assert module.twice(21) == 42
+    assert cpu.uncached_kernels(vars(module)) == []
+    monkeypatch.setattr(cpu, "_compile_state", {"announced": False})
+    cpu.announce_compilation(vars(module))
+    assert "compiling" not in capsys.readouterr().err

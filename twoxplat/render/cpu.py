@@ -958,12 +958,47 @@ class _SHColors(torch.autograd.Function):
 def sh_colors_cpu(coeffs: Tensor, means: Tensor, viewmats: Tensor, sh_degree: int) -> Tensor:
     """numba version of :func:`twoxplat.render.projection.sh_colors` (same arguments and result ``[C, N, 3]``,
     float64 inside) with a hand-written backward to coeffs, means and (through the camera centres) viewmats."""
+    announce_compilation()
     k = (sh_degree + 1) ** 2
     if not 0 <= sh_degree <= 3:
         raise ValueError(f"SH degree must be 0-3, got {sh_degree}")
     if coeffs.shape[-2] < k:
         raise ValueError(f"sh_degree={sh_degree} needs {k} SH coefficients, got {coeffs.shape[-2]}")
     return _SHColors.apply(coeffs, means, camera_centers(viewmats), int(sh_degree))
+
+
+# ------------------------------------------------------------------------------------ first-run compile
+#: Measured cold compile of every kernel on a 2-core machine (seconds); said, not enforced.
+_COLD_COMPILE_S = 60
+_compile_state = {"announced": False}
+
+
+def kernel_cache_dir() -> Path:
+    """Where numba caches the compiled kernels (``$NUMBA_CACHE_DIR``, default ``~/.cache/twoxplat/numba``)."""
+    return Path(numba.config.CACHE_DIR)
+
+
+def uncached_kernels(namespace: dict | None = None) -> list[str]:
+    """Names of the cached kernels in ``namespace`` (default: this module) that have no cache index for this
+    machine yet, i.e. that numba will compile on their first call."""
+    names = []
+    for name, value in (namespace or globals()).items():
+        cache = getattr(value, "_cache", None)
+        index = getattr(getattr(cache, "_cache_file", None), "_index_path", None)
+        if index is not None and not os.path.exists(index):
+            names.append(name)
+    return names
+
+
+def announce_compilation(namespace: dict | None = None) -> None:
+    """Say once per process that the CPU kernels are being compiled when their cache is cold (the first run after
+    installing takes about a minute more; later runs load them from :func:`kernel_cache_dir`)."""
+    if _compile_state["announced"] or not uncached_kernels(namespace):
+        return
+    _compile_state["announced"] = True
+    from twoxplat import console
+
+    console.log(f"compiling CPU kernels, once: ~{_COLD_COMPILE_S} s (cached in {kernel_cache_dir()})")
 
 
 # ------------------------------------------------------------------------------------------ torch wrapper
@@ -1033,6 +1068,7 @@ def project_gaussians_cpu(
     inside) with a hand-written backward to means, quats, scales, viewmats and Ks. Given ``opacities`` (``[N]``
     or ``[C, N]``), the result also holds the radii of
     :func:`~twoxplat.render.projection.compute_radii` (computed from the float64 covariances)."""
+    announce_compilation()
     C, N = viewmats.shape[0], means.shape[0]
     opac = means.new_ones(()) if opacities is None else opacities
     means2d, conics, depths, cov2d, valid, radii = _Project.apply(
@@ -1157,6 +1193,7 @@ def rasterize_to_pixels(
         ``colors [C, H, W, D]`` (accumulated features + T·background) and ``alphas [C, H, W, 1]`` = 1 − T.
         Differentiable w.r.t. means2d, conics, opacities, features and backgrounds; computed in float32.
     """
+    announce_compilation()
     C, N = depths.shape
     if backgrounds is None:
         backgrounds = features.new_zeros(C, features.shape[-1])
