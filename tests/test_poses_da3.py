@@ -267,6 +267,8 @@ def test_estimate_grows_with_views_and_resolution():
     larger = poses.check_da3_memory("da3-tiny-l", 4, 112, 112, cpu, with_head=True)
     assert small["weights_bytes"] == more_views["weights_bytes"] < larger["weights_bytes"]
     assert small["estimate_bytes"] < more_views["estimate_bytes"] < larger["estimate_bytes"]
+    bf16 = poses.check_da3_memory("da3-tiny-l", 4, 56, 56, cpu, with_head=False, autocast_dtype=torch.bfloat16)
+    assert bf16["weights_bytes"] == small["weights_bytes"] and bf16["estimate_bytes"] < small["estimate_bytes"]
 
 
 # ------------------------------------------------------------------------------ refusals (nothing written)
@@ -338,3 +340,39 @@ def test_bundle_adjustment_runs_on_the_tracks(programmed_checkpoint, scene, tmp_
     for name, c2w in zip(scene["names"], scene["relative"]):
         R = torch.from_numpy(_by_name(rec)[name].cam_from_world().rotation.matrix())
         assert float(torch.rad2deg(rotation_angle(R @ c2w[:3, :3]))) < 1.0
+
+
+# ------------------------------------------------------------------------------------------------- precision
+def test_precision_bf16_runs_the_backbone_in_bf16_on_the_cpu(programmed_checkpoint, scene, tmp_path):
+    """Issue 9 §8: ``--precision bf16`` is honoured on the CPU (autocast), ``auto`` there is fp32."""
+    args = [scene["images"], "--expert", "da3", "--checkpoint", programmed_checkpoint, "--quiet"]
+    runs = {}
+    for precision in ("auto", "fp32", "bf16"):
+        workspace = tmp_path / precision
+        result = _poses(*args, "-o", workspace, "--precision", precision, "--json")
+        assert result.exit_code == 0, result.output
+        summary = json.loads(result.stdout[result.stdout.index("{"):])
+        record = _sidecar(workspace)
+        expected = "bf16" if precision == "bf16" else "fp32"
+        assert summary["precision"] == record["precision"] == record["backend"]["precision"] == expected
+        assert record["options"]["precision"] == precision
+        runs[precision] = workspace / "sparse" / "0"
+    for f in ("cameras.bin", "images.bin"):  # auto on the CPU is fp32, bit for bit
+        assert (runs["auto"] / f).read_bytes() == (runs["fp32"] / f).read_bytes()
+    # bf16 keeps ~3 significant digits in the backbone: the cameras move, but only a little (measured: poses
+    # 0.009 at unit scale, intrinsics 0.1%); the programmed fp32 network reproduces the rendered cameras.
+    fp32 = _check_programmed_cameras(tmp_path / "fp32", scene, pose_atol=1e-5)
+    bf16 = _check_programmed_cameras(tmp_path / "bf16", scene, pose_atol=0.05)
+    poses_moved = max(np.abs(_by_name(bf16)[n].cam_from_world().matrix() - im.cam_from_world().matrix()).max()
+                      for n, im in _by_name(fp32).items())
+    assert poses_moved > 1e-5
+    for a, b in zip(fp32.cameras.values(), bf16.cameras.values()):
+        np.testing.assert_allclose(b.params, a.params, rtol=1e-2)
+
+
+def test_unknown_precision_is_a_usage_error(programmed_checkpoint, scene, tmp_path):
+    result = _poses(scene["images"], "-o", tmp_path / "ws", "--expert", "da3", "--checkpoint",
+                    programmed_checkpoint, "--precision", "fp16")
+    assert result.exit_code == 2, result.output
+    assert "--precision fp16: expected one of auto, fp32, bf16" in _error_line(result)
+    assert not (tmp_path / "ws").exists()

@@ -81,6 +81,7 @@ def test_option_errors(tmp_path):
         (["--intrinsics", "50,50,100,24"], 2, "principal point inside the 64x48 images"),
         (["--mapper", "glomap"], 2, "--mapper glomap: expected one of incremental, global"),
         (["--camera-mode", "shared"], 2, "--camera-mode shared"),
+        (["--precision", "fp16"], 2, "--precision fp16: expected one of auto, fp32, bf16"),
         (["--max-views", "1"], 2, "--max-views': Input should be greater than or equal to 2"),
         (["--vocab-tree", str(tmp_path / "tree.bin")], 3, "vocabulary tree file not found"),
         (["--expert", "da3"], 5, "no DA3 checkpoint"),

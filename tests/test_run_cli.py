@@ -84,3 +84,12 @@ def test_run_refuses_an_empty_folder(tmp_path):
     (tmp_path / "images").mkdir()
     result = runner.invoke(app, ["run", str(tmp_path / "images"), "-o", str(tmp_path / "ws")])
     assert result.exit_code == 3 and not (tmp_path / "ws").exists()
+
+
+def test_run_refuses_an_unknown_precision_before_the_first_stage(example, tmp_path):
+    result = runner.invoke(app, ["run", str(example / "images"), "-o", str(tmp_path / "ws"), "--geometry", "sfm",
+                                 "--precision", "fp16"])
+    assert result.exit_code == 2, result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("2xplat: error:")]
+    assert len(errors) == 1 and "--precision fp16: expected one of auto, fp32, bf16" in errors[0]
+    assert not (tmp_path / "ws").exists()

@@ -13,10 +13,11 @@ _EPILOG = (
     "Output: WORKSPACE/sparse/0 with PINHOLE cameras at the images' stored resolution, w2c with OpenCV axes "
     "(COLMAP cam_from_world); world = the reference image's camera, scale: farthest camera centre at distance 1. "
     "WORKSPACE/2xplat.json records the expert, options, seed, frame and timings. "
-    "da3: one forward pass of the Depth Anything 3 geometry expert (fp32 on the CPU, bf16 autocast on CUDA); its "
-    "peak memory is estimated and printed first, and a run that cannot fit is refused (exit 6). Upstream DA3 files "
-    "(with the depth head) get the DA3 API's upper-bound resize, aspect kept; the pruned 2Xplat expert gets the "
-    "paper's resize-to-cover and centre crop. Predicted intrinsics are mapped back to the stored image size.\n\n"
+    "da3: one forward pass of the Depth Anything 3 geometry expert (--precision: by default fp32 on the CPU, bf16 "
+    "autocast on CUDA); its peak memory is estimated and printed first, and a run that cannot fit is refused "
+    "(exit 6). Upstream DA3 files (with the depth head) get the DA3 API's upper-bound resize, aspect kept; the "
+    "pruned 2Xplat expert gets the paper's resize-to-cover and centre crop. Predicted intrinsics are mapped back "
+    "to the stored image size.\n\n"
     "Examples:  2xplat poses photos/ -o ws   |   2xplat poses photos/ -o ws --expert da3 --checkpoint "
     "depth-anything/DA3-SMALL --triangulate --ba --depth   |   2xplat poses photos/ -o ws --expert sfm "
     "--intrinsics 1200,1200,960,540 --text"
@@ -72,6 +73,10 @@ def register(app: typer.Typer) -> None:
         threads: Annotated[int, typer.Option(
             min=1, help="sfm: pycolmap CPU threads; more is faster, but the same seed no longer gives the same model.")] = 1,
         text: Annotated[bool, typer.Option("--text", help="Write the text format instead of binary. (default: off)")] = False,
+        precision: Annotated[str, typer.Option(
+            help="da3: auto | fp32 | bf16 (autocast, on the CPU too: faster there than fp32, less exact). "
+                 "sfm ignores it.",
+            show_default="auto: bf16 on CUDA, fp32 on CPU")] = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
@@ -86,7 +91,7 @@ def register(app: typer.Typer) -> None:
                     intrinsics, 4, "--intrinsics", "fx,fy,cx,cy in pixels"),
                 focal_prior=focal_prior, max_views=max_views, resolution=resolution, ref_view=ref_view,
                 triangulate=triangulate, ba=ba, depth=depth, matcher=matcher, mapper=mapper, vocab_tree=vocab_tree,
-                threads=threads, text=text, overwrite=overwrite, seed=seed, device=device,
+                threads=threads, text=text, overwrite=overwrite, seed=seed, device=device, precision=precision,
                 backend_log="info" if debug else "error" if quiet else "warning",
             )
             return stage.main(images, output, config)

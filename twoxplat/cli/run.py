@@ -36,6 +36,9 @@ def register(app: typer.Typer) -> None:
         resolution: Annotated[Optional[int], typer.Option(
             min=16, help="Splat working resolution (pixels, as `2xplat splat --resolution`).",
             show_default="the appearance expert's: 224 mvp, 256 classical")] = None,
+        precision: Annotated[str, typer.Option(
+            help="The da3 poses expert: auto | fp32 | bf16 (autocast, on the CPU too). SfM ignores it.",
+            show_default="auto: bf16 on CUDA, fp32 on CPU")] = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
@@ -51,7 +54,8 @@ def register(app: typer.Typer) -> None:
             return stage.main(images, output, stage.RunConfig(
                 geometry=geometry, geometry_checkpoint=geometry_checkpoint, appearance=appearance,
                 appearance_checkpoint=appearance_checkpoint, holdout=holdout, refine=refine, budget_s=budget_s,
-                iterations=iterations, resolution=resolution, seed=seed, device=device, overwrite=overwrite))
+                iterations=iterations, resolution=resolution, precision=precision, seed=seed, device=device,
+                overwrite=overwrite))
 
         result = execute(go, seed=seed, debug=debug, quiet=quiet)
         if json_out:

@@ -20,8 +20,9 @@ head (``head.*``) is an upstream DA3 file and gets the upstream API's upper-boun
 ``resolution``, default 504, each side to a multiple of 14, aspect kept, nothing cropped); a pruned checkpoint
 (the 2Xplat geometry expert: backbone + camera decoder) gets the paper's resize-to-cover and centre crop to a
 ``resolution``² square (default 224). Either way the predicted intrinsics go back to the stored image through
-``ResizeCrop.invert_K``, so the crop offset shifts cx, cy. The network runs pruned unless depth is asked for, in
-fp32 on the CPU and with bf16 autocast on CUDA; its reference view follows the checkpoint's training convention
+``ResizeCrop.invert_K``, so the crop offset shifts cx, cy. The network runs pruned unless depth is asked for, with
+``precision`` (``auto``: bf16 autocast on CUDA as the official code, fp32 elsewhere; ``bf16`` also on the CPU, faster
+there than fp32); its reference view follows the checkpoint's training convention
 (``middle`` for 2Xplat, ``saddle_balanced`` upstream), and :func:`main` then re-anchors to ``ref_view``.
 """
 
@@ -44,6 +45,7 @@ from twoxplat.errors import BadInputError, MissingWeightsError, OutOfMemoryError
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.images import list_images, write_image
 from twoxplat.io.layout import model_file
+from twoxplat.runtime import PRECISIONS
 from twoxplat.sfm import CAMERA_MODES, MAPPERS, MATCHERS, SfMOptions, camera_centers, reconstruct
 
 if TYPE_CHECKING:  # torch is imported only when the learned backend runs
@@ -86,6 +88,7 @@ class PosesConfig:
     overwrite: bool = False
     seed: int = 0
     device: str = "auto"
+    precision: str = "auto"  #: da3: auto | fp32 | bf16 (autocast; auto: bf16 on CUDA, fp32 elsewhere); sfm ignores it
     backend_log: str = "warning"  #: pycolmap's log level: info | warning | error
     threads: int = 1  #: sfm: pycolmap CPU threads (more is faster, but a seed no longer reproduces the model exactly)
 
@@ -158,7 +161,7 @@ def validate(config: PosesConfig) -> None:
     for flag, value, allowed in (
         ("expert", config.expert, EXPERTS), ("ref-view", config.ref_view, REF_VIEWS),
         ("camera-mode", config.camera_mode, CAMERA_MODES), ("matcher", config.matcher, MATCHERS),
-        ("mapper", config.mapper, MAPPERS),
+        ("mapper", config.mapper, MAPPERS), ("precision", config.precision, PRECISIONS),
     ):
         if value not in allowed:
             raise UsageError(f"--{flag} {value}: expected one of {', '.join(allowed)}")
@@ -217,9 +220,12 @@ def run_sfm(image_dir: Path, names: list[str], size: tuple[int, int], config: Po
         vocab_tree=config.vocab_tree, mapper=config.mapper, max_image_size=config.resolution, seed=config.seed,
         num_threads=config.threads, log_level=config.backend_log,
     )
+    ignored = [f"--device {config.device}"] if config.device.startswith("cuda") else []
+    if config.precision != "auto":
+        ignored.append(f"--precision {config.precision}")
     console.log(f"sfm: {len(names)} images of {size[0]}x{size[1]}, {options.mapper} mapping, SIFT on the CPU"
-                + (f" (--device {config.device} is not used: pycolmap is a CPU build)"
-                   if config.device.startswith("cuda") else ""))
+                + (f" ({' and '.join(ignored)}: not used, pycolmap is a CPU build with its own precision)"
+                   if ignored else ""))
     result = reconstruct(image_dir, names, options)
     t = result.timings
     console.log(f"sfm: features {t['extract']:.1f} s, {result.matcher} matching ({result.num_pairs} verified pairs) "
@@ -257,12 +263,22 @@ def _gib(num_bytes: float) -> str:
     return f"{num_bytes / 2**30:.2f} GiB" if num_bytes >= 2**30 else f"{num_bytes / 2**20:.1f} MiB"
 
 
+def _precision_name(autocast_dtype: "torch.dtype | None") -> str:
+    """How the network runs, for logs and records: ``fp32``, or ``bf16`` (autocast; the only other dtype that
+    :func:`twoxplat.runtime.resolve_precision` gives)."""
+    return "fp32" if autocast_dtype is None else "bf16"
+
+
+def _precision_label(autocast_dtype: "torch.dtype | None") -> str:
+    return _precision_name(autocast_dtype) + ("" if autocast_dtype is None else " autocast")
+
+
 def check_da3_memory(preset: str, views: int, height: int, width: int, device: "torch.device",
-                     with_head: bool) -> dict:
+                     with_head: bool, autocast_dtype: "torch.dtype | None" = None) -> dict:
     """Log the peak-memory estimate of one DA3 forward pass and refuse it when it cannot fit.
 
-    The estimate is :func:`twoxplat.experts.da3.estimate_peak_memory` with fp32 weights and fp32 (CPU) or bf16
-    (CUDA autocast) activations. The weights are already loaded on the CPU, so there only the activations must
+    The estimate is :func:`twoxplat.experts.da3.estimate_peak_memory` with fp32 weights and activations in
+    ``autocast_dtype`` (None: fp32). The weights are already loaded on the CPU, so there only the activations must
     fit into ``MemAvailable``; on CUDA the weights move too. Raises :class:`OutOfMemoryError` (exit 6) naming the
     estimate, the available memory and the remedies. Returns the numbers (bytes) for the sidecar.
     """
@@ -270,14 +286,14 @@ def check_da3_memory(preset: str, views: int, height: int, width: int, device: "
 
     from twoxplat.experts.da3 import estimate_peak_memory, parameter_count
 
-    act_dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    act_dtype = autocast_dtype or torch.float32
     params = parameter_count(preset, with_head)
     weights = params * 4
     activations = (estimate_peak_memory(preset, views, height, width, act_dtype, with_head=with_head)
                    - params * act_dtype.itemsize)
     need = activations + (weights if device.type == "cuda" else 0)
     available = available_memory(device)
-    precision = "bf16 autocast" if device.type == "cuda" else "fp32"
+    precision = _precision_label(autocast_dtype)
     console.log(f"da3: estimated peak memory {_gib(weights + activations)} ({_gib(weights)} weights + "
                 f"{_gib(activations)} activations, {precision}) for {views} views at {width}x{height}; "
                 f"{_gib(available) if available is not None else 'unknown'} available on {device}")
@@ -416,14 +432,14 @@ def run_da3(
 
     from twoxplat.io.colmap import build_reconstruction
     from twoxplat.io.images import load_views
-    from twoxplat.runtime import resolve_device
+    from twoxplat.runtime import resolve_device, resolve_precision
 
     device = resolve_device(config.device)
     timings: dict[str, float] = {}
     start = time.perf_counter()
     geometry, preset, upstream = _load_geometry(checkpoint, config.depth)
     geometry.ref_view_strategy = "saddle_balanced" if upstream else "middle"
-    geometry.autocast_dtype = torch.bfloat16 if device.type == "cuda" else None
+    geometry.autocast_dtype = resolve_precision(config.precision, device)
     timings["load"] = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -433,14 +449,16 @@ def run_da3(
     H, W = views.images.shape[-2:]
     kind = "upstream DA3 file" if upstream else "2Xplat geometry expert (pruned)"
     console.log(f"da3: {preset} ({kind}), {len(names)} images of {size[0]}x{size[1]} -> {W}x{H} ({preprocessing})")
-    memory = check_da3_memory(preset, len(names), H, W, device, with_head=config.depth)
+    memory = check_da3_memory(preset, len(names), H, W, device, with_head=config.depth,
+                              autocast_dtype=geometry.autocast_dtype)
 
     start = time.perf_counter()
     geometry.to(device)
     with torch.inference_mode():
         pred = geometry(views.images[None].to(device))
     timings["forward"] = time.perf_counter() - start
-    console.log(f"da3: forward pass {timings['forward']:.1f} s on {device}")
+    console.log(f"da3: forward pass {timings['forward']:.1f} s on {device} "
+                f"({_precision_label(geometry.autocast_dtype)})")
     cameras, camera_mode, intrinsics = _predicted_cameras(pred, views.plans, names, size, config)
 
     error, points, depth_scale = None, "none", 1.0
@@ -458,7 +476,7 @@ def run_da3(
     ref_view = pred["ref_view"]
     stats = {
         "preset": preset, "checkpoint_kind": kind, "preprocessing": preprocessing, "network_size": [W, H],
-        "device": str(device), "precision": "bf16 autocast" if device.type == "cuda" else "fp32",
+        "device": str(device), "precision": _precision_name(geometry.autocast_dtype),
         "network_reference_view": None if ref_view is None else names[int(ref_view[0])],
         "network_reference_strategy": geometry.ref_view_strategy, "camera_mode": camera_mode,
         "intrinsics": intrinsics, "points3D": points, "mean_reprojection_error_px": error, "memory": memory,
@@ -529,8 +547,8 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
     """Estimate the cameras of the images in ``images`` and write ``workspace/sparse/0``.
 
     Returns a summary dict: ``model`` (folder), ``expert``, ``images`` (used), ``registered``, ``unregistered``
-    (names), ``mean_reprojection_error_px``, ``points3D``, ``reference_view``, ``frame``, ``depth`` (the depth
-    folder or None), ``timings`` (s). Raises BadInputError (unusable image folder or checkpoint), UsageError,
+    (names), ``mean_reprojection_error_px``, ``precision`` (da3: ``fp32`` or ``bf16``; sfm: None), ``points3D``,
+    ``reference_view``, ``frame``, ``depth`` (the depth folder or None), ``timings`` (s). Raises BadInputError (unusable image folder or checkpoint), UsageError,
     OutputExistsError, MissingWeightsError, NotAvailableError, OutOfMemoryError or ReconstructionError; nothing is
     written then.
     """
@@ -588,6 +606,7 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         "registered": len(registered),
         "unregistered": unregistered,
         "mean_reprojection_error_px": out.stats.get("mean_reprojection_error_px"),
+        "precision": out.stats.get("precision"),  # None: sfm (pycolmap has no precision option)
         "points3D": int(rec.num_points3D()),
         "reference_view": ref,
         "frame": frame,

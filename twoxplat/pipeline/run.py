@@ -42,6 +42,7 @@ class RunConfig:
     budget_s: float | None = None  #: classical splat: optional wall-clock cap of the optimisation, seconds
     iterations: int | None = None  #: classical splat: optimisation steps (None: the expert's schedule)
     resolution: int | None = None  #: splat working resolution (None: the appearance expert's default)
+    precision: str = "auto"  #: da3 poses: auto | fp32 | bf16 (auto: bf16 on CUDA, fp32 elsewhere)
     seed: int = 0
     device: str = "auto"
     overwrite: bool = False
@@ -135,7 +136,8 @@ def _check(images: Path, workspace: Path, config: RunConfig) -> tuple[list[str],
         raise UsageError(f"--holdout {config.holdout}: {len(names)} images leave fewer than 2 for the splat")
     check_writable(workspace / RECORD, True)
     common = {"seed": config.seed, "device": config.device, "overwrite": True}
-    poses_config = poses.PosesConfig(expert=config.geometry, checkpoint=config.geometry_checkpoint, **common)
+    poses_config = poses.PosesConfig(expert=config.geometry, checkpoint=config.geometry_checkpoint,
+                                     precision=config.precision, **common)
     poses.validate(poses_config)
     poses_config.expert, poses_config.checkpoint = poses.choose_expert(poses_config)
     schedule = {k: v for k, v in (("iterations", config.iterations), ("budget_s", config.budget_s)) if v is not None}
