@@ -376,3 +376,18 @@ def test_unknown_precision_is_a_usage_error(programmed_checkpoint, scene, tmp_pa
     assert result.exit_code == 2, result.output
     assert "--precision fp16: expected one of auto, fp32, bf16" in _error_line(result)
     assert not (tmp_path / "ws").exists()
+
+
+def test_binary_model_keeps_names_with_whitespace(full_checkpoint, noise_images, tmp_path):
+    """Issue 9 §3: only the text format cannot hold "my photo.png"; the binary default keeps it whole."""
+    images = tmp_path / "images"
+    images.mkdir()
+    for i, name in enumerate(["000.png", "002.png"]):
+        (images / f"my photo {i}.png").write_bytes((noise_images / name).read_bytes())
+    workspace = tmp_path / "ws"
+    result = _poses(images, "-o", workspace, "--expert", "da3", "--checkpoint", full_checkpoint, "--resolution", 56)
+    assert result.exit_code == 0, result.output
+    rec = pycolmap.Reconstruction(str(workspace / "sparse" / "0"))
+    assert sorted(_by_name(rec)) == ["my photo 0.png", "my photo 1.png"]
+    assert _poses(images, "-o", tmp_path / "text", "--expert", "da3", "--checkpoint", full_checkpoint,
+                  "--text").exit_code == 2

@@ -169,3 +169,16 @@ def test_anchor_to_view_gives_identity_reference_unit_scale_and_keeps_projection
     assert np.linalg.norm(centers, axis=-1).max() == pytest.approx(1.0, abs=1e-12)
     np.testing.assert_allclose(project(rec), before, atol=1e-9)
     assert isinstance(rec, pycolmap.Reconstruction)
+
+
+def test_text_output_refuses_names_with_whitespace_before_any_work(tmp_path):
+    """Issue 9 §3: COLMAP's text format would store "my photo.png" as "my"; refused up front (exit 2)."""
+    images = _write_images(tmp_path / "images", [(96, 64)] * 3)
+    (images / "001.png").rename(images / "my photo.png")
+    result = _poses(images, "-o", tmp_path / "ws", "--expert", "sfm", "--text")
+    # Noise images cannot be matched (exit 8 after SfM): exit 2 shows that nothing ran before the refusal.
+    assert result.exit_code == 2, result.output
+    line = _error_line(result)
+    assert "'my photo.png' contains whitespace" in line and "drop --text" in line
+    assert len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "ws").exists()

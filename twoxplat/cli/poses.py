@@ -72,7 +72,9 @@ def register(app: typer.Typer) -> None:
             show_default="none: no loop detection")] = None,
         threads: Annotated[int, typer.Option(
             min=1, help="sfm: pycolmap CPU threads; more is faster, but the same seed no longer gives the same model.")] = 1,
-        text: Annotated[bool, typer.Option("--text", help="Write the text format instead of binary. (default: off)")] = False,
+        text: Annotated[bool, typer.Option(
+            "--text", help="Write the text format instead of binary (image names must not contain whitespace). "
+                           "(default: off)")] = False,
         precision: Annotated[str, typer.Option(
             help="da3: auto | fp32 | bf16 (autocast, on the CPU too: faster there than fp32, less exact). "
                  "sfm ignores it.",

@@ -43,6 +43,7 @@ import pycolmap
 from twoxplat import __version__, console
 from twoxplat.errors import BadInputError, MissingWeightsError, OutOfMemoryError, UsageError, bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
+from twoxplat.io.colmap import check_text_names
 from twoxplat.io.images import list_images, write_image
 from twoxplat.io.layout import model_file
 from twoxplat.runtime import PRECISIONS
@@ -567,6 +568,8 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         raise bad_input(image_dir, f"found {len(names)} image ({names[0]}); poses need at least 2 images")
     all_names = len(names)
     names = select_views(names, config.max_views)
+    if config.text:
+        check_text_names(names)
     if len(names) < all_names:
         console.log(f"--max-views {config.max_views}: using {len(names)} of {all_names} images, evenly spaced")
     size = _common_size(image_dir, names)
