@@ -74,16 +74,25 @@ def _workspace_images(model_dir: Path) -> Path | None:
     return None
 
 
-def _read(path: Path, source: str, config: ConvertConfig) -> tuple[SparseModel, np.ndarray | None, Path | None]:
+def _source_files(path: Path, source: str) -> list[Path]:
+    """What ``source`` is read from at ``path``: the model folder, the transforms files or the .npy."""
+    if source == "colmap":
+        return [find_model_dir(path)]
+    if source == "transforms":
+        return formats.find_transforms_files(path)
+    return [path / formats.POSES_BOUNDS_FILE if path.is_dir() else path]
+
+
+def _read(sources: list[Path], source: str, config: ConvertConfig) -> tuple[SparseModel, np.ndarray | None,
+                                                                             Path | None]:
     """-> (cameras with any 3D points, LLFF near/far bounds or None, image folder or None)."""
     if source == "colmap":
-        model_dir = find_model_dir(path)
+        model_dir = sources[0]
         return read_model(model_dir), None, config.images or _workspace_images(model_dir)
     if source == "transforms":
-        files = formats.find_transforms_files(path)
-        console.log(f"reading {', '.join(f.name for f in files)}")
-        return SparseModel(formats.read_transforms(files, config.images)), None, config.images
-    npy = path / formats.POSES_BOUNDS_FILE if path.is_dir() else path
+        console.log(f"reading {', '.join(f.name for f in sources)}")
+        return SparseModel(formats.read_transforms(sources, config.images)), None, config.images
+    npy = sources[0]
     images = config.images or npy.parent / "images"
     if not images.is_dir():
         raise bad_input(images, "image folder not found (LLFF names come from the sorted images; pass --images DIR)")
@@ -113,10 +122,11 @@ def main(input: Path, output: Path, config: ConvertConfig | None = None) -> dict
         dest = _output_file(output, formats.TRANSFORMS_FILE, ".json")
     else:
         dest = _output_file(output, formats.POSES_BOUNDS_FILE, ".npy")
-    check_writable(dest, config.overwrite, is_dir=config.target == "colmap", inputs=[input, config.images],
+    sources = _source_files(input, source)
+    check_writable(dest, config.overwrite, is_dir=config.target == "colmap", inputs=[input, config.images, *sources],
                    owned=model_file if config.target == "colmap" else None)
 
-    model, bounds, images = _read(input, source, config)
+    model, bounds, images = _read(sources, source, config)
     cameras, points = model.cameras, model.points if len(model.points) else None
     console.log(f"read {len(cameras)} cameras ({source}) from {input}")
     if config.target == "colmap":

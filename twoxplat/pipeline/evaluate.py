@@ -255,7 +255,9 @@ def main(
     if renders is None and poses is None:
         raise UsageError("nothing to evaluate: give --renders DIR --images DIR and/or --poses MODEL --reference MODEL")
     if output is not None:
-        check_writable(output, config.overwrite, inputs=[renders, images, poses, reference])
+        # Every image of the two folders may be read: -o naming one of them must not replace it.
+        files = [Path(folder) / n for folder in (renders, images) if folder is not None for n in list_images(folder)]
+        check_writable(output, config.overwrite, inputs=[renders, images, poses, reference, *files])
     metrics: dict[str, Any] = {"seed": config.seed, "versions": _versions(), "timings": {}}
     if renders is not None:
         with console.stage("image metrics") as timing:
