@@ -6,7 +6,7 @@ and scored), so this runs the real poses stage on the example exactly as ``examp
 
 from __future__ import annotations
 
-from twoxplat import synthetic
+from twoxplat import console, sfm, synthetic
 from twoxplat.pipeline import evaluate, poses
 
 
@@ -22,3 +22,29 @@ def test_sfm_registers_every_view_of_the_default_example(tmp_path):
     assert metrics["auc_v1_yonosplat"]["auc@5"] > 0.9, metrics["auc_v1_yonosplat"]
     assert metrics["auc_v2_vggt"]["auc@5"] > 0.95, metrics["auc_v2_vggt"]
     assert metrics["relative_rotation_error_deg"]["max"] < 2.0
+
+
+def test_sfm_reports_one_line_per_step_when_piped_and_batching_leaves_the_model_unchanged(tmp_path, capsys,
+                                                                                        monkeypatch):
+    """Issue 9 §7: features (over images), matching and mapping (registered images) each report progress; not on a
+    terminal that is one closing line per step, never one per image. Extraction runs in batches for that, which
+    must not change the model."""
+    monkeypatch.setitem(console._state, "quiet", False)  # earlier --quiet runs set it process-wide
+    synthetic.make_example(tmp_path / "example", num_views=8)
+    models = []
+    for update_s in (0.0, 1e9):  # every image in its own pycolmap call / all after the first in one
+        monkeypatch.setattr(sfm, "EXTRACTION_UPDATE_S", update_s)
+        summary = poses.main(tmp_path / "example" / "images", tmp_path / f"ws{update_s:g}",
+                             poses.PosesConfig(expert="sfm"))
+        assert summary["registered"] == 8
+        models.append(tmp_path / f"ws{update_s:g}" / "sparse" / "0")
+    for f in ("cameras.bin", "images.bin", "points3D.bin"):
+        assert (models[0] / f).read_bytes() == (models[1] / f).read_bytes(), f
+
+    lines = capsys.readouterr().err.splitlines()
+    for step in ("sfm: SIFT features: 8/8 images in ", "sfm: exhaustive matching: ",
+                 "sfm: incremental mapping: 8/8 registered images in "):
+        assert sum(step in line for line in lines) == 2, (step, lines)  # once per run
+    matching = next(line for line in lines if "exhaustive matching" in line)
+    assert int(matching.split("matching: ")[1].split()[0]) > 8  # verified pairs of 8 overlapping views
+    assert sum(line.startswith("[2xplat] sfm: ") for line in lines) == 2 * 4, lines  # + the opening line

@@ -30,7 +30,7 @@ from typer.testing import CliRunner
 from twoxplat import console
 from twoxplat.cameras import Cameras, invert_se3, rotation_angle, rotmat_to_quat_xyzw
 from twoxplat.cli.main import app
-from twoxplat.experts.da3 import DA3Net, DepthAnything3, load_da3
+from twoxplat.experts.da3 import PRESETS, DA3Net, DepthAnything3, load_da3
 from twoxplat.io.images import list_images, load_views, plan_resize_crop, upper_bound_resize
 from twoxplat.pipeline import poses
 from twoxplat.synthetic import make_cameras, make_scene, render
@@ -170,6 +170,10 @@ def test_full_checkpoint_end_to_end(full_checkpoint, noise_images, tmp_path):
     names = list_images(noise_images)
     assert summary["expert"] == "da3" and summary["registered"] == 4 and summary["points3D"] == 0
     assert "estimated peak memory" in result.output
+    # Progress over the one forward pass: its transformer blocks and the head; piped, one closing line.
+    layers = PRESETS["da3-tiny-full"].depth + 1
+    forward = [line for line in result.output.splitlines() if "da3: forward pass" in line]
+    assert len(forward) == 1 and f"da3: forward pass on cpu, fp32: {layers}/{layers} layers in" in forward[0]
 
     rec = pycolmap.Reconstruction(str(workspace / "sparse" / "0"))
     images = _by_name(rec)

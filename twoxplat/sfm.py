@@ -12,6 +12,9 @@ Every COLMAP database lives in a temporary folder that is removed afterwards; im
 their relative names, which become the COLMAP ``NAME`` unchanged. Cameras are pinhole with the principal point
 fixed at the image centre unless intrinsics are given (COLMAP does not refine it by default: it is poorly
 constrained). Determinism: the same seed gives the same model, because every RANSAC and the mapper are seeded.
+Progress: each step is a :func:`twoxplat.console.progress` report as pycolmap lets us follow it (features: images,
+incremental mapping: registered images, via its callbacks; matching and global mapping: elapsed time only), while
+pycolmap's own log stays at ``log_level``.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 import numpy as np
 import pycolmap
 
+from twoxplat import console
 from twoxplat.errors import ReconstructionError, UsageError, bad_input
 from twoxplat.io.images import verify_images
 
@@ -43,6 +47,9 @@ MATCHERS = ("auto", "exhaustive", "sequential")
 MAPPERS = ("incremental", "global")
 CAMERA_MODES = ("auto", "single", "per-image")
 _LOG_LEVELS = {"info": 0, "warning": 1, "error": 2}
+#: Feature extraction runs in batches sized to take about this long, so that progress moves; each pycolmap call
+#: costs ~0.1 s of set-up, and per-image features do not depend on the batching (measured: identical databases).
+EXTRACTION_UPDATE_S = 2.0
 
 
 @dataclass
@@ -152,6 +159,31 @@ def _db_images(database: Path) -> list[pycolmap.Image]:
 
 
 # -------------------------------------------------------------------------------------------- the steps
+def _extract_in_batches(database: Path, image_dir: Path, names: list[str], mode: pycolmap.CameraMode,
+                        reader: pycolmap.ImageReaderOptions, extraction: pycolmap.FeatureExtractionOptions) -> None:
+    """``pycolmap.extract_features`` over ``names`` in batches of about :data:`EXTRACTION_UPDATE_S` each, with a
+    progress report over the images (one call would report nothing until the end)."""
+    done, batch = 0, 1
+    with console.progress("sfm: SIFT features", total=len(names), unit="images") as advance:
+        while done < len(names):
+            start = time.perf_counter()
+            chunk = names[done:done + batch]
+            pycolmap.extract_features(database, image_dir, image_names=chunk, camera_mode=mode,
+                                      reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+            read = {im.name for im in _db_images(database)}
+            for name in chunk:
+                if name not in read:
+                    raise bad_input(image_dir / name,
+                                    "pycolmap could not read this image (corrupt or unsupported format)")
+            if mode == pycolmap.CameraMode.SINGLE and done == 0:
+                with pycolmap.Database.open(database) as db:  # later batches share the first batch's camera
+                    reader.existing_camera_id = db.read_all_cameras()[0].camera_id
+            done += len(chunk)
+            advance(len(chunk))
+            seconds_per_image = (time.perf_counter() - start) / len(chunk)
+            batch = max(1, int(EXTRACTION_UPDATE_S / max(seconds_per_image, 1e-3)))
+
+
 def extract_features(database: Path, image_dir: Path, names: Sequence[str], options: SfMOptions) -> None:
     """SIFT keypoints of ``image_dir/name`` for every name into ``database``, with their cameras.
 
@@ -172,14 +204,7 @@ def extract_features(database: Path, image_dir: Path, names: Sequence[str], opti
     extraction.sift.max_num_features = options.max_num_features
     if options.max_image_size:
         extraction.max_image_size = options.max_image_size
-    pycolmap.extract_features(
-        database, image_dir, image_names=list(names), camera_mode=_camera_mode(options), reader_options=reader,
-        extraction_options=extraction, device=pycolmap.Device.cpu,
-    )
-    read = {im.name for im in _db_images(database)}
-    for name in names:
-        if name not in read:
-            raise bad_input(image_dir / name, "pycolmap could not read this image (corrupt or unsupported format)")
+    _extract_in_batches(database, image_dir, list(names), _camera_mode(options), reader, extraction)
     if not options.focal_prior:
         with pycolmap.Database.open(database) as db:
             for cam in db.read_all_cameras():
@@ -203,20 +228,23 @@ def match_features(database: Path, num_images: int, options: SfMOptions) -> tupl
     matching.num_threads = _num_threads(options.num_threads)
     common = dict(matching_options=matching, verification_options=_verification_options(options.seed),
                   device=pycolmap.Device.cpu)
-    if matcher == "exhaustive":
-        pycolmap.match_exhaustive(database, **common)
-    else:
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = options.sequential_overlap
-        pairing.num_threads = matching.num_threads
-        if options.vocab_tree is not None:
-            if not Path(options.vocab_tree).is_file():
-                raise bad_input(options.vocab_tree, "vocabulary tree file not found")
-            pairing.loop_detection = True
-            pairing.vocab_tree_path = str(options.vocab_tree)
-        pycolmap.match_sequential(database, pairing_options=pairing, **common)
-    with pycolmap.Database.open(database) as db:
-        num_pairs = int(db.num_verified_image_pairs())
+    # pycolmap matches and verifies all pairs in one call without reporting progress: the bar shows elapsed time.
+    with console.progress(f"sfm: {matcher} matching", unit="verified pairs") as advance:
+        if matcher == "exhaustive":
+            pycolmap.match_exhaustive(database, **common)
+        else:
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = options.sequential_overlap
+            pairing.num_threads = matching.num_threads
+            if options.vocab_tree is not None:
+                if not Path(options.vocab_tree).is_file():
+                    raise bad_input(options.vocab_tree, "vocabulary tree file not found")
+                pairing.loop_detection = True
+                pairing.vocab_tree_path = str(options.vocab_tree)
+            pycolmap.match_sequential(database, pairing_options=pairing, **common)
+        with pycolmap.Database.open(database) as db:
+            num_pairs = int(db.num_verified_image_pairs())
+        advance(num_pairs)
     return matcher, num_pairs
 
 
@@ -246,6 +274,25 @@ def _global_options(options: SfMOptions) -> pycolmap.GlobalPipelineOptions:
     return mapping
 
 
+def _registration_callbacks(advance: console.Advance) -> dict:
+    """pycolmap's incremental-mapping callbacks, advancing ``advance`` to the largest model's registered images
+    (an initial pair registers two images, each next image one; a failed model is followed by a new pair)."""
+    models: list[int] = []
+
+    def report() -> None:
+        advance(max(models) - advance.done, status=f"model {len(models)}" if len(models) > 1 else None)
+
+    def initial_pair() -> None:
+        models.append(2)
+        report()
+
+    def next_image() -> None:
+        models[-1] += 1
+        report()
+
+    return {"initial_image_pair_callback": initial_pair, "next_image_callback": next_image}
+
+
 def map_largest(
     database: Path, image_dir: Path, work_dir: Path, options: SfMOptions
 ) -> tuple[pycolmap.Reconstruction, int]:
@@ -255,11 +302,17 @@ def map_largest(
     """
     out = Path(work_dir) / "models"
     out.mkdir(parents=True, exist_ok=True)
-    if options.mapper == "global":
-        models = pycolmap.global_mapping(database, image_dir, out, options=_global_options(options))
-    else:
-        models = pycolmap.incremental_mapping(database, image_dir, out, options=_incremental_options(options))
-    models = [m for m in models.values() if m.num_reg_images() > 0]
+    num_images = len(_db_images(database))
+    with console.progress(f"sfm: {options.mapper} mapping", total=num_images, unit="registered images") as advance:
+        if options.mapper == "global":  # GLOMAP has no callbacks: the count arrives at the end
+            models = pycolmap.global_mapping(database, image_dir, out, options=_global_options(options))
+        else:
+            models = pycolmap.incremental_mapping(database, image_dir, out, options=_incremental_options(options),
+                                                  **_registration_callbacks(advance))
+        models = [m for m in models.values() if m.num_reg_images() > 0]
+        registered = max((m.num_reg_images() for m in models), default=0)
+        advance(registered - advance.done,
+                status=f"{len(models)} models, the largest shown" if len(models) > 1 else None)
     if not models:
         raise ReconstructionError(
             f"{image_dir}: SfM found no initial image pair (the images may not overlap, be too blurry or "

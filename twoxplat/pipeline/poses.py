@@ -227,10 +227,7 @@ def run_sfm(image_dir: Path, names: list[str], size: tuple[int, int], config: Po
     console.log(f"sfm: {len(names)} images of {size[0]}x{size[1]}, {options.mapper} mapping, SIFT on the CPU"
                 + (f" ({' and '.join(ignored)}: not used, pycolmap is a CPU build with its own precision)"
                    if ignored else ""))
-    result = reconstruct(image_dir, names, options)
-    t = result.timings
-    console.log(f"sfm: features {t['extract']:.1f} s, {result.matcher} matching ({result.num_pairs} verified pairs) "
-                f"{t['match']:.1f} s, mapping {t['map']:.1f} s")
+    result = reconstruct(image_dir, names, options)  # each step reports its own progress and time
     stats = {
         "matcher": result.matcher, "mapper": result.mapper, "verified_pairs": result.num_pairs,
         "models": result.num_models, "camera_mode": options.camera_mode,
@@ -415,6 +412,27 @@ def _tracks_for(cameras: "Cameras", image_dir: Path, config: PosesConfig, timing
     return rec, error, after / before if before > 0 else 1.0
 
 
+def _forward_with_progress(geometry, images: "torch.Tensor", description: str) -> dict:
+    """``geometry(images)`` under ``inference_mode``, with a progress bar over its transformer blocks.
+
+    All views go through one pass (their tokens attend to each other), so the blocks are the only natural unit of
+    progress; forward hooks count them without touching the model. The camera decoder, or the DualDPT head when
+    present (it runs last), counts as one more step.
+    """
+    import torch
+
+    net = geometry.model
+    counted = [*net.backbone.pretrained.blocks, net.head if net.head is not None else net.cam_dec]
+    with console.progress(description, total=len(counted), unit="layers") as advance:
+        hooks = [module.register_forward_hook(lambda *_: advance()) for module in counted]
+        try:
+            with torch.inference_mode():
+                return geometry(images)
+        finally:
+            for hook in hooks:
+                hook.remove()
+
+
 def run_da3(
     image_dir: Path, names: list[str], size: tuple[int, int], config: PosesConfig, checkpoint: str
 ) -> BackendOutput:
@@ -428,7 +446,6 @@ def run_da3(
     the intrinsics stay as predicted or given). The world frame is DA3's (its reference view); :func:`main`
     re-anchors it.
     """
-    import torch
     import torch.nn.functional as F
 
     from twoxplat.io.colmap import build_reconstruction
@@ -455,11 +472,9 @@ def run_da3(
 
     start = time.perf_counter()
     geometry.to(device)
-    with torch.inference_mode():
-        pred = geometry(views.images[None].to(device))
+    pred = _forward_with_progress(geometry, views.images[None].to(device),
+                                  f"da3: forward pass on {device}, {_precision_label(geometry.autocast_dtype)}")
     timings["forward"] = time.perf_counter() - start
-    console.log(f"da3: forward pass {timings['forward']:.1f} s on {device} "
-                f"({_precision_label(geometry.autocast_dtype)})")
     cameras, camera_mode, intrinsics = _predicted_cameras(pred, views.plans, names, size, config)
 
     error, points, depth_scale = None, "none", 1.0
