@@ -57,7 +57,7 @@ CONTEXT_KEY = "context_views"
 SIDECAR = "2xplat.json"
 
 
-def _owned(relative: str) -> bool:
+def owned(relative: str) -> bool:
     """The files ``refine`` writes in its output folder (an existing one holding others is not replaced)."""
     return relative in (SIDECAR, "scene.ply") or relative.startswith(("sparse/0/", "renders/"))
 
@@ -285,7 +285,7 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
     config = config or RefineConfig()
     _validate(config)
     ply, poses, images, output = Path(ply), Path(poses), Path(images), Path(output)
-    check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses, images], owned=_owned)
+    check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses, images], owned=owned)
     device = resolve_device(config.device)
     pick_backend(config.backend, device)
     gaussians = read_ply(ply)
@@ -305,7 +305,7 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
         "background": list(config.background), "versions": {"twoxplat": __version__, "torch": torch.__version__},
         **record, "total_seconds": timing["seconds"],
     }
-    with atomic_path(output, overwrite=config.overwrite, is_dir=True, owned=_owned) as tmp:
+    with atomic_path(output, overwrite=config.overwrite, is_dir=True, owned=owned) as tmp:
         write_model(out_cams, tmp / "sparse" / "0", points=model.points, colors=model.colors)
         if refined is not None:
             refined = replace(refined, metadata={**gaussians.metadata, "refine": {

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+from typing import Callable
 
 import numpy as np
 import torch
@@ -35,6 +36,14 @@ def output_name(image_name: str, suffix: str = ".png") -> str:
     return str(PurePosixPath(image_name).with_suffix(suffix))
 
 
+def owned(names: list[str]) -> Callable[[str], bool]:
+    """Whether a file in an existing output folder is one that rendering the cameras ``names`` writes."""
+    ours = set()
+    for n in names:
+        ours |= {output_name(n), f"depth/{output_name(n, '.exr')}", f"alpha/{output_name(n)}"}
+    return ours.__contains__
+
+
 def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = None) -> dict:
     """Render ``ply`` at the cameras of the COLMAP model ``poses`` into the folder ``output``.
 
@@ -50,16 +59,14 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
         if missing:
             raise bad_input(poses, f"no camera named {missing[0]!r} in the model ({len(missing)} names not found)")
         cameras = cameras.select_names(config.names)
-    ours = set()
-    for n in cameras.names:
-        ours |= {output_name(n), f"depth/{output_name(n, '.exr')}", f"alpha/{output_name(n)}"}
-    check_writable(output, config.overwrite, is_dir=True, owned=ours.__contains__)
+    ours = owned(cameras.names)
+    check_writable(output, config.overwrite, is_dir=True, owned=ours)
     device = resolve_device(config.device)
     pick_backend(config.backend, device)  # an explicit backend that cannot run fails before any work
     gaussians = read_ply(ply)
     gaussians = gaussians.to(device, torch.float32)
     with console.stage("render") as timing, atomic_path(output, overwrite=config.overwrite, is_dir=True,
-                                                        owned=ours.__contains__) as tmp:
+                                                        owned=ours) as tmp:
         for i in console.track(range(len(cameras)), "render", total=len(cameras), unit="views"):
             view = cameras.select([i])
             out = render_gaussians(
