@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pycolmap
 import pytest
@@ -81,6 +84,7 @@ def test_option_errors(tmp_path):
         (["--intrinsics", "50,50,100,24"], 2, "principal point inside the 64x48 images"),
         (["--mapper", "glomap"], 2, "--mapper glomap: expected one of incremental, global"),
         (["--camera-mode", "shared"], 2, "--camera-mode shared"),
+        (["--device", "gpu"], 2, "--device gpu: expected auto, cpu, cuda or cuda:N"),  # sfm would not use it
         (["--precision", "fp16"], 2, "--precision fp16: expected one of auto, fp32, bf16"),
         (["--max-views", "1"], 2, "--max-views': Input should be greater than or equal to 2"),
         (["--vocab-tree", str(tmp_path / "tree.bin")], 3, "vocabulary tree file not found"),
@@ -120,6 +124,10 @@ def test_unmatchable_images_fail_with_exit_8(tmp_path):
     assert result.exit_code == 8, result.output
     assert "registered" in _error_line(result) or "no initial image pair" in _error_line(result)
     assert not (tmp_path / "ws").exists()
+    # pycolmap's own (C++) log of that failure would be a second error line on stderr; only a real process shows it.
+    proc = subprocess.run([sys.executable, "-m", "twoxplat.cli.main", "poses", str(images), "-o", str(tmp_path / "ws"),
+                           "--expert", "sfm", "--quiet"], capture_output=True, text=True)
+    assert proc.returncode == 8 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
 def test_global_mapper_without_focal_prior_is_refused(tmp_path):
@@ -127,6 +135,11 @@ def test_global_mapper_without_focal_prior_is_refused(tmp_path):
     result = _poses(images, "-o", tmp_path / "ws", "--expert", "sfm", "--mapper", "global")
     assert result.exit_code == 2 and "needs a focal prior" in _error_line(result)
     assert not (tmp_path / "ws").exists()
+    # Without EXIF that is known only after feature extraction; with --no-focal-prior it is known before any.
+    result = runner.invoke(app, ["poses", str(images), "-o", str(tmp_path / "ws"), "--expert", "sfm",
+                                 "--mapper", "global", "--no-focal-prior"])
+    assert result.exit_code == 2 and "needs a focal prior" in _error_line(result)
+    assert "SIFT features" not in result.output and not (tmp_path / "ws").exists()
 
 
 def test_select_views_spreads_evenly_and_keeps_the_ends():

@@ -14,7 +14,7 @@ fixed at the image centre unless intrinsics are given (COLMAP does not refine it
 constrained). Determinism: the same seed gives the same model, because every RANSAC and the mapper are seeded.
 Progress: each step is a :func:`twoxplat.console.progress` report as pycolmap lets us follow it (features: images,
 incremental mapping: registered images, via its callbacks; matching and global mapping: elapsed time only), while
-pycolmap's own log stays at ``log_level``.
+pycolmap's own log stays at ``log_level`` (in mapping, whose failure is reported as one error line, only ``info``).
 """
 
 from __future__ import annotations
@@ -46,7 +46,12 @@ COLLAPSE_DISTANCE_RATIO = 0.01
 MATCHERS = ("auto", "exhaustive", "sequential")
 MAPPERS = ("incremental", "global")
 CAMERA_MODES = ("auto", "single", "per-image")
+GLOBAL_NEEDS_FOCAL_PRIOR = (
+    "--mapper global needs a focal prior (--intrinsics, or EXIF focal lengths with --focal-prior): without one "
+    "GLOMAP collapses the camera centres; use --mapper incremental"
+)
 _LOG_LEVELS = {"info": 0, "warning": 1, "error": 2}
+_GLOG_FATAL = 3  # minloglevel that hides everything short of a crash
 #: Feature extraction runs in batches sized to take about this long, so that progress moves; each pycolmap call
 #: costs ~0.1 s of set-up, and per-image features do not depend on the batching (measured: identical databases).
 EXTRACTION_UPDATE_S = 2.0
@@ -95,6 +100,8 @@ class SfMOptions:
                 raise UsageError(f"--{name.replace('_', '-')} {value}: expected one of {', '.join(allowed)}")
         if self.intrinsics is not None and (len(self.intrinsics) != 4 or min(self.intrinsics[:2]) <= 0):
             raise UsageError(f"--intrinsics {self.intrinsics}: expected fx,fy,cx,cy with positive focal lengths")
+        if self.mapper == "global" and self.intrinsics is None and not self.focal_prior:
+            raise UsageError(GLOBAL_NEEDS_FOCAL_PRIOR)  # known before any work; EXIF only after extraction
 
 
 @dataclass
@@ -127,10 +134,11 @@ class SfMResult:
 
 # ------------------------------------------------------------------------------------------------ plumbing
 @contextlib.contextmanager
-def pycolmap_log(level: str) -> Iterator[None]:
-    """Show pycolmap's (glog) messages from ``level`` up inside the block, then restore the previous level."""
+def pycolmap_log(level: str | int) -> Iterator[None]:
+    """Show pycolmap's (glog) messages from ``level`` (a name or a glog level) up inside the block, then restore the
+    previous level."""
     previous = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = _LOG_LEVELS[level]
+    pycolmap.logging.minloglevel = _LOG_LEVELS[level] if isinstance(level, str) else level
     try:
         yield
     finally:
@@ -303,7 +311,10 @@ def map_largest(
     out = Path(work_dir) / "models"
     out.mkdir(parents=True, exist_ok=True)
     num_images = len(_db_images(database))
-    with console.progress(f"sfm: {options.mapper} mapping", total=num_images, unit="registered images") as advance:
+    # pycolmap logs a failed mapping as an error ("Failed to create any sparse model"); the ReconstructionError
+    # below says it in one line, so only --debug (info) shows pycolmap's own messages here.
+    with pycolmap_log(options.log_level if options.log_level == "info" else _GLOG_FATAL), \
+            console.progress(f"sfm: {options.mapper} mapping", total=num_images, unit="registered images") as advance:
         if options.mapper == "global":  # GLOMAP has no callbacks: the count arrives at the end
             models = pycolmap.global_mapping(database, image_dir, out, options=_global_options(options))
         else:
@@ -382,10 +393,7 @@ def reconstruct(image_dir: str | Path, names: Sequence[str], options: SfMOptions
         extract_features(database, image_dir, names, options)
         timings["extract"] = time.perf_counter() - start
         if options.mapper == "global" and not has_focal_priors(database):
-            raise UsageError(
-                "--mapper global needs a focal prior (--intrinsics, or EXIF focal lengths with --focal-prior): "
-                "without one GLOMAP collapses the camera centres; use --mapper incremental"
-            )
+            raise UsageError(GLOBAL_NEEDS_FOCAL_PRIOR)
         start = time.perf_counter()
         matcher, num_pairs = match_features(database, len(names), options)
         timings["match"] = time.perf_counter() - start

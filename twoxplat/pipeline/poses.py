@@ -64,6 +64,7 @@ DEPTH_DIR = "depth"
 DA3_UPSTREAM_RESOLUTION = 504  # upstream DA3 files: the API's upper-bound resize of the long side
 DA3_TWOXPLAT_RESOLUTION = 224  # the 2Xplat geometry expert: the training square (cover + centre crop)
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
+_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")  # what twoxplat.runtime.resolve_device accepts
 
 
 @dataclass
@@ -170,6 +171,8 @@ def validate(config: PosesConfig) -> None:
         raise UsageError(f"--max-views {config.max_views}: need at least 2 views")
     if config.resolution is not None and config.resolution < 16:
         raise UsageError(f"--resolution {config.resolution}: too small")
+    if not _DEVICE.match(config.device):  # resolved (and CUDA looked for) only when da3 runs: sfm needs no torch
+        raise UsageError(f"--device {config.device}: expected auto, cpu, cuda or cuda:N")
     if config.vocab_tree is not None and not Path(config.vocab_tree).is_file():
         raise bad_input(config.vocab_tree, "vocabulary tree file not found")
 
