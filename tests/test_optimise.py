@@ -1,5 +1,6 @@
 """The Gaussian optimiser shared by the classical expert and ``refine --mode gaussians``: it fits, it is
-reproducible, pruning keeps the optimiser consistent, view-dependent opacity survives, poses move only when asked."""
+reproducible, pruning keeps the optimiser consistent, view-dependent opacity survives, poses move only when asked,
+the schedule is fixed in steps and a time budget is a limit (tested on a fake clock), progress is reported."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import torch
 
 from twoxplat.cameras import Cameras, invert_se3, look_at_c2w
 from twoxplat.gaussians import SH_C0, Gaussians
+from twoxplat import optimise
 from twoxplat.optimise import CLASSICAL, POST_OPTIMISATION, camera_extent, optimise_gaussians
 from twoxplat.render.scene import render_gaussians
 
@@ -93,3 +95,80 @@ def test_camera_extent_is_3dgs_radius(scene):
     expected = 1.1 * float((centres - centres.mean(0)).norm(dim=-1).max())
     assert camera_extent(cameras) == pytest.approx(expected, rel=1e-9)
     assert camera_extent(cameras.select([0])) == 1.0
+
+
+class FakeClock:
+    """Seconds that pass only when a step renders: ``first`` for the first (kernel compilation), ``step`` after."""
+
+    def __init__(self, monkeypatch, first: float, step: float) -> None:
+        self.now, self.first, self.step, self.renders = 1000.0, first, step, 0
+        real_render = optimise.render_gaussians
+
+        def render(*args, **kwargs):
+            self.now += self.first if self.renders == 0 else self.step
+            self.renders += 1
+            return real_render(*args, **kwargs)
+
+        monkeypatch.setattr(optimise, "_clock", lambda: self.now)
+        monkeypatch.setattr(optimise, "render_gaussians", render)
+
+
+def test_the_schedule_is_in_steps_whatever_the_clock_says(scene, monkeypatch):
+    cameras, images = scene
+    start = _gaussians(150, 1, opacity_sh=False)
+    config = replace(CLASSICAL, iterations=12, backend="cpu")
+    assert CLASSICAL.budget_s is None and CLASSICAL.iterations == optimise.CLASSICAL_STEPS
+    fast, _, _ = optimise_gaussians(start, images, cameras, config, torch.Generator().manual_seed(3))
+    FakeClock(monkeypatch, first=500.0, step=100.0)  # a slow machine: no budget, so nothing may change
+    slow, _, stats = optimise_gaussians(start, images, cameras, config, torch.Generator().manual_seed(3))
+    assert (stats["steps_done"], stats["steps_planned"], stats["stopped_by_budget"]) == (12, 12, False)
+    assert stats["seconds"] == 500.0 + 11 * 100.0
+    for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
+        assert torch.equal(getattr(fast, name), getattr(slow, name)), name
+
+
+@pytest.mark.parametrize("first, budget, steps_done", [
+    (1.0, 10.5, 11),  # checked between steps: 11 s after step 11 >= 10.5, so no 12th step
+    (1.0, 10.0, 10),  # reached exactly: stop
+    (30.0, 10.0, 1),  # first-run compilation alone spends the budget: counted, and the run stops after it
+])
+def test_the_budget_is_a_limit(scene, monkeypatch, capsys, first, budget, steps_done):
+    cameras, images = scene
+    clock = FakeClock(monkeypatch, first=first, step=1.0)
+    config = replace(CLASSICAL, iterations=40, budget_s=budget, backend="cpu")
+    _, _, stats = optimise_gaussians(_gaussians(150, 1, opacity_sh=False), images, cameras, config)
+    assert (stats["steps_done"], stats["steps_planned"], stats["stopped_by_budget"]) == (steps_done, 40, True)
+    assert stats["iterations"] == steps_done and len(stats["loss_curve"]) == steps_done
+    assert clock.renders == steps_done
+    # Overshoot: at most 5 % plus one step (here the last step's length).
+    last_step = first if steps_done == 1 else 1.0
+    assert stats["seconds"] <= 1.05 * budget + last_step
+    err = capsys.readouterr().err
+    assert err.count(f"warning: stopped at step {steps_done} of 40: --budget-s {budget:g} reached") == 1
+
+
+def test_progress_reports_steps_loss_psnr_and_gaussians(scene, capsys):
+    cameras, images = scene
+    config = replace(CLASSICAL, iterations=6, backend="cpu")
+    _, _, stats = optimise_gaussians(_gaussians(150, 1, opacity_sh=False), images, cameras, config)
+    lines = [line for line in capsys.readouterr().err.splitlines() if "optimising" in line]
+    assert len(lines) == 1, lines  # piped: one closing line, not one per step
+    assert "optimising: 6/6 steps in" in lines[0] and "warning" not in lines[0]
+    loss = float(lines[0].split("loss ")[1].split(",")[0])
+    assert loss == pytest.approx(stats["loss_curve"][-1], abs=1e-4)
+    assert " dB on " in lines[0] and lines[0].endswith("150 Gaussians")
+
+
+def test_zero_steps_return_the_input(scene):
+    cameras, images = scene
+    start = _gaussians(150, 1, opacity_sh=False)
+    g, _, stats = optimise_gaussians(start, images, cameras, replace(CLASSICAL, iterations=0, backend="cpu"))
+    assert (stats["steps_done"], stats["stopped_by_budget"]) == (0, False)
+    assert torch.equal(g.means, start.means) and torch.equal(g.sh, start.sh)
+
+
+@pytest.mark.parametrize("change", [{"iterations": -1}, {"budget_s": 0.0}, {"budget_s": -1.0}])
+def test_bad_schedules_are_refused(scene, change):
+    cameras, images = scene
+    with pytest.raises(ValueError, match="iterations must be >= 0 and budget_s None or > 0"):
+        optimise_gaussians(_gaussians(10, 1, opacity_sh=False), images, cameras, replace(CLASSICAL, **change))

@@ -6,8 +6,11 @@ sit a few dB below it so that a broken frame, MVS or optimiser fails while numer
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -55,7 +58,7 @@ def _run(scene: Path, out: Path, **options) -> dict:
 def fern_run(data_dir, tmp_path_factory):
     scene = data_dir / "fern"
     out = tmp_path_factory.mktemp("fern") / "fern.ply"
-    summary = _run(scene, out, resolution=FERN_RES, iterations=FERN_STEPS, budget_s=600, seed=3)
+    summary = _run(scene, out, resolution=FERN_RES, iterations=FERN_STEPS, seed=3)
     return scene, out, summary
 
 
@@ -77,7 +80,8 @@ def test_fern_ply_metadata_and_frame(fern_run):
     assert meta["context_views"] == split["train"]
     assert meta["seed"] == 3
     assert meta["options"]["resolution"] == FERN_RES and meta["options"]["iterations"] == FERN_STEPS
-    assert meta["stats"]["optimise"]["iterations"] == FERN_STEPS
+    assert meta["stats"]["optimise"]["steps_done"] == meta["stats"]["optimise"]["steps_planned"] == FERN_STEPS
+    assert not meta["stats"]["optimise"]["stopped_by_budget"]
     # Same world frame as the COLMAP model: the Gaussians sit where the model's sparse points are.
     points = torch.from_numpy(read_model(scene / "sparse" / "0").points).float()
     med_g, med_p = g.means.median(0).values, points.median(0).values
@@ -88,10 +92,8 @@ def test_fern_ply_metadata_and_frame(fern_run):
 def test_fern_is_deterministic_for_a_seed(fern_run, tmp_path):
     scene, out, _ = fern_run
     again = tmp_path / "again.ply"
-    _run(scene, again, resolution=FERN_RES, iterations=FERN_STEPS, budget_s=600, seed=3)
-    a, b = read_ply(out), read_ply(again)
-    for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
-        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    _run(scene, again, resolution=FERN_RES, iterations=FERN_STEPS, seed=3)
+    assert hashlib.sha256(again.read_bytes()).digest() == hashlib.sha256(out.read_bytes()).digest()
 
 
 def test_mvs_depth_matches_fern_points(data_dir):
@@ -148,17 +150,39 @@ def test_synthetic_heldout_psnr(synthetic_scene, tmp_path):
     scene, example = synthetic_scene
     sky = tuple(example.scene.background)
     out = tmp_path / "synthetic.ply"
-    _run(scene, out, resolution=SYNTH_SIZE, mvs_scale=1.0, iterations=40, budget_s=600, background=sky)
+    _run(scene, out, resolution=SYNTH_SIZE, mvs_scale=1.0, iterations=40, background=sky)
     value = _heldout(scene, out, SYNTH_SIZE, sky)
     # Measured 14.5 dB against 11.8 dB for the mean colour: a small 12-view orbit at 80 px, where fronto-parallel
     # plane sweep keeps only 29 % of the pixels (slanted ground, textureless sky), is hard for this expert.
     assert value > 13.5 and value > _mean_colour_psnr(scene, SYNTH_SIZE) + 1.5, value
 
 
-def test_no_optimise_writes_the_mvs_gaussians(synthetic_scene, tmp_path):
+@pytest.mark.parametrize("options", [{"optimise": False}, {"iterations": 0}])
+def test_no_optimise_writes_the_mvs_gaussians(synthetic_scene, tmp_path, options):
     scene, _ = synthetic_scene
-    summary = _run(scene, tmp_path / "init.ply", resolution=SYNTH_SIZE, optimise=False)
+    summary = _run(scene, tmp_path / "init.ply", resolution=SYNTH_SIZE, **options)
     assert "optimise" not in summary["stats"] and summary["gaussians"] == summary["stats"]["initial_gaussians"]
+
+
+def test_the_default_is_the_fixed_schedule(monkeypatch, synthetic_scene, tmp_path):
+    """SplatConfig's defaults: CLASSICAL_STEPS steps and no time cap (checked on the optimiser settings that
+    reach the expert, without running the 1000 steps)."""
+    from twoxplat.experts import classical
+    from twoxplat.optimise import CLASSICAL_STEPS
+
+    seen = {}
+    real = classical.classical_gaussians
+
+    def spy(images, cameras, points, config, generator):
+        seen["optimiser"] = config.optimiser
+        return real(images, cameras, points, replace(config, optimise=False), generator)
+
+    monkeypatch.setattr(classical, "classical_gaussians", spy)
+    scene, _ = synthetic_scene
+    _run(scene, tmp_path / "default.ply", resolution=SYNTH_SIZE)
+    assert (seen["optimiser"].iterations, seen["optimiser"].budget_s) == (CLASSICAL_STEPS, None)
+    _run(scene, tmp_path / "set.ply", resolution=SYNTH_SIZE, iterations=7, budget_s=30.0, overwrite=True)
+    assert (seen["optimiser"].iterations, seen["optimiser"].budget_s) == (7, 30.0)
 
 
 # ------------------------------------------------------------------------------------------- view selection

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
+import itertools
+import json
 import shutil
 from pathlib import Path
 
@@ -11,9 +14,13 @@ from typer.testing import CliRunner
 
 from twoxplat import synthetic
 from twoxplat.cli.main import app
+from twoxplat import optimise
 from twoxplat.errors import (
-    EXIT_BAD_INPUT, EXIT_MISSING_WEIGHTS, EXIT_OK, EXIT_OUTPUT_EXISTS, EXIT_USAGE,
+    EXIT_BAD_INPUT, EXIT_MISSING_WEIGHTS, EXIT_OK, EXIT_OUTPUT_EXISTS, EXIT_USAGE, UsageError,
 )
+from twoxplat.io.ply import read_ply
+from twoxplat.optimise import CLASSICAL_STEPS
+from twoxplat.pipeline import splat as stage
 
 runner = CliRunner()
 
@@ -42,7 +49,17 @@ def test_help_shows_every_option_with_defaults():
     for option in ("--expert", "--checkpoint", "--views", "--resolution", "--prune-opacity", "--no-optimise",
                    "--budget-s", "--iterations", "--seed", "--overwrite", "--device", "--json"):
         assert option in result.output, option
-    assert "default: 60.0" in result.output.replace("[", "").replace("]", "")
+    text = " ".join(result.output.replace("│", " ").split())
+    assert "default: (no cap)" in text and f"default: (the expert's schedule, {CLASSICAL_STEPS})" in text
+    assert f"a fixed schedule of {CLASSICAL_STEPS} optimisation steps" in text
+    for stated in ("x>=16", "0 <= p < 1", "x>=1", "x>=0", "(> 0;", "0 < s <= 1", "N >= 2"):
+        assert stated in text, stated
+
+
+def test_the_help_states_the_optimiser_schedule():
+    from twoxplat.cli import splat as cli_splat
+
+    assert cli_splat.CLASSICAL_STEPS == CLASSICAL_STEPS  # the CLI keeps a torch-free copy for --help
 
 
 def test_classical_writes_a_ply(scene, tmp_path):
@@ -137,3 +154,96 @@ def test_mvp_expert_needs_readable_weights(scene, tmp_path):
     result = _splat(scene, out, "--expert", "mvp", "--checkpoint", str(weights))
     assert result.exit_code == EXIT_BAD_INPUT and "mvp.safetensors" in result.output
     assert _nothing_written(out)
+
+
+# --------------------------------------------------------------------------------------------- option ranges
+BAD_OPTIONS = [
+    ("--prune-opacity", "2"), ("--prune-opacity", "1"), ("--prune-opacity", "-0.1"), ("--prune-opacity", "nan"),
+    ("--resolution", "0"), ("--resolution", "1"), ("--resolution", "15"), ("--max-gaussians", "0"),
+    ("--iterations", "-1"), ("--budget-s", "0"), ("--budget-s", "-5"), ("--budget-s", "inf"),
+    ("--mvs-scale", "0"), ("--mvs-scale", "1.5"), ("--views", "1"), ("--views", "0"), ("--views", "-3"),
+]
+
+
+@pytest.mark.parametrize("option, value", BAD_OPTIONS)
+def test_out_of_range_options_are_usage_errors_at_parse_time(scene, tmp_path, option, value):
+    out = tmp_path / "bad.ply"
+    result = _splat(scene, out, "--expert", "classical", option, value)
+    assert result.exit_code == EXIT_USAGE, result.output
+    assert option in result.output and "Invalid value" in result.output
+    assert _nothing_written(out)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"prune_opacity": 2.0}, "--prune-opacity 2.0: expected an opacity p with 0 <= p < 1"),
+    ({"resolution": 8}, "--resolution 8: expected at least 16 pixels"),
+    ({"max_gaussians": 0}, "--max-gaussians 0: expected at least 1"),
+    ({"iterations": -1}, "--iterations -1: expected 0 (no optimisation) or more"),
+    ({"budget_s": 0.0}, "--budget-s 0.0: expected a number of seconds > 0"),
+    ({"mvs_scale": 0.0}, "--mvs-scale 0.0: expected a value in (0, 1]"),
+    ({"views": "-2"}, "--views -2: need at least 2 context views"),
+])
+def test_the_python_api_validates_too(scene, tmp_path, change, message):
+    out = tmp_path / "bad.ply"
+    with pytest.raises(UsageError) as err:
+        stage.main(scene / "images", scene / "sparse" / "0", out, stage.SplatConfig(expert="classical", **change))
+    assert str(err.value) == message
+    assert _nothing_written(out)
+
+
+def test_prune_opacity_reports_the_real_count(scene, tmp_path):
+    out = tmp_path / "pruned.ply"
+    result = _splat(scene, out, "--expert", "classical", "--iterations", "8", "--prune-opacity", "0.8", "--json")
+    assert result.exit_code == EXIT_OK, result.output
+    summary = json.loads(result.stdout)
+    pruned = summary["stats"]["initial_gaussians"] - summary["gaussians"]
+    assert pruned > 0 and summary["pruned"] == pruned
+    assert f"wrote {summary['gaussians']} Gaussians to {out} ({pruned} pruned below opacity 0.8)" in result.output
+
+
+def test_the_smallest_resolution_works(scene, tmp_path):
+    out = tmp_path / "small.ply"
+    result = _splat(scene, out, "--expert", "classical", "--resolution", "16", "--iterations", "2", "--json")
+    assert result.exit_code == EXIT_OK, result.output
+    assert json.loads(result.stdout)["resolution"] == [16, 12]
+
+
+def test_an_mvs_grid_too_small_to_match_is_a_usage_error(scene, tmp_path):
+    out = tmp_path / "tiny.ply"
+    result = _splat(scene, out, "--expert", "classical", "--resolution", "16", "--mvs-scale", "0.1")
+    assert result.exit_code == EXIT_USAGE
+    assert "--mvs-scale 0.1 of 16x12 px working images gives a 1x1 px MVS grid; it needs at least 4 px" in result.output
+    assert _nothing_written(out)
+
+
+# ------------------------------------------------------------------------------------- determinism, budget
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_the_same_seed_gives_the_same_bytes(scene, tmp_path):
+    runs = []
+    for name, seed in (("a", "7"), ("b", "7"), ("c", "8")):
+        out = tmp_path / f"{name}.ply"
+        result = _splat(scene, out, "--expert", "classical", "--resolution", "64", "--iterations", "5",
+                        "--seed", seed, "--json")
+        assert result.exit_code == EXIT_OK, result.output
+        runs.append((out, json.loads(result.stdout)))
+    (a, summary), (b, _), (c, _) = runs
+    assert _sha256(a) == _sha256(b)
+    assert _sha256(a) != _sha256(c)  # the seed is used (the order of the views)
+    header = a.read_bytes().split(b"end_header")[0].decode()
+    assert "seconds" not in header and "memory" not in header
+    assert summary["seconds"]["optimise"] > 0 and summary["stats"]["optimise"]["seconds"] > 0  # timings: JSON only
+
+
+def test_a_budget_that_cuts_the_schedule_says_so(scene, tmp_path, monkeypatch):
+    ticks = itertools.count()
+    monkeypatch.setattr(optimise, "_clock", lambda: float(next(ticks)))  # one second per reading, one per step
+    out = tmp_path / "capped.ply"
+    result = _splat(scene, out, "--expert", "classical", "--iterations", "10", "--budget-s", "3.5", "--json")
+    assert result.exit_code == EXIT_OK, result.output
+    opt = json.loads(result.stdout)["stats"]["optimise"]
+    assert (opt["steps_done"], opt["steps_planned"], opt["stopped_by_budget"]) == (3, 10, True)
+    assert result.output.count("stopped at step 3 of 10: --budget-s 3.5 reached") == 1
+    assert read_ply(out).metadata["stats"]["optimise"]["stopped_by_budget"] is True

@@ -7,6 +7,7 @@ must carry over to the Gaussians (the normalisation before the network and its i
 
 from __future__ import annotations
 
+import hashlib
 import math
 from pathlib import Path
 
@@ -223,3 +224,12 @@ def test_auto_finds_the_mvp_file_in_the_hub_cache(checkpoints, tmp_path, monkeyp
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
     assert splat.resolve_expert(splat.SplatConfig()) == ("mvp", str(snapshot / "mvp_dl3dv_lr.pt"))
     assert splat.resolve_expert(splat.SplatConfig(expert="classical")) == ("classical", None)
+
+
+def test_the_same_seed_gives_the_same_bytes(scene, checkpoints, vdo_run, tmp_path):
+    out = tmp_path / "again.ply"
+    result = _splat(scene, out, "--checkpoint", str(checkpoints["pt"]), "--prune-opacity", "0")
+    assert result.exit_code == EXIT_OK, result.output
+    assert hashlib.sha256(out.read_bytes()).digest() == hashlib.sha256(vdo_run[0].read_bytes()).digest()
+    header = out.read_bytes().split(b"end_header")[0].decode()
+    assert "seconds" not in header and "available_bytes" not in header  # timings and free memory: JSON only

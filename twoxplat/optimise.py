@@ -13,10 +13,11 @@ step (``with_poses``; folded into the camera and reset, as YoNoSplat's EPA does)
 View-dependent opacity (``opacity_sh``) is optimised as such and re-evaluated from the camera centre at every step;
 ``opacity_logits`` is reset to its sphere average ``SH_C0·a_0`` afterwards so that ordinary viewers see it.
 
-The run stops after ``iterations`` steps or when the wall-clock ``budget_s`` is spent, whichever comes first; only
-a step limit makes the result reproducible bit for bit. The clock starts after the first step, which may include
-compiling the CPU kernels. The loop runs with one torch thread (restored afterwards): its tensors are small, and the
-rasteriser's numba threads share the cores.
+The run follows a fixed schedule of ``iterations`` steps (learning-rate decay, coarse part and pruning points are
+fractions of it), so the same seed gives the same result bit for bit. ``budget_s`` is an optional wall-clock cap:
+the clock starts before the first step (so first-run kernel compilation counts) and is read between steps; once it
+is reached the run stops there, at most one step over, and says so. The loop runs with one torch thread (restored
+afterwards): its tensors are small, and the rasteriser's numba threads share the cores.
 """
 
 from __future__ import annotations
@@ -30,20 +31,27 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from twoxplat import console
 from twoxplat.cameras import Cameras, camera_centers, scale_intrinsics
 from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.pose_alignment import image_loss, perturb_left
 from twoxplat.render.scene import render_gaussians
 
 LOSSES = ("l1+ssim", "mse", "mse+lpips")
+#: Steps of the classical expert's fit, in place of its former 60 s budget. README example (21 context views at
+#: 240x180, ground-truth poses), held-out PSNR: 60 s budget 29.85 dB (1111 steps, most of them coarse); 600 / 800 /
+#: 1000 steps 28.30 / 29.18 / 29.38 dB; 1000 steps took 72 s on a shared 2-core machine (13.9 steps/s).
+CLASSICAL_STEPS = 1000
+#: The clock of ``budget_s`` (a module attribute so that tests can drive it).
+_clock = time.perf_counter
 
 
 @dataclass(frozen=True)
 class OptimiseConfig:
     """Settings of :func:`optimise_gaussians`; the defaults are :data:`CLASSICAL`'s."""
 
-    iterations: int | None = None  #: step limit (None: until the budget is spent)
-    budget_s: float | None = 60.0  #: wall-clock limit in seconds (None: no limit)
+    iterations: int = CLASSICAL_STEPS  #: the step schedule (0: no optimisation)
+    budget_s: float | None = None  #: optional wall-clock cap in seconds, checked between steps (None: no cap)
     #: ``l1+ssim``: (1-λ)·L1 + λ·(1-SSIM) with a 7×7 box-window SSIM (cheap to differentiate on a CPU);
     #: ``mse``; ``mse+lpips``: + ``lpips_weight``·LPIPS (a perceptual model is required).
     loss: str = "l1+ssim"
@@ -115,10 +123,15 @@ def optimise_gaussians(
 ) -> tuple[Gaussians, Cameras, dict]:
     """Fit ``gaussians`` to ``images`` (``[3, H_i, W_i]`` in ``[0, 1]`` at the cameras' sizes) seen by ``cameras``.
 
-    Returns the Gaussians (float32 on the CPU; same frame, SH degree and metadata), the cameras (optimised with ``with_poses``, else
-    unchanged) and stats: ``iterations``, ``seconds``, ``pruned``, ``final_loss`` (mean of the last 10 steps) and
-    ``loss_curve``.
+    Returns the Gaussians (float32 on the CPU; same frame, SH degree and metadata), the cameras (optimised with
+    ``with_poses``, else unchanged) and stats: ``steps_done`` (also as ``iterations``), ``steps_planned``,
+    ``stopped_by_budget``, ``seconds``, ``pruned``, ``final_loss`` (mean of the last 10 steps) and ``loss_curve``.
+    Shows a progress bar (loss and PSNR of the step's view, Gaussian count) and warns when ``budget_s`` cut the
+    schedule short.
     """
+    if config.iterations < 0 or (config.budget_s is not None and not config.budget_s > 0):
+        raise ValueError(f"iterations must be >= 0 and budget_s None or > 0, got {config.iterations}, "
+                         f"{config.budget_s}")
     if config.loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {config.loss!r}")
     generator = generator or torch.Generator().manual_seed(0)
@@ -146,57 +159,64 @@ def optimise_gaussians(
     order: list[int] = []
     losses: list[float] = []
     pruned = step = 0
+    planned, budget = config.iterations, config.budget_s
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    start = _clock()
     try:
-        first = start = time.perf_counter()
-        while True:
-            progress, done = _progress(step, time.perf_counter() - start, config)
-            if done:
-                break
-            if prune_points and progress >= prune_points[0]:
-                prune_points.pop(0)
-                keep = torch.sigmoid(_opacity_logit(params, opacity_key)) >= config.prune_opacity
-                if not keep.all():
-                    pruned += int((~keep).sum())
-                    params, optimizer = _prune(params, optimizer, lrs, keep)
-                    gaussians = gaussians.subset(keep)
-            for group in optimizer.param_groups:
-                if group["name"] == "means":
-                    group["lr"] = lrs["means"] * config.lr_means_final**progress
-            if not order:
-                order = torch.randperm(len(cameras), generator=generator).tolist()
-            v = order.pop()
-            targets, K = levels[-1] if progress < config.coarse_fraction else levels[0]
-            gt = targets[v]
-            view_w2c = perturb_left(w2c[v : v + 1], tau[v : v + 1] * twist_scale) if pose_opt else w2c[v : v + 1]
-            view = Cameras([cameras.names[v]], view_w2c, K[v : v + 1], torch.tensor([gt.shape[-1]]),
-                           torch.tensor([gt.shape[-2]]))
-            out = render_gaussians(replace(gaussians, **params), view, background=config.background,
-                                   render_mode="RGB", backend=config.backend)
-            loss = _loss(out["rgb"][0].permute(2, 0, 1), gt, config, perceptual)
-            optimizer.zero_grad(set_to_none=True)
-            if pose_opt:
-                pose_opt.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            if pose_opt:
-                pose_opt.step()
-                with torch.no_grad():
-                    w2c[v : v + 1] = perturb_left(w2c[v : v + 1], tau[v : v + 1] * twist_scale)
-                    tau.zero_()
-            losses.append(float(loss.detach()))
-            step += 1
-            if step == 1:
-                start = time.perf_counter()
+        with console.progress("optimising", total=planned, unit="steps") as advance:
+            while step < planned and (budget is None or _clock() - start < budget):
+                progress = step / planned
+                if prune_points and progress >= prune_points[0]:
+                    prune_points.pop(0)
+                    keep = torch.sigmoid(_opacity_logit(params, opacity_key)) >= config.prune_opacity
+                    if not keep.all():
+                        pruned += int((~keep).sum())
+                        params, optimizer = _prune(params, optimizer, lrs, keep)
+                        gaussians = gaussians.subset(keep)
+                for group in optimizer.param_groups:
+                    if group["name"] == "means":
+                        group["lr"] = lrs["means"] * config.lr_means_final**progress
+                if not order:
+                    order = torch.randperm(len(cameras), generator=generator).tolist()
+                v = order.pop()
+                targets, K = levels[-1] if progress < config.coarse_fraction else levels[0]
+                gt = targets[v]
+                view_w2c = perturb_left(w2c[v : v + 1], tau[v : v + 1] * twist_scale) if pose_opt else w2c[v : v + 1]
+                view = Cameras([cameras.names[v]], view_w2c, K[v : v + 1], torch.tensor([gt.shape[-1]]),
+                               torch.tensor([gt.shape[-2]]))
+                out = render_gaussians(replace(gaussians, **params), view, background=config.background,
+                                       render_mode="RGB", backend=config.backend)
+                pred = out["rgb"][0].permute(2, 0, 1)
+                loss = _loss(pred, gt, config, perceptual)
+                optimizer.zero_grad(set_to_none=True)
+                if pose_opt:
+                    pose_opt.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                if pose_opt:
+                    pose_opt.step()
+                    with torch.no_grad():
+                        w2c[v : v + 1] = perturb_left(w2c[v : v + 1], tau[v : v + 1] * twist_scale)
+                        tau.zero_()
+                losses.append(float(loss.detach()))
+                step += 1
+                psnr = -10 * math.log10(max(float(F.mse_loss(pred.detach(), gt)), 1e-10))
+                advance(status=f"loss {losses[-1]:.4f}, {psnr:.2f} dB on {cameras.names[v]}, "
+                        f"{len(gaussians):,} Gaussians")
     finally:
         torch.set_num_threads(threads)
+    seconds = _clock() - start
+    if step < planned:
+        console.warn(f"stopped at step {step} of {planned}: --budget-s {budget:g} reached")
     result = replace(gaussians, **{k: p.detach() for k, p in params.items()}).to("cpu")
     if result.opacity_sh is not None:
         result = replace(result, opacity_logits=SH_C0 * result.opacity_sh[:, 0])
     out_cams = replace(cameras, w2c=w2c.detach().to(cameras.w2c)) if config.with_poses else cameras
-    stats = {"iterations": step, "seconds": time.perf_counter() - first, "pruned": pruned,
-             "final_loss": sum(losses[-10:]) / max(len(losses[-10:]), 1), "loss_curve": losses}
+    # ``iterations`` repeats ``steps_done`` under the name that refine's record reads.
+    stats = {"steps_done": step, "steps_planned": planned, "stopped_by_budget": step < planned, "iterations": step,
+             "seconds": seconds, "pruned": pruned, "final_loss": sum(losses[-10:]) / max(len(losses[-10:]), 1),
+             "loss_curve": losses}
     return result, out_cams, stats
 
 
@@ -207,16 +227,6 @@ def _loss(pred: Tensor, gt: Tensor, config: OptimiseConfig, perceptual) -> Tenso
     if config.ssim_weight > 0:
         loss = loss + config.ssim_weight * (1 - box_ssim(pred, gt))
     return loss
-
-
-def _progress(step: int, elapsed: float, config: OptimiseConfig) -> tuple[float, bool]:
-    """Fraction of the run done (by steps when a step limit is set, so schedules stay reproducible; else by time)
-    and whether to stop (step limit reached or budget spent)."""
-    budget = math.inf if config.budget_s is None else config.budget_s
-    by_time = elapsed / budget if budget > 0 else math.inf
-    if config.iterations is None:
-        return min(by_time, 1.0), by_time >= 1.0
-    return step / max(config.iterations, 1), step >= config.iterations or by_time >= 1.0
 
 
 def _opacity_logit(params: dict[str, Tensor], key: str) -> Tensor:

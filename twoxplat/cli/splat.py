@@ -7,7 +7,19 @@ from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, print_json
+from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, print_json
+
+#: The classical expert's step schedule (twoxplat.optimise.CLASSICAL_STEPS, which imports torch: kept in step by
+#: tests/test_splat_cli.py so that --help stays fast).
+CLASSICAL_STEPS = 1000
+
+
+def _views(value: str) -> str:
+    """``--views``: a count must be at least 2 (both experts need two views)."""
+    count = value.strip().lstrip("+-")
+    if count.isdigit() and (value.strip().startswith("-") or int(count) < 2):
+        raise typer.BadParameter(f"{value} is not a view count >= 2 (use all, N >= 2 or image names)")
+    return value
 
 
 def register(app: typer.Typer) -> None:
@@ -21,28 +33,34 @@ def register(app: typer.Typer) -> None:
                                             "classical; the choice is printed).")] = "auto",
         checkpoint: Annotated[Optional[str], typer.Option(help="MVP checkpoint path or hub id (default: "
                                                           "HwasikJeong/2Xplat from the local hub cache).")] = None,
-        views: Annotated[str, typer.Option(help="Context views: all | N (farthest-point sampling over camera "
-                                           "centres) | comma-separated image names.")] = "all",
+        views: Annotated[str, typer.Option(
+            callback=_views, help="Context views: all | N >= 2 (farthest-point sampling over camera centres) | "
+            "comma-separated image names (at least 2).")] = "all",
         resolution: Annotated[Optional[int], typer.Option(
-            help="Pixels. mvp: side of the square network input (resize to cover + centre crop; a multiple of "
-            "4x the patch size, 224 for the published checkpoints). classical: long side of the working images "
-            "(never upsampled). Default: 224 for mvp, 256 for classical.", show_default=False)] = None,
-        prune_opacity: Annotated[float, typer.Option(help="Drop Gaussians below this opacity (0 keeps "
-                                                     "all).")] = 0.005,
+            min=16, help="Pixels, >= 16. mvp: side of the square network input (resize to cover + centre crop; a "
+            "multiple of 4x the patch size, 224 for the published checkpoints). classical: long side of the working "
+            "images (never upsampled).", show_default="224 for mvp, 256 for classical")] = None,
+        prune_opacity: Annotated[float, typer.Option(
+            callback=check_range(0, 1, hi_open=True),
+            help="Drop Gaussians below this opacity, 0 <= p < 1 (0 keeps all).")] = 0.005,
         vdo: Annotated[bool, typer.Option("--vdo/--no-vdo", help="mvp: keep the view-dependent opacity SH as extra "
                                           ".ply properties (opacity_sh_*); the standard `opacity` is always the "
                                           "view-averaged logit.")] = True,
-        max_gaussians: Annotated[int, typer.Option(help="Refuse to predict or write more Gaussians than this "
-                                                   "(before pruning).")] = 5_000_000,
+        max_gaussians: Annotated[int, typer.Option(
+            min=1, help="Refuse to predict or write more Gaussians than this (before pruning), >= 1.")] = 5_000_000,
         optimise: Annotated[bool, typer.Option("--optimise/--no-optimise", help="Classical: optimise the MVS "
                                                "Gaussians against the context images.")] = True,
-        budget_s: Annotated[float, typer.Option("--budget-s", help="Classical: wall-clock budget of the "
-                                                "optimisation, seconds.")] = 60.0,
-        iterations: Annotated[Optional[int], typer.Option(help="Classical: optimisation step limit (also bounded "
-                                                          "by --budget-s); a step limit makes results "
-                                                          "reproducible, a time budget does not.")] = None,
-        mvs_scale: Annotated[float, typer.Option(help="Classical: MVS and Gaussian-grid resolution relative to "
-                                                 "--resolution.")] = 0.5,
+        iterations: Annotated[Optional[int], typer.Option(
+            min=0, help="Classical: optimisation steps, >= 0 (0: none, as --no-optimise). A fixed schedule: the same "
+            "--seed gives the same .ply bytes.", show_default=f"the expert's schedule, {CLASSICAL_STEPS}")] = None,
+        budget_s: Annotated[Optional[float], typer.Option(
+            "--budget-s", callback=check_range(0, lo_open=True),
+            help="Classical: optional wall-clock cap of the optimisation, seconds (> 0; first-run kernel compilation "
+            "counts). When it cuts the schedule short, a warning says at which step, and results depend on the "
+            "machine's speed.", show_default="no cap")] = None,
+        mvs_scale: Annotated[float, typer.Option(
+            callback=check_range(0, 1, lo_open=True),
+            help="Classical: MVS and Gaussian-grid resolution relative to --resolution, 0 < s <= 1.")] = 0.5,
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
@@ -50,7 +68,10 @@ def register(app: typer.Typer) -> None:
 
         Examples: 2xplat splat scene/images --poses scene/sparse/0 -o scene.ply --checkpoint mvp_dl3dv_lr.pt --views 6
 
-        2xplat splat scene/images --poses scene/sparse/0 -o scene.ply --expert classical --budget-s 60
+        2xplat splat scene/images --poses scene/sparse/0 -o scene.ply --expert classical
+
+        (The classical expert runs a fixed schedule of 1000 optimisation steps; --iterations N changes it, and
+        an optional --budget-s S caps its time.)
         """
 
         def go() -> dict:
@@ -58,8 +79,9 @@ def register(app: typer.Typer) -> None:
 
             config = stage.SplatConfig(
                 expert=expert, checkpoint=checkpoint, views=views, resolution=resolution,
-                prune_opacity=prune_opacity, vdo=vdo, max_gaussians=max_gaussians, optimise=optimise, budget_s=budget_s, iterations=iterations,
-                mvs_scale=mvs_scale, seed=seed, device=device, overwrite=overwrite,
+                prune_opacity=prune_opacity, vdo=vdo, max_gaussians=max_gaussians, optimise=optimise,
+                iterations=iterations, budget_s=budget_s, mvs_scale=mvs_scale, seed=seed,
+                device=device, overwrite=overwrite,
             )
             return stage.main(images, poses, output, config)
 

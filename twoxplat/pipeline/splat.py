@@ -15,6 +15,7 @@ repeated to fill its group and the repeats' Gaussians are discarded, so N = V·S
 from __future__ import annotations
 
 import math
+import re
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -23,7 +24,7 @@ import torch
 
 from twoxplat import console
 from twoxplat.cameras import Cameras, camera_centers, intrinsics_vector
-from twoxplat.errors import MissingWeightsError, OutOfMemoryError, UsageError, bad_input
+from twoxplat.errors import MissingWeightsError, OutOfMemoryError, ReconstructionError, UsageError, bad_input
 from twoxplat.experts.checkpoints import HUB_ID, cached_snapshot, resolve_checkpoint
 from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import check_writable
@@ -43,6 +44,13 @@ MVP_FILES = ("mvp_dl3dv_lr.pt", "2xplat_dl3dv_lr.pt", "2xplat_large_dl3dv_lr.pt"
 MVP_RESOLUTION, CLASSICAL_RESOLUTION = 224, 256
 #: DPT-head chunk sizes (views at a time) tried, in order, when a whole forward pass does not fit in memory.
 DPT_CHUNKS = (None, 8, 4, 2, 1)
+#: The smallest ``--resolution``: one 4·patch tile of the small MVP configurations; 8 px a side of MVS grid at
+#: the classical expert's default ``--mvs-scale``.
+MIN_RESOLUTION = 16
+#: The smallest side of the classical expert's MVS grid (``--mvs-scale`` × the working size) that it can match on.
+MIN_MVS_PX = 4
+#: Stats that differ between identical runs (timings, free memory): in the returned summary, not in the .ply.
+RUNTIME_STATS = ("seconds", "mvs_seconds", "init_seconds", "memory")
 
 
 @dataclass
@@ -51,15 +59,17 @@ class SplatConfig:
     checkpoint: str | None = None  #: MVP checkpoint path or hub id (default: DEFAULT_MVP_CHECKPOINT if cached)
     views: str = "all"  #: "all", a count (farthest-point sampling over camera centres) or comma-separated names
     #: mvp: side S of the square network input (multiple of 4·patch); classical: long side of the working images
-    #: (never upsampled). None: MVP_RESOLUTION / CLASSICAL_RESOLUTION.
+    #: (never upsampled). None: MVP_RESOLUTION / CLASSICAL_RESOLUTION; at least MIN_RESOLUTION.
     resolution: int | None = None
-    prune_opacity: float = 0.005  #: drop Gaussians with a lower opacity before writing (0 keeps all)
+    prune_opacity: float = 0.005  #: drop Gaussians with a lower opacity before writing, in [0, 1) (0 keeps all)
     vdo: bool = True  #: mvp: keep the view-dependent opacity SH in the .ply (else only the static logit C0·a0)
-    max_gaussians: int = 5_000_000  #: refuse to predict / write more Gaussians than this (before pruning)
+    max_gaussians: int = 5_000_000  #: refuse to predict / write more Gaussians than this (before pruning), >= 1
     optimise: bool = True  #: classical: run the photometric optimisation
-    budget_s: float = 60.0  #: classical: wall-clock budget of the optimisation, seconds
-    iterations: int | None = None  #: classical: step limit (reproducible results); None = until the budget
-    mvs_scale: float = 0.5  #: classical: MVS resolution relative to the working resolution
+    #: classical: optimisation steps, >= 0 (0: none). None: the expert's fixed schedule,
+    #: :data:`twoxplat.optimise.CLASSICAL_STEPS`; the same seed then gives the same .ply bytes.
+    iterations: int | None = None
+    budget_s: float | None = None  #: classical: optional wall-clock cap of the optimisation, seconds (> 0)
+    mvs_scale: float = 0.5  #: classical: MVS resolution relative to the working resolution, in (0, 1]
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  #: classical: colour behind the Gaussians when fitting
     seed: int = 0
     device: str = "auto"
@@ -84,16 +94,25 @@ def farthest_point_sampling(points: torch.Tensor, count: int) -> list[int]:
     return sorted(chosen)
 
 
+def view_count(spec: str) -> int | None:
+    """The N of ``--views N`` (None for ``all`` or names); a :class:`UsageError` below 2, which both experts need
+    (MVS matches pairs; MVP attends across views)."""
+    spec = spec.strip()
+    if not re.fullmatch(r"[+-]?\d+", spec):
+        return None
+    if int(spec) < 2:
+        raise UsageError(f"--views {spec}: need at least 2 context views")
+    return int(spec)
+
+
 def select_context_views(cameras: Cameras, spec: str, poses: Path) -> list[str]:
     """Names of the context views for ``--views``: ``all``, a count N (farthest-point sampling over camera
     centres), or a comma-separated list of image names (each must be in the model)."""
     spec = spec.strip()
     if spec == "all":
         return list(cameras.names)
-    if spec.isdigit():
-        count = int(spec)
-        if count < 2:
-            raise UsageError(f"--views {spec}: need at least 2 context views")
+    count = view_count(spec)
+    if count is not None:
         if count > len(cameras):
             raise UsageError(f"--views {spec}: the model has only {len(cameras)} registered images")
         return [cameras.names[i] for i in farthest_point_sampling(camera_centers(cameras.w2c), count)]
@@ -160,8 +179,6 @@ def find_mvp_checkpoint(source: str) -> Path:
 
 def working_size(height: int, width: int, resolution: int) -> tuple[int, int]:
     """(h, w) with the long side ``resolution`` (aspect kept, never larger than the input)."""
-    if resolution <= 0:
-        raise UsageError(f"--resolution {resolution}: must be a positive number of pixels")
     s = min(1.0, resolution / max(height, width))
     return max(1, round(height * s)), max(1, round(width * s))
 
@@ -171,6 +188,25 @@ def prune_transparent(gaussians: Gaussians, min_opacity: float) -> Gaussians:
     if min_opacity <= 0:
         return gaussians
     return gaussians.subset(torch.sigmoid(gaussians.opacity_logits) >= min_opacity)
+
+
+def validate(config: SplatConfig) -> None:
+    """Refuse options outside their ranges with a :class:`UsageError` (exit 2) before any work. The CLI checks the
+    same ranges at parse time; this keeps the Python API (and ``run``) as strict."""
+    checks = (
+        (config.resolution is None or config.resolution >= MIN_RESOLUTION, "--resolution",
+         f"expected at least {MIN_RESOLUTION} pixels"),
+        (0 <= config.prune_opacity < 1, "--prune-opacity", "expected an opacity p with 0 <= p < 1"),
+        (config.max_gaussians >= 1, "--max-gaussians", "expected at least 1"),
+        (config.iterations is None or config.iterations >= 0, "--iterations", "expected 0 (no optimisation) or more"),
+        (config.budget_s is None or config.budget_s > 0, "--budget-s", "expected a number of seconds > 0"),
+        (0 < config.mvs_scale <= 1, "--mvs-scale", "expected a value in (0, 1]"),
+    )
+    for ok, option, expected in checks:
+        if not ok:
+            value = getattr(config, option[2:].replace("-", "_"))
+            raise UsageError(f"{option} {value}: {expected}")
+    view_count(config.views)
 
 
 def heldout_psnr(gaussians: Gaussians, images: Path, cameras: Cameras, resolution: int,
@@ -193,10 +229,12 @@ def heldout_psnr(gaussians: Gaussians, images: Path, cameras: Cameras, resolutio
 def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = None) -> dict:
     """Predict Gaussians for the context views of ``poses`` from ``images`` and write them to ``output`` (.ply).
 
-    Returns a summary: ``output``, ``expert``, ``gaussians``, ``context_views``, ``seconds`` per stage, and the
-    expert's own stats. Nothing is written when anything fails.
+    Returns a summary: ``output``, ``expert``, ``gaussians``, ``pruned``, ``context_views``, ``seconds`` per stage,
+    and the expert's own stats. The .ply header holds the same facts without the timings and free memory
+    (:data:`RUNTIME_STATS`), so the same inputs and seed give the same bytes. Nothing is written when anything fails.
     """
     config = config or SplatConfig()
+    validate(config)
     images, poses, output = Path(images), Path(poses), Path(output)
     if output.suffix.lower() != ".ply":
         raise UsageError(f"-o {output}: the output must be a .ply file")
@@ -214,6 +252,7 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     else:
         resolution = config.resolution or CLASSICAL_RESOLUTION
         h, w = working_size(int(cams.height.max()), int(cams.width.max()), resolution)
+        _check_mvs_grid(h, w, config.mvs_scale)
         views = load_views(images, cams, (h, w), square_crop=False)
         h, w = views.images.shape[-2:]
         work = Cameras(cams.names, cams.w2c, views.K, torch.full((len(cams),), w), torch.full((len(cams),), h))
@@ -227,23 +266,35 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
         _check_count(len(gaussians), config.max_gaussians, "the classical expert produced")
     before = len(gaussians)
     gaussians = prune_transparent(gaussians, config.prune_opacity)
+    pruned = before - len(gaussians) + stats.get("optimise", {}).get("pruned", 0)
+    if not len(gaussians):
+        raise ReconstructionError(f"no Gaussian is left: all {pruned} are below --prune-opacity "
+                                  f"{config.prune_opacity:g}; nothing written")
 
     gaussians.metadata = {
         "producer": "2xplat splat", "expert": expert, "context_views": context, "seed": config.seed,
         "frame": "world frame of the input COLMAP model", "options": _options(config, resolution),
-        "stats": _jsonable(stats),
+        "stats": _jsonable(_reproducible(stats)),
     }
     start = time.perf_counter()
     write_ply(output, gaussians, overwrite=config.overwrite)
     timings["write"] = time.perf_counter() - start
     for name, seconds in timings.items():
         console.log(f"  {name}: {seconds:.2f} s")
-    console.log(f"wrote {len(gaussians)} Gaussians to {output} ({before - len(gaussians)} pruned below opacity "
+    console.log(f"wrote {len(gaussians)} Gaussians to {output} ({pruned} pruned below opacity "
                 f"{config.prune_opacity:g})")
     return {
-        "output": str(output), "expert": expert, "gaussians": len(gaussians), "context_views": context,
-        "resolution": stats["resolution"], "seconds": timings, "stats": _jsonable(stats),
+        "output": str(output), "expert": expert, "gaussians": len(gaussians), "pruned": pruned,
+        "context_views": context, "resolution": stats["resolution"], "seconds": timings, "stats": _jsonable(stats),
     }
+
+
+def _check_mvs_grid(height: int, width: int, mvs_scale: float) -> None:
+    """The MVS grid (``mvs_scale`` × the working size, floored) must hold :data:`MIN_MVS_PX` pixels a side."""
+    h, w = math.floor(height * mvs_scale), math.floor(width * mvs_scale)
+    if min(h, w) < MIN_MVS_PX:
+        raise UsageError(f"--mvs-scale {mvs_scale:g} of {width}x{height} px working images gives a {w}x{h} px MVS "
+                         f"grid; it needs at least {MIN_MVS_PX} px a side (raise --mvs-scale or --resolution)")
 
 
 def _check_count(count: int, max_gaussians: int, what: str) -> None:
@@ -301,8 +352,6 @@ def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: Sp
     from twoxplat.experts.mvp import load_mvp, predict_world_gaussians
 
     views = len(cams)
-    if size <= 0:
-        raise UsageError(f"--resolution {size}: must be a positive number of pixels")
     _check_count(views * size * size, config.max_gaussians, f"{views} views at {size}x{size} px would give")
     device = resolve_device(config.device)
     model = load_mvp(checkpoint, device="cpu")
@@ -338,7 +387,8 @@ def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: Sp
     stats = {
         "checkpoint": checkpoint, "patch_size": mvp_config.patch_size, "group_size": mvp_config.group_size,
         "repeated_last_view": pad, "precision": "bf16 autocast" if autocast else "fp32", "device": str(device),
-        "memory": memory, "resolution": [size, size], "crop": "resize to cover + centre square crop",
+        "dpt_chunk": memory.pop("dpt_chunk"), "memory": memory, "resolution": [size, size],
+        "crop": "resize to cover + centre square crop",
     }
     return gaussians, stats
 
@@ -347,14 +397,11 @@ def _run_classical(images: torch.Tensor, cameras: Cameras, points, config: Splat
     from twoxplat.experts.classical import ClassicalConfig, classical_gaussians
     from twoxplat.optimise import CLASSICAL
 
-    if not config.budget_s >= 0 or (config.iterations is not None and config.iterations < 0):
-        raise UsageError("--budget-s and --iterations must be non-negative")
-    if not 0 < config.mvs_scale <= 1:
-        raise UsageError(f"--mvs-scale {config.mvs_scale}: expected a value in (0, 1]")
+    steps = CLASSICAL.iterations if config.iterations is None else config.iterations
     classical = ClassicalConfig(
-        mvs_scale=config.mvs_scale, optimise=config.optimise,
+        mvs_scale=config.mvs_scale, optimise=config.optimise and steps > 0,
         optimiser=replace(
-            CLASSICAL, budget_s=config.budget_s, iterations=config.iterations, prune_opacity=config.prune_opacity,
+            CLASSICAL, budget_s=config.budget_s, iterations=steps, prune_opacity=config.prune_opacity,
             background=tuple(config.background),
             device=str(resolve_device(config.device)),
         ),
@@ -369,6 +416,11 @@ def _options(config: SplatConfig, resolution: int) -> dict:
     options.pop("overwrite")
     options["resolution"] = resolution
     return options
+
+
+def _reproducible(stats: dict) -> dict:
+    """``stats`` without :data:`RUNTIME_STATS`, at any depth."""
+    return {k: _reproducible(v) if isinstance(v, dict) else v for k, v in stats.items() if k not in RUNTIME_STATS}
 
 
 def _jsonable(value):

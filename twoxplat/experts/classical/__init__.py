@@ -4,8 +4,8 @@
    per view with confidence and cross-view consistency filtering; holes are filled by push-pull interpolation.
 2. Pixel-aligned Gaussians (:mod:`.init`): confident pixels first, then filled pixels where nothing covers them.
 3. Unless disabled, a short photometric optimisation (:func:`twoxplat.optimise.optimise_gaussians`, settings
-   :data:`twoxplat.optimise.CLASSICAL`) against the context images at the working resolution, within a wall-clock
-   budget.
+   :data:`twoxplat.optimise.CLASSICAL`) against the context images at the working resolution: a fixed schedule of
+   :data:`twoxplat.optimise.CLASSICAL_STEPS` steps, optionally capped by a wall-clock budget.
 
 Everything runs in the world frame of the input cameras, so the Gaussians need no transform on export.
 """

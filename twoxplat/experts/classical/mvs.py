@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from twoxplat import console
 from twoxplat.cameras import camera_centers, invert_se3
 from twoxplat.experts.classical.kernels import pick_planes, sweep_costs
 
@@ -277,7 +278,7 @@ def plane_sweep_mvs(
     depth = torch.zeros(V, H, W)
     ncc = torch.zeros(V, H, W)
     photometric = torch.zeros(V, H, W, dtype=torch.bool)
-    for v in range(V):
+    for v in console.track(range(V), "MVS: plane sweep", unit="views"):
         d, c, ratio = sweep_view(v, gray, w2c, K, sources[v], float(ranges[v, 0]), float(ranges[v, 1]), config)
         depth[v], ncc[v] = d, c
         photometric[v] = (c >= config.min_ncc) & (ratio >= config.min_peak_ratio)
