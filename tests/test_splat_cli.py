@@ -52,7 +52,7 @@ def test_help_shows_every_option_with_defaults():
     text = " ".join(result.output.replace("│", " ").split())
     assert "default: (no cap)" in text and f"default: (the expert's schedule, {CLASSICAL_STEPS})" in text
     assert f"a fixed schedule of {CLASSICAL_STEPS} optimisation steps" in text
-    for stated in ("x>=16", "0 <= p < 1", "x>=1", "x>=0", "(> 0;", "0 < s <= 1", "N >= 2"):
+    for stated in ("x>=16", "0 <= p < 1", "x>=1", "x>=0", "(> 0;", "0 < s <= 1", "N >= 2", "auto | fp32 | bf16"):
         assert stated in text, stated
 
 
@@ -182,6 +182,7 @@ def test_out_of_range_options_are_usage_errors_at_parse_time(scene, tmp_path, op
     ({"budget_s": 0.0}, "--budget-s 0.0: expected a number of seconds > 0"),
     ({"mvs_scale": 0.0}, "--mvs-scale 0.0: expected a value in (0, 1]"),
     ({"views": "-2"}, "--views -2: need at least 2 context views"),
+    ({"precision": "fp16"}, "--precision fp16: expected auto, fp32 or bf16"),
 ])
 def test_the_python_api_validates_too(scene, tmp_path, change, message):
     out = tmp_path / "bad.ply"

@@ -18,10 +18,12 @@ from safetensors.torch import save_file
 from typer.testing import CliRunner
 
 from twoxplat import synthetic
-from twoxplat.cameras import Cameras, invert_se3, quat_wxyz_to_rotmat
+from twoxplat.cameras import Cameras, intrinsics_vector, invert_se3, quat_wxyz_to_rotmat
 from twoxplat.cli.main import app
 from twoxplat.errors import EXIT_BAD_INPUT, EXIT_OK, EXIT_OUT_OF_MEMORY, EXIT_USAGE
-from twoxplat.experts.mvp import MVP, MVP_TINY, estimate_peak_memory
+from twoxplat.experts import mvp
+from twoxplat.experts.mvp import MVP, MVP_TINY, estimate_peak_memory, load_mvp, predict_world_gaussians
+from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.io.colmap import read_model, write_model
 from twoxplat.io.images import load_views
 from twoxplat.io.ply import read_ply
@@ -101,13 +103,44 @@ def test_gaussians_lie_on_the_pixel_rays_of_the_crops(scene, vdo_run):
         torch.testing.assert_close(uv[:, :2] / uv[:, 2:], pixels, atol=2e-2, rtol=0)
 
 
-def test_renderer_accepts_the_ply(vdo_run, scene):
-    out, _ = vdo_run
-    cams = read_model(scene / "sparse" / "0").cameras.select([0, 3])
+def _crops(scene: Path, names: list[int]) -> Cameras:
+    cams = read_model(scene / "sparse" / "0").cameras.select(names)
     K = load_views(scene / "images", cams, SIZE).K
-    crops = Cameras(cams.names, cams.w2c, K, torch.full((2,), SIZE), torch.full((2,), SIZE))
+    return Cameras(cams.names, cams.w2c, K, torch.full((len(names),), SIZE), torch.full((len(names),), SIZE))
+
+
+def test_the_ply_renders_what_the_network_predicted(vdo_run, scene, checkpoints):
+    """Recomputed here from the checkpoint and the crops: the written .ply (view-dependent opacity included)
+    renders the same images as the in-memory prediction, so nothing is lost or transformed on the way out."""
+    out, _ = vdo_run
+    cams = read_model(scene / "sparse" / "0").cameras
+    loaded = load_views(scene / "images", cams, SIZE)
+    predicted = predict_world_gaussians(load_mvp(str(checkpoints["pt"])), loaded.images, cams.c2w,
+                                        intrinsics_vector(loaded.K))
+    crops = _crops(scene, [0, 3])
     rgb = render_gaussians(read_ply(out), crops, render_mode="RGB")["rgb"]
-    assert rgb.shape == (2, SIZE, SIZE, 3) and torch.isfinite(rgb).all()
+    expected = render_gaussians(predicted, crops, render_mode="RGB")["rgb"]
+    torch.testing.assert_close(rgb, expected, atol=1e-5, rtol=0)
+    assert rgb.shape == (2, SIZE, SIZE, 3) and float(rgb.std()) > 0.01 and not torch.equal(rgb[0], rgb[1])
+
+
+def test_each_gaussian_renders_its_colour_at_its_source_pixel(vdo_run, scene):
+    """Opaque and shrunk to a fraction of a pixel, every other Gaussian of view 2 (so that neighbours, 2 px away,
+    barely overlap) shows exactly its own colour at its own pixel of view 2: the .ply is pixel-aligned for the
+    renderer too, rows and columns the right way round."""
+    out, _ = vdo_run
+    g = read_ply(out)
+    view, n = 2, SIZE * SIZE
+    grid = torch.arange(view * n, (view + 1) * n).reshape(SIZE, SIZE)[::2, ::2]
+    own = g.subset(grid.reshape(-1))
+    camera = _crops(scene, [view])
+    depth = (own.means.double() @ camera.w2c[0, :3, :3].T + camera.w2c[0, :3, 3])[:, 2]
+    pixel = depth / camera.K[0, 0, 0]  # the world size of one pixel at each Gaussian's depth
+    dots = Gaussians(own.means, own.quats, (0.2 * pixel).log().float()[:, None].expand(-1, 3).contiguous(),
+                     torch.full((len(own),), 12.0), own.sh[:, :1].contiguous())
+    rgb = render_gaussians(dots, camera, render_mode="RGB")["rgb"][0, ::2, ::2].reshape(-1, 3)
+    colour = (0.5 + SH_C0 * own.sh[:, 0]).clamp_min(0)
+    torch.testing.assert_close(rgb, colour.clamp_max(1), atol=0.02, rtol=0)
 
 
 def test_no_vdo_keeps_the_static_logit_and_safetensors_load_the_same(scene, checkpoints, vdo_run, tmp_path):
@@ -233,3 +266,33 @@ def test_the_same_seed_gives_the_same_bytes(scene, checkpoints, vdo_run, tmp_pat
     assert hashlib.sha256(out.read_bytes()).digest() == hashlib.sha256(vdo_run[0].read_bytes()).digest()
     header = out.read_bytes().split(b"end_header")[0].decode()
     assert "seconds" not in header and "available_bytes" not in header  # timings and free memory: JSON only
+
+
+def test_precision_sets_the_inference_dtype(scene, checkpoints, tmp_path, monkeypatch):
+    """auto and fp32 run float32 on the CPU; bf16 really runs the network under bf16 autocast (its linear layers
+    give bfloat16), which moves the Gaussians a little but not far."""
+    dtypes: set[torch.dtype] = set()
+    real_load = mvp.load_mvp
+
+    def load_and_watch(*args, **kwargs):
+        model = real_load(*args, **kwargs)
+        for module in model.modules():
+            if isinstance(module, torch.nn.Linear):
+                module.register_forward_hook(lambda m, i, o: dtypes.add(o.dtype))
+        return model
+
+    monkeypatch.setattr(mvp, "load_mvp", load_and_watch)
+    runs = {}
+    for precision in ("auto", "fp32", "bf16"):
+        dtypes.clear()
+        out = tmp_path / f"{precision}.ply"
+        config = splat.SplatConfig(expert="mvp", checkpoint=str(checkpoints["pt"]), resolution=SIZE,
+                                   prune_opacity=0.0, precision=precision, device="cpu")
+        summary = splat.main(scene / "images", scene / "sparse" / "0", out, config)
+        runs[precision] = (set(dtypes), summary["stats"]["precision"], read_ply(out))
+    assert runs["auto"][:2] == runs["fp32"][:2] == ({torch.float32}, "fp32")
+    assert runs["bf16"][:2] == ({torch.bfloat16}, "bf16 autocast")
+    fp32, bf16 = runs["fp32"][2], runs["bf16"][2]
+    assert torch.equal(runs["auto"][2].means, fp32.means) and not torch.equal(bf16.means, fp32.means)
+    scale = float((fp32.means - fp32.means.mean(0)).norm(dim=-1).median())
+    assert float((bf16.means - fp32.means).norm(dim=-1).median()) < 0.02 * scale

@@ -61,6 +61,9 @@ def register(app: typer.Typer) -> None:
         mvs_scale: Annotated[float, typer.Option(
             callback=check_range(0, 1, lo_open=True),
             help="Classical: MVS and Gaussian-grid resolution relative to --resolution, 0 < s <= 1.")] = 0.5,
+        precision: Annotated[str, typer.Option(
+            help="mvp: auto | fp32 | bf16 (autocast, on the CPU too: faster there than fp32, less exact). The "
+            "classical expert ignores it.", show_default="auto: bf16 on CUDA, fp32 on CPU")] = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
@@ -80,7 +83,7 @@ def register(app: typer.Typer) -> None:
             config = stage.SplatConfig(
                 expert=expert, checkpoint=checkpoint, views=views, resolution=resolution,
                 prune_opacity=prune_opacity, vdo=vdo, max_gaussians=max_gaussians, optimise=optimise,
-                iterations=iterations, budget_s=budget_s, mvs_scale=mvs_scale, seed=seed,
+                iterations=iterations, budget_s=budget_s, mvs_scale=mvs_scale, precision=precision, seed=seed,
                 device=device, overwrite=overwrite,
             )
             return stage.main(images, poses, output, config)

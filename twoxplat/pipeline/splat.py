@@ -32,7 +32,7 @@ from twoxplat.io.colmap import read_model
 from twoxplat.io.images import list_images, load_views
 from twoxplat.io.ply import write_ply
 from twoxplat.pipeline.poses import _gib, available_memory
-from twoxplat.runtime import resolve_device
+from twoxplat.runtime import resolve_device, resolve_precision
 
 EXPERTS = ("auto", "mvp", "classical")
 #: Where the MVP / 2Xplat weights are published (looked up in the local hub cache only).
@@ -70,6 +70,7 @@ class SplatConfig:
     iterations: int | None = None
     budget_s: float | None = None  #: classical: optional wall-clock cap of the optimisation, seconds (> 0)
     mvs_scale: float = 0.5  #: classical: MVS resolution relative to the working resolution, in (0, 1]
+    precision: str = "auto"  #: mvp: auto | fp32 | bf16 (:func:`twoxplat.runtime.resolve_precision`); classical: unused
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  #: classical: colour behind the Gaussians when fitting
     seed: int = 0
     device: str = "auto"
@@ -207,6 +208,7 @@ def validate(config: SplatConfig) -> None:
             value = getattr(config, option[2:].replace("-", "_"))
             raise UsageError(f"{option} {value}: {expected}")
     view_count(config.views)
+    resolve_precision(config.precision, "cpu")  # only its check of the name; the device decides later
 
 
 def heldout_psnr(gaussians: Gaussians, images: Path, cameras: Cameras, resolution: int,
@@ -308,29 +310,30 @@ def group_padding(views: int, group_size: int) -> int:
     return -views % group_size
 
 
-def check_mvp_memory(mvp_config, views: int, size: int, device: torch.device) -> dict:
+def check_mvp_memory(mvp_config, views: int, size: int, device: torch.device,
+                     autocast: torch.dtype | None = None) -> dict:
     """Log the peak-memory estimate of one MVP forward pass and pick the DPT-head chunking that fits.
 
-    :func:`twoxplat.experts.mvp.estimate_peak_memory` with fp32 activations on the CPU and bf16 (autocast) on
-    CUDA, where autocast also caches a bf16 copy of the weights (half their fp32 size; measured on the CPU: peak
-    RSS 2.35 GiB under autocast vs 2.02 GiB fp32 for 6 views at 224²). The weights are already loaded on the CPU,
-    so there only the activations must fit into the available memory; on CUDA the weights move too. The whole
-    pass is tried first, then the head on fewer views at a time
+    :func:`twoxplat.experts.mvp.estimate_peak_memory` with fp32 activations, or bf16 ones under ``autocast``
+    (:func:`twoxplat.runtime.resolve_precision`), which also caches a bf16 copy of the weights (half their fp32
+    size; measured on the CPU: peak RSS 2.35 GiB under autocast vs 2.02 GiB fp32 for 6 views at 224²). The
+    weights are already loaded on the CPU, so there only the activations must fit into the available memory; on
+    CUDA the weights move too. The whole pass is tried first, then the head on fewer views at a time
     (:data:`DPT_CHUNKS`). Raises :class:`OutOfMemoryError` (exit 6) when even one view at a time does not fit.
     Returns ``dpt_chunk`` (None: no chunking) and the numbers (bytes) for the metadata.
     """
     from twoxplat.experts.mvp import count_parameters, estimate_peak_memory
 
-    cuda = device.type == "cuda"
+    bf16 = autocast is not None
     weights = count_parameters(mvp_config) * 4
     available = available_memory(device)
-    precision = "bf16 autocast" if cuda else "fp32"
+    precision = _precision_name(autocast)
     for chunk in DPT_CHUNKS:
         if chunk is not None and chunk >= views:
             continue
-        estimate = estimate_peak_memory(mvp_config, views, size, size, dtype_bytes=2 if cuda else 4, dpt_chunk=chunk)
-        estimate += weights // 2 if cuda else 0
-        need = estimate if cuda else estimate - weights
+        estimate = estimate_peak_memory(mvp_config, views, size, size, dtype_bytes=2 if bf16 else 4, dpt_chunk=chunk)
+        estimate += weights // 2 if bf16 else 0
+        need = estimate if device.type == "cuda" else estimate - weights
         if available is None or need <= available:
             break
     chunked = f", DPT head {chunk} view(s) at a time" if chunk else ""
@@ -364,7 +367,8 @@ def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: Sp
     if pad:
         console.log(f"mvp: {views} views is not a multiple of the group size {mvp_config.group_size}; view "
                     f"{cams.names[-1]!r} is repeated {pad}x to fill its group and the copies' Gaussians are dropped")
-    memory = check_mvp_memory(mvp_config, views + pad, size, device)
+    autocast = resolve_precision(config.precision, device)
+    memory = check_mvp_memory(mvp_config, views + pad, size, device, autocast)
     model = model.to(device)
     timings["load_model"] = time.perf_counter() - start
 
@@ -377,7 +381,6 @@ def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: Sp
     console.log(f"{views} context views, {size}x{size} centre crops (mvp expert, {device})")
 
     start = time.perf_counter()
-    autocast = torch.bfloat16 if device.type == "cuda" else None
     gaussians = predict_world_gaussians(model, loaded.images[order], c2w, fxfycxcy, dpt_chunk=memory["dpt_chunk"],
                                         autocast_dtype=autocast)
     gaussians = gaussians.subset(torch.arange(views * size * size, device=gaussians.means.device)).to("cpu")
@@ -386,11 +389,15 @@ def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: Sp
     timings["mvp"] = time.perf_counter() - start
     stats = {
         "checkpoint": checkpoint, "patch_size": mvp_config.patch_size, "group_size": mvp_config.group_size,
-        "repeated_last_view": pad, "precision": "bf16 autocast" if autocast else "fp32", "device": str(device),
+        "repeated_last_view": pad, "precision": _precision_name(autocast), "device": str(device),
         "dpt_chunk": memory.pop("dpt_chunk"), "memory": memory, "resolution": [size, size],
         "crop": "resize to cover + centre square crop",
     }
     return gaussians, stats
+
+
+def _precision_name(autocast: torch.dtype | None) -> str:
+    return "bf16 autocast" if autocast is not None else "fp32"
 
 
 def _run_classical(images: torch.Tensor, cameras: Cameras, points, config: SplatConfig):
