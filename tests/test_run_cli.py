@@ -93,3 +93,12 @@ def test_run_refuses_an_unknown_precision_before_the_first_stage(example, tmp_pa
     errors = [line for line in result.output.splitlines() if line.startswith("2xplat: error:")]
     assert len(errors) == 1 and "--precision fp16: expected one of auto, fp32, bf16" in errors[0]
     assert not (tmp_path / "ws").exists()
+
+
+def test_run_hands_its_precision_to_both_learned_stages(example, tmp_path):
+    from twoxplat.pipeline import run
+
+    _, poses_config, splat_config = run._check(example / "images", tmp_path / "ws", run.RunConfig(
+        geometry="sfm", appearance="classical", precision="bf16"))
+    assert poses_config.precision == splat_config.precision == "bf16"
+    assert not (tmp_path / "ws").exists()  # checked, nothing written

@@ -37,7 +37,8 @@ def register(app: typer.Typer) -> None:
             min=16, help="Splat working resolution (pixels, as `2xplat splat --resolution`).",
             show_default="the appearance expert's: 224 mvp, 256 classical")] = None,
         precision: Annotated[str, typer.Option(
-            help="The da3 poses expert: auto | fp32 | bf16 (autocast, on the CPU too). SfM ignores it.",
+            help="The learned experts (da3 poses, mvp splat): auto | fp32 | bf16 (autocast, on the CPU too). SfM "
+                 "and the classical splat ignore it.",
             show_default="auto: bf16 on CUDA, fp32 on CPU")] = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,

@@ -42,7 +42,7 @@ class RunConfig:
     budget_s: float | None = None  #: classical splat: optional wall-clock cap of the optimisation, seconds
     iterations: int | None = None  #: classical splat: optimisation steps (None: the expert's schedule)
     resolution: int | None = None  #: splat working resolution (None: the appearance expert's default)
-    precision: str = "auto"  #: da3 poses: auto | fp32 | bf16 (auto: bf16 on CUDA, fp32 elsewhere)
+    precision: str = "auto"  #: da3 poses and mvp splat: auto | fp32 | bf16 (auto: bf16 on CUDA, fp32 elsewhere)
     seed: int = 0
     device: str = "auto"
     overwrite: bool = False
@@ -142,7 +142,7 @@ def _check(images: Path, workspace: Path, config: RunConfig) -> tuple[list[str],
     poses_config.expert, poses_config.checkpoint = poses.choose_expert(poses_config)
     schedule = {k: v for k, v in (("iterations", config.iterations), ("budget_s", config.budget_s)) if v is not None}
     splat_config = splat.SplatConfig(expert=config.appearance, checkpoint=config.appearance_checkpoint,
-                                     resolution=config.resolution, **schedule, **common)
+                                     resolution=config.resolution, precision=config.precision, **schedule, **common)
     splat_config.expert, splat_config.checkpoint = splat.resolve_expert(splat_config)
     return names, poses_config, splat_config
 
