@@ -18,9 +18,11 @@ def register(app: typer.Typer) -> None:
         images: Annotated[Path, typer.Argument(help="Folder of input images.")],
         output: Annotated[Path, typer.Option("-o", "--output", help="Workspace: sparse/0, scene.ply, renders/.")],
         geometry: Annotated[str, typer.Option(help="Poses expert: auto | da3 | sfm.")] = "auto",
-        geometry_checkpoint: Annotated[Optional[str], typer.Option(help="DA3 checkpoint path or hub id.")] = None,
+        geometry_checkpoint: Annotated[Optional[str], typer.Option(
+            help="DA3 checkpoint path or hub id.", show_default="$TWOXPLAT_DA3_CHECKPOINT")] = None,
         appearance: Annotated[str, typer.Option(help="Splat expert: auto | mvp | classical.")] = "auto",
-        appearance_checkpoint: Annotated[Optional[str], typer.Option(help="MVP checkpoint path or hub id.")] = None,
+        appearance_checkpoint: Annotated[Optional[str], typer.Option(
+            help="MVP checkpoint path or hub id.", show_default="HwasikJeong/2Xplat from the local hub cache")] = None,
         holdout: Annotated[int, typer.Option(
             callback=zero_or_at_least(2),
             help="Hold every N-th image (0, N, 2N, ...) out of the splat and score it in metrics.json (0: none; "
