@@ -26,6 +26,7 @@ from twoxplat.errors import OutputExistsError, UsageError, bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import has_model, read_cameras
 from twoxplat.io.images import list_images
+from twoxplat.io.layout import model_file
 from twoxplat.pipeline import evaluate, poses, refine, render, splat
 
 RECORD = "run.json"
@@ -134,7 +135,7 @@ def _check(images: Path, workspace: Path, config: RunConfig) -> tuple[list[str],
         raise UsageError(f"--holdout {config.holdout}: expected 0 (none) or N >= 2 (every N-th image)")
     if config.holdout and len(names) - len(held_out(names, config.holdout)) < 2:
         raise UsageError(f"--holdout {config.holdout}: {len(names)} images leave fewer than 2 for the splat")
-    check_writable(workspace / RECORD, True)
+    _check_outputs(workspace, names, config)
     common = {"seed": config.seed, "device": config.device, "overwrite": True}
     poses_config = poses.PosesConfig(expert=config.geometry, checkpoint=config.geometry_checkpoint,
                                      precision=config.precision, **common)
@@ -143,8 +144,25 @@ def _check(images: Path, workspace: Path, config: RunConfig) -> tuple[list[str],
     schedule = {k: v for k, v in (("iterations", config.iterations), ("budget_s", config.budget_s)) if v is not None}
     splat_config = splat.SplatConfig(expert=config.appearance, checkpoint=config.appearance_checkpoint,
                                      resolution=config.resolution, precision=config.precision, **schedule, **common)
+    splat.validate(splat_config)
     splat_config.expert, splat_config.checkpoint = splat.resolve_expert(splat_config)
     return names, poses_config, splat_config
+
+
+def _check_outputs(workspace: Path, names: list[str], config: RunConfig) -> None:
+    """Every output a stage will write is of the right kind, writable, and holds nothing 2xplat did not write; an
+    output made from other inputs is dealt with when its stage comes (reused, refused or recomputed)."""
+    model_dir = workspace / "sparse" / "0"
+    if not has_model(model_dir):  # a model there is used as given: only an absent one is written
+        check_writable(model_dir, True, is_dir=True, owned=model_file)
+    check_writable(workspace / "scene.ply", True)
+    check_writable(workspace / "renders", True, is_dir=True, owned=render.owned(names))
+    if config.holdout:
+        check_writable(workspace / "heldout", True, is_dir=True, owned=render.owned(names))
+        check_writable(workspace / "metrics.json", True)
+        if config.refine:
+            check_writable(workspace / "refined", True, is_dir=True, owned=refine.owned)
+    check_writable(workspace / RECORD, True)
 
 
 def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict[str, Any]:
