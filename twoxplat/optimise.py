@@ -40,7 +40,8 @@ from twoxplat.render.scene import render_gaussians
 LOSSES = ("l1+ssim", "mse", "mse+lpips")
 #: Steps of the classical expert's fit, in place of its former 60 s budget. README example (21 context views at
 #: 240x180, ground-truth poses), held-out PSNR: 60 s budget 29.85 dB (1111 steps, most of them coarse); 600 / 800 /
-#: 1000 steps 28.30 / 29.18 / 29.38 dB; 1000 steps took 72 s on a shared 2-core machine (13.9 steps/s).
+#: 1000 steps 28.30 / 29.18 / 29.38 dB; 1000 steps took 72 s on a shared 2-core machine (13.9 steps/s). The README
+#: job itself (SfM poses): 29.35 dB in 65 s, the same bytes on a rerun (the 60 s budget gave 28.75-29.58 dB).
 CLASSICAL_STEPS = 1000
 #: The clock of ``budget_s`` (a module attribute so that tests can drive it).
 _clock = time.perf_counter
