@@ -240,7 +240,7 @@ def test_numba_projection_matches_torch_with_radii(radius_clip):
 
 
 def test_first_compilation_is_announced_once(tmp_path, monkeypatch, capsys):
-    """A kernel without a numba cache index is announced before it compiles; once cached, nothing is said."""
+    """A kernel without a numba cache entry is announced before it compiles; once cached, nothing is said."""
     import importlib.util
 
     from twoxplat import console
@@ -253,13 +253,15 @@ def test_first_compilation_is_announced_once(tmp_path, monkeypatch, capsys):
     spec.loader.exec_module(module)
     console.set_quiet(False)
     monkeypatch.setattr(cpu, "_compile_state", {"announced": False})
-    assert cpu.uncached_kernels(vars(module)) == ["twice"]
-    cpu.announce_compilation(vars(module))
-    cpu.announce_compilation(vars(module))
+    assert cpu.uncached_kernels(module.twice) == ["twice"]
+    cpu.announce_compilation(module.twice)
+    cpu.announce_compilation(module.twice)
     err = capsys.readouterr().err
     assert err.count("compiling CPU kernels, once") == 1 and str(cpu.kernel_cache_dir()) in err
     assert module.twice(21) == 42
-    assert cpu.uncached_kernels(vars(module)) == []
+    assert cpu.uncached_kernels(module.twice) == []  # compiled in this process (and cached on disk)
+    spec.loader.exec_module(module)  # a fresh dispatcher, as in the next process: loads from the cache
+    assert cpu.uncached_kernels(module.twice) == []
     monkeypatch.setattr(cpu, "_compile_state", {"announced": False})
-    cpu.announce_compilation(vars(module))
+    cpu.announce_compilation(module.twice)
     assert "compiling" not in capsys.readouterr().err

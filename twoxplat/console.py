@@ -18,7 +18,7 @@ from rich.text import Text
 
 T = TypeVar("T")
 
-_state = {"quiet": False}
+_state: dict = {"quiet": False, "closed": None}
 err_console = Console(stderr=True, highlight=False)
 
 
@@ -67,7 +67,7 @@ def _rate(done: float, seconds: float, unit: str) -> str:
     if not done or seconds <= 0:
         return f"- {unit}/s"
     per_second = done / seconds
-    return f"{per_second:.1f} {unit}/s" if per_second >= 1 else f"{seconds / done:.1f} s/{unit}"
+    return f"{per_second:.1f} {unit}/s" if per_second >= 1 else f"{per_second:.2g} {unit}/s"
 
 
 #: Without a terminal, long work still says it is alive: at most one line this often (seconds).
@@ -117,6 +117,7 @@ def progress(description: str, total: int | None = None, unit: str = "items") ->
             task = bars.add_task(description, total=total, status="")
             yield Advance(description, total, unit,
                           lambda a: bars.update(task, completed=a.done, status=a.status))
+        _state["closed"] = description
         return
 
     def heartbeat(a: Advance) -> None:
@@ -128,6 +129,7 @@ def progress(description: str, total: int | None = None, unit: str = "items") ->
     advance = Advance(description, total, unit, heartbeat)
     yield advance
     log(advance.summary())
+    _state["closed"] = description
 
 
 def track(items: Iterable[T], description: str, total: int | None = None, unit: str = "items") -> Iterator[T]:
@@ -145,8 +147,10 @@ def stage(name: str) -> Iterator[dict]:
     """Time a pipeline stage and log its duration; the dict receives ``seconds`` on exit."""
     record: dict = {}
     start = time.perf_counter()
+    _state["closed"] = None
     try:
         yield record
     finally:
         record["seconds"] = time.perf_counter() - start
-        log(f"{name}: {record['seconds']:.2f} s")
+        if _state["closed"] != name:  # a progress report of the same name has given the time already
+            log(f"{name}: {record['seconds']:.2f} s")

@@ -937,6 +937,7 @@ class _SHColors(torch.autograd.Function):
         C, N = campos.shape[0], means.shape[0]
         rgb = torch.empty(C, N, 3, dtype=coeffs.dtype)
         if N > 0 and C > 0:
+            announce_compilation(_sh_fwd)
             _sh_fwd(*arrays, degree, rgb.numpy())
         ctx.arrays = arrays
         ctx.degree = degree
@@ -951,6 +952,7 @@ class _SHColors(torch.autograd.Function):
         v_means = torch.empty(means.shape, dtype=ctx.dtypes[1])
         v_campos = np.zeros((_CHUNKS, C, 3))
         if N > 0 and C > 0:
+            announce_compilation(_sh_bwd)
             _sh_bwd(coeffs, means, campos, ctx.degree, _np(v_rgb), v_coeffs.numpy(), v_means.numpy(), v_campos)
         return v_coeffs, v_means, torch.from_numpy(v_campos.sum(0)).to(ctx.dtypes[2]), None
 
@@ -958,7 +960,6 @@ class _SHColors(torch.autograd.Function):
 def sh_colors_cpu(coeffs: Tensor, means: Tensor, viewmats: Tensor, sh_degree: int) -> Tensor:
     """numba version of :func:`twoxplat.render.projection.sh_colors` (same arguments and result ``[C, N, 3]``,
     float64 inside) with a hand-written backward to coeffs, means and (through the camera centres) viewmats."""
-    announce_compilation()
     k = (sh_degree + 1) ** 2
     if not 0 <= sh_degree <= 3:
         raise ValueError(f"SH degree must be 0-3, got {sh_degree}")
@@ -978,22 +979,23 @@ def kernel_cache_dir() -> Path:
     return Path(numba.config.CACHE_DIR)
 
 
-def uncached_kernels(namespace: dict | None = None) -> list[str]:
-    """Names of the cached kernels in ``namespace`` (default: this module) that have no cache index for this
-    machine yet, i.e. that numba will compile on their first call."""
+def uncached_kernels(*kernels) -> list[str]:
+    """Names of the numba ``kernels`` that their next call compiles: none of their versions is loaded in this
+    process and numba's cache holds no entry for them on this machine."""
     names = []
-    for name, value in (namespace or globals()).items():
-        cache = getattr(value, "_cache", None)
-        index = getattr(getattr(cache, "_cache_file", None), "_index_path", None)
-        if index is not None and not os.path.exists(index):
-            names.append(name)
+    for kernel in kernels:
+        cache_file = getattr(getattr(kernel, "_cache", None), "_cache_file", None)
+        # numba's index is empty when missing, or stale (it was written for another version of the source)
+        if not kernel.overloads and cache_file is not None and not cache_file._load_index():
+            names.append(kernel.__name__)
     return names
 
 
-def announce_compilation(namespace: dict | None = None) -> None:
-    """Say once per process that the CPU kernels are being compiled when their cache is cold (the first run after
-    installing takes about a minute more; later runs load them from :func:`kernel_cache_dir`)."""
-    if _compile_state["announced"] or not uncached_kernels(namespace):
+def announce_compilation(*kernels) -> None:
+    """Say once per process that the CPU kernels are being compiled when the ``kernels`` about to run are not
+    cached yet (the first run after installing takes about a minute more; later runs load them from
+    :func:`kernel_cache_dir`)."""
+    if _compile_state["announced"] or not uncached_kernels(*kernels):
         return
     _compile_state["announced"] = True
     from twoxplat import console
@@ -1027,6 +1029,7 @@ class _Project(torch.autograd.Function):
         outputs = (torch.zeros(C, N, 2, **f), torch.zeros(C, N, 3, **f), torch.zeros(C, N, **f),
                    torch.zeros(C, N, 3, **f), torch.zeros(C, N, dtype=torch.bool), torch.zeros(C, N, 2, dtype=torch.int32))
         if N > 0:
+            announce_compilation(_project_fwd)
             _project_fwd(*arrays, width, height, near, far, eps2d, _np(opacities), radius_clip,
                          *(t.numpy() for t in outputs))
         ctx.arrays = arrays
@@ -1046,6 +1049,7 @@ class _Project(torch.autograd.Function):
         v_K = np.zeros((_CHUNKS, C, 4))
         zeros = np.zeros((C, N, 3))
         if N > 0:
+            announce_compilation(_project_bwd)
             _project_bwd(means, quats, scales, viewmats, Ks, width, height, eps2d, ctx.valid,
                          zeros[..., :2] if v_means2d is None else _np(v_means2d),
                          zeros if v_conics is None else _np(v_conics),
@@ -1068,7 +1072,6 @@ def project_gaussians_cpu(
     inside) with a hand-written backward to means, quats, scales, viewmats and Ks. Given ``opacities`` (``[N]``
     or ``[C, N]``), the result also holds the radii of
     :func:`~twoxplat.render.projection.compute_radii` (computed from the float64 covariances)."""
-    announce_compilation()
     C, N = viewmats.shape[0], means.shape[0]
     opac = means.new_ones(()) if opacities is None else opacities
     means2d, conics, depths, cov2d, valid, radii = _Project.apply(
@@ -1122,6 +1125,7 @@ class _Rasterize(torch.autograd.Function):
         D = features.shape[-1]
         radii_np = _np(radii.to(torch.int32))
         # Relabel every view's Gaussians by depth rank (culled ones last): tile lists then walk memory forwards.
+        announce_compilation(_depth_order, _pack, _bin_tiles, _schedule, _forward)
         order = _depth_order(_np(depths), (radii_np[..., 0] > 0) & (radii_np[..., 1] > 0))
         rec, radii_r = _pack(order, _np32(means2d), _np32(conics), _np32(opacities), radii_np, _np32(features))
         bbox, offsets, ids = _bin_tiles(
@@ -1158,6 +1162,7 @@ class _Rasterize(torch.autograd.Function):
         v_colors, v_alphas = _np32(v_colors), _np32(v_alphas)
         if raw is not None:
             v_colors, v_alphas = _expected_depth_vjp(v_colors, v_alphas, raw, t_final)
+        announce_compilation(_backward, _unpack_grads)
         _backward(rec, D, offsets, ids, slot_offsets, width, height, t_final, last, bg, v_colors, v_alphas, grads,
                   v_bg)
         out = (torch.empty(C, N, 2), torch.empty(C, N, 3), torch.empty(C, N), torch.empty(C, N, D))
@@ -1193,7 +1198,6 @@ def rasterize_to_pixels(
         ``colors [C, H, W, D]`` (accumulated features + T·background) and ``alphas [C, H, W, 1]`` = 1 − T.
         Differentiable w.r.t. means2d, conics, opacities, features and backgrounds; computed in float32.
     """
-    announce_compilation()
     C, N = depths.shape
     if backgrounds is None:
         backgrounds = features.new_zeros(C, features.shape[-1])

@@ -23,7 +23,8 @@ from torch import Tensor
 
 from twoxplat import console
 from twoxplat.cameras import camera_centers, invert_se3
-from twoxplat.experts.classical.kernels import pick_planes, sweep_costs
+from twoxplat.experts.classical.kernels import box_mean, pick_planes, sweep_costs
+from twoxplat.render.cpu import announce_compilation
 
 #: ITU-R BT.601 luma weights for the matching images.
 LUMA = (0.299, 0.587, 0.114)
@@ -166,6 +167,7 @@ def sweep_view(
         a[i], b[i] = _warp_coeffs(w2c[ref], w2c[s], K[ref], K[s], rays)
     cost = torch.empty(D, H, W)
     k = max(1, math.ceil(len(sources) / 2))
+    announce_compilation(sweep_costs, box_mean, pick_planes)
     sweep_costs(
         gray[ref].numpy(), gray[sources].contiguous().numpy(), a.numpy(), b.numpy(), depths.numpy(),
         win // 2, k, cost.numpy(),

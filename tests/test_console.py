@@ -1,0 +1,50 @@
+"""Progress for people: one closing line per piece of work when piped, nothing with --quiet."""
+
+from __future__ import annotations
+
+import time
+
+from twoxplat import console
+
+
+def test_piped_progress_is_one_line_per_piece_of_work(capsys, monkeypatch):
+    monkeypatch.setattr(console, "is_interactive", lambda: False)
+    console.set_quiet(False)
+    assert list(console.track(range(17), "loading images", unit="images")) == list(range(17))
+    with console.progress("optimising", 40, "steps") as advance:
+        for i in range(40):
+            advance(status=f"loss {1 / (i + 1):.3f}")
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 2
+    assert lines[0].startswith("[2xplat] loading images: 17/17 images in ") and "images/s)" in lines[0]
+    assert lines[1].startswith("[2xplat] optimising: 40/40 steps in ") and lines[1].endswith(", loss 0.025")
+
+
+def test_heartbeat_while_piped_and_no_double_timing_line(capsys, monkeypatch):
+    monkeypatch.setattr(console, "is_interactive", lambda: False)
+    monkeypatch.setattr(console, "HEARTBEAT_S", 0.0)
+    console.set_quiet(False)
+    with console.stage("render"):
+        with console.progress("render", 3, "views") as advance:
+            advance()
+            time.sleep(0.001)
+            advance()
+            advance()
+    lines = capsys.readouterr().err.splitlines()
+    # two heartbeats for the unfinished steps, one closing line, and no separate "render: N s" line
+    assert [line.split(":")[1].split(" so far")[0].strip() for line in lines[:-1]] == ["1/3 views", "2/3 views"]
+    assert lines[-1].startswith("[2xplat] render: 3/3 views in ")
+    with console.stage("pose metrics"):
+        pass
+    assert capsys.readouterr().err.startswith("[2xplat] pose metrics: ")
+
+
+def test_quiet_prints_nothing(capsys):
+    console.set_quiet(True)
+    try:
+        assert sum(console.track(range(5), "x")) == 10
+        with console.progress("y", 2) as advance:
+            advance(2, status="done")
+    finally:
+        console.set_quiet(False)
+    assert capsys.readouterr().err == ""
