@@ -291,7 +291,7 @@ def test_precision_sets_the_inference_dtype(scene, checkpoints, tmp_path, monkey
         summary = splat.main(scene / "images", scene / "sparse" / "0", out, config)
         runs[precision] = (set(dtypes), summary["stats"]["precision"], read_ply(out))
     assert runs["auto"][:2] == runs["fp32"][:2] == ({torch.float32}, "fp32")
-    assert runs["bf16"][:2] == ({torch.bfloat16}, "bf16 autocast")
+    assert runs["bf16"][:2] == ({torch.bfloat16}, "bf16")
     fp32, bf16 = runs["fp32"][2], runs["bf16"][2]
     assert torch.equal(runs["auto"][2].means, fp32.means) and not torch.equal(bf16.means, fp32.means)
     scale = float((fp32.means - fp32.means.mean(0)).norm(dim=-1).median())

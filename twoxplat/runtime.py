@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import re
 import sys
 from typing import TYPE_CHECKING
 
@@ -29,8 +30,19 @@ def seed_everything(seed: int) -> None:
         torch.manual_seed(seed)
 
 
+_DEVICE_NAME = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+
+
+def check_device_name(device: str) -> None:
+    """Refuse a ``--device`` that :func:`resolve_device` cannot understand, without importing torch (the classical
+    stages need none) and without looking for CUDA."""
+    if not _DEVICE_NAME.match(device):
+        raise UsageError(f"--device {device}: expected auto, cpu, cuda or cuda:N")
+
+
 def resolve_device(device: str = "auto") -> "torch.device":
     """``auto`` -> CUDA when available, else CPU; ``cpu``; ``cuda`` or ``cuda:N`` (must exist)."""
+    check_device_name(device)
     import torch
 
     if device == "auto":
@@ -40,8 +52,7 @@ def resolve_device(device: str = "auto") -> "torch.device":
     if device.startswith("cuda"):
         if not torch.cuda.is_available():
             raise UsageError(f"--device {device}: no CUDA device is available (use --device cpu)")
-        return torch.device(device)
-    raise UsageError(f"--device {device}: expected auto, cpu, cuda or cuda:N")
+    return torch.device(device)
 
 
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -63,3 +74,9 @@ def resolve_precision(precision: str, device: "torch.device | str") -> "torch.dt
     if precision == "bf16":
         return torch.bfloat16
     return torch.bfloat16 if torch.device(device).type == "cuda" else None
+
+
+def precision_name(autocast_dtype: "torch.dtype | None") -> str:
+    """How a learned expert runs, for logs and records: ``fp32``, or ``bf16`` (autocast; the only other dtype
+    that :func:`resolve_precision` gives)."""
+    return "fp32" if autocast_dtype is None else "bf16"

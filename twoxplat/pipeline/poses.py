@@ -46,7 +46,7 @@ from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import check_text_names
 from twoxplat.io.images import list_images, write_image
 from twoxplat.io.layout import model_file
-from twoxplat.runtime import PRECISIONS
+from twoxplat.runtime import PRECISIONS, check_device_name, precision_name
 from twoxplat.sfm import CAMERA_MODES, MAPPERS, MATCHERS, SfMOptions, camera_centers, reconstruct
 
 if TYPE_CHECKING:  # torch is imported only when the learned backend runs
@@ -64,7 +64,6 @@ DEPTH_DIR = "depth"
 DA3_UPSTREAM_RESOLUTION = 504  # upstream DA3 files: the API's upper-bound resize of the long side
 DA3_TWOXPLAT_RESOLUTION = 224  # the 2Xplat geometry expert: the training square (cover + centre crop)
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
-_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")  # what twoxplat.runtime.resolve_device accepts
 
 
 @dataclass
@@ -171,8 +170,7 @@ def validate(config: PosesConfig) -> None:
         raise UsageError(f"--max-views {config.max_views}: need at least 2 views")
     if config.resolution is not None and config.resolution < 16:
         raise UsageError(f"--resolution {config.resolution}: too small")
-    if not _DEVICE.match(config.device):  # resolved (and CUDA looked for) only when da3 runs: sfm needs no torch
-        raise UsageError(f"--device {config.device}: expected auto, cpu, cuda or cuda:N")
+    check_device_name(config.device)  # resolved (and CUDA looked for) only when da3 runs: sfm needs no torch
     if config.vocab_tree is not None and not Path(config.vocab_tree).is_file():
         raise bad_input(config.vocab_tree, "vocabulary tree file not found")
 
@@ -264,14 +262,9 @@ def _gib(num_bytes: float) -> str:
     return f"{num_bytes / 2**30:.2f} GiB" if num_bytes >= 2**30 else f"{num_bytes / 2**20:.1f} MiB"
 
 
-def _precision_name(autocast_dtype: "torch.dtype | None") -> str:
-    """How the network runs, for logs and records: ``fp32``, or ``bf16`` (autocast; the only other dtype that
-    :func:`twoxplat.runtime.resolve_precision` gives)."""
-    return "fp32" if autocast_dtype is None else "bf16"
-
-
-def _precision_label(autocast_dtype: "torch.dtype | None") -> str:
-    return _precision_name(autocast_dtype) + ("" if autocast_dtype is None else " autocast")
+def precision_label(autocast_dtype: "torch.dtype | None") -> str:
+    """``fp32`` or ``bf16 autocast``, for log lines."""
+    return precision_name(autocast_dtype) + ("" if autocast_dtype is None else " autocast")
 
 
 def check_da3_memory(preset: str, views: int, height: int, width: int, device: "torch.device",
@@ -294,7 +287,7 @@ def check_da3_memory(preset: str, views: int, height: int, width: int, device: "
                    - params * act_dtype.itemsize)
     need = activations + (weights if device.type == "cuda" else 0)
     available = available_memory(device)
-    precision = _precision_label(autocast_dtype)
+    precision = precision_label(autocast_dtype)
     console.log(f"da3: estimated peak memory {_gib(weights + activations)} ({_gib(weights)} weights + "
                 f"{_gib(activations)} activations, {precision}) for {views} views at {width}x{height}; "
                 f"{_gib(available) if available is not None else 'unknown'} available on {device}")
@@ -476,7 +469,7 @@ def run_da3(
     start = time.perf_counter()
     geometry.to(device)
     pred = _forward_with_progress(geometry, views.images[None].to(device),
-                                  f"da3: forward pass on {device}, {_precision_label(geometry.autocast_dtype)}")
+                                  f"da3: forward pass on {device}, {precision_label(geometry.autocast_dtype)}")
     timings["forward"] = time.perf_counter() - start
     cameras, camera_mode, intrinsics = _predicted_cameras(pred, views.plans, names, size, config)
 
@@ -495,7 +488,7 @@ def run_da3(
     ref_view = pred["ref_view"]
     stats = {
         "preset": preset, "checkpoint_kind": kind, "preprocessing": preprocessing, "network_size": [W, H],
-        "device": str(device), "precision": _precision_name(geometry.autocast_dtype),
+        "device": str(device), "precision": precision_name(geometry.autocast_dtype),
         "network_reference_view": None if ref_view is None else names[int(ref_view[0])],
         "network_reference_strategy": geometry.ref_view_strategy, "camera_mode": camera_mode,
         "intrinsics": intrinsics, "points3D": points, "mean_reprojection_error_px": error, "memory": memory,

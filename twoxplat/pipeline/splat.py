@@ -31,8 +31,8 @@ from twoxplat.io.atomic import check_writable
 from twoxplat.io.colmap import read_model
 from twoxplat.io.images import list_images, load_views
 from twoxplat.io.ply import write_ply
-from twoxplat.pipeline.poses import _gib, available_memory
-from twoxplat.runtime import resolve_device, resolve_precision
+from twoxplat.pipeline.poses import _gib, available_memory, precision_label
+from twoxplat.runtime import precision_name, resolve_device, resolve_precision
 
 EXPERTS = ("auto", "mvp", "classical")
 #: Where the MVP / 2Xplat weights are published (looked up in the local hub cache only).
@@ -327,7 +327,7 @@ def check_mvp_memory(mvp_config, views: int, size: int, device: torch.device,
     bf16 = autocast is not None
     weights = count_parameters(mvp_config) * 4
     available = available_memory(device)
-    precision = _precision_name(autocast)
+    precision = precision_label(autocast)
     for chunk in DPT_CHUNKS:
         if chunk is not None and chunk >= views:
             continue
@@ -389,15 +389,11 @@ def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: Sp
     timings["mvp"] = time.perf_counter() - start
     stats = {
         "checkpoint": checkpoint, "patch_size": mvp_config.patch_size, "group_size": mvp_config.group_size,
-        "repeated_last_view": pad, "precision": _precision_name(autocast), "device": str(device),
+        "repeated_last_view": pad, "precision": precision_name(autocast), "device": str(device),
         "dpt_chunk": memory.pop("dpt_chunk"), "memory": memory, "resolution": [size, size],
         "crop": "resize to cover + centre square crop",
     }
     return gaussians, stats
-
-
-def _precision_name(autocast: torch.dtype | None) -> str:
-    return "bf16 autocast" if autocast is not None else "fp32"
 
 
 def _run_classical(images: torch.Tensor, cameras: Cameras, points, config: SplatConfig):
