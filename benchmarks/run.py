@@ -4,7 +4,10 @@ Runs the whole chain (SfM poses -> classical splat on the non-held-out views -> 
 8th image held out) on real scenes from ``../shared/data`` and prints a table; results go to
 ``benchmarks/results/run.json``.
 
-    python benchmarks/run.py [--scenes fern lego] [--budget-s 60] [--data ../shared/data]
+    python benchmarks/run.py [--scenes fern lego] [--iterations N] [--budget-s S] [--data ../shared/data]
+
+The splat runs the classical expert's fixed step schedule unless ``--iterations`` sets another; ``--budget-s`` is an
+optional wall-clock cap (results then depend on the machine's speed and load).
 """
 
 from __future__ import annotations
@@ -24,10 +27,11 @@ from twoxplat.pipeline import run
 REPO = Path(__file__).resolve().parents[1]
 
 
-def bench_scene(images: Path, budget_s: float, seed: int) -> dict:
+def bench_scene(images: Path, iterations: int | None, budget_s: float | None, seed: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        summary = run.main(images, Path(tmp) / "ws", run.RunConfig(holdout=8, budget_s=budget_s, seed=seed))
+        summary = run.main(images, Path(tmp) / "ws", run.RunConfig(holdout=8, iterations=iterations,
+                                                                      budget_s=budget_s, seed=seed))
         summary["total_s"] = time.perf_counter() - start
     return summary
 
@@ -35,7 +39,8 @@ def bench_scene(images: Path, budget_s: float, seed: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", nargs="+", default=["fern", "lego"])
-    parser.add_argument("--budget-s", type=float, default=60.0, help="classical splat optimisation budget")
+    parser.add_argument("--iterations", type=int, default=None, help="classical splat steps (default: its schedule)")
+    parser.add_argument("--budget-s", type=float, default=None, help="optional cap of the splat optimisation, s")
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=REPO / "benchmarks" / "results" / "run.json")
@@ -43,15 +48,17 @@ def main() -> None:
 
     rows = []
     for scene in args.scenes:
-        summary = bench_scene(args.data / scene / "images", args.budget_s, args.seed)
-        stages = {s["stage"]: float(s["seconds"]) for s in summary["stages"] if s["status"] == "ran"}
+        summary = bench_scene(args.data / scene / "images", args.iterations, args.budget_s, args.seed)
+        stages = {s["stage"]: float(s["seconds"]) for s in summary["stages"] if s["status"] == "computed"}
         rows.append({
             "scene": scene, "images": summary["images"], "registered": summary["registered"],
             "held_out_scored": len(summary["held_out"]), "stages_s": stages, "total_s": summary["total_s"],
             "held_out": summary.get("metrics"),
         })
 
-    table = Table(title=f"2xplat run, classical experts, splat budget {args.budget_s:.0f} s")
+    schedule = f"{args.iterations} steps" if args.iterations is not None else "default schedule"
+    cap = f", capped at {args.budget_s:g} s" if args.budget_s else ""
+    table = Table(title=f"2xplat run, classical experts, splat {schedule}{cap}")
     for column in ("scene", "registered", "held-out", "poses s", "splat s", "render s", "eval s", "total s", "PSNR",
                    "SSIM"):
         table.add_column(column)
@@ -64,7 +71,7 @@ def main() -> None:
         )
     Console().print(table)
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    record = {"budget_s": args.budget_s, "seed": args.seed, "load_avg": os.getloadavg(), "rows": rows}
+    record = {"iterations": args.iterations, "budget_s": args.budget_s, "seed": args.seed, "load_avg": os.getloadavg(), "rows": rows}
     args.output.write_text(json.dumps(record, indent=2))
     print(f"wrote {args.output}")
 

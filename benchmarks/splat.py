@@ -2,16 +2,15 @@
 
 Protocol (LLFF): the scene's ``split.json`` holds out every 8th image (fern: 3 of 20); the other 17 are the context
 views. ``2xplat splat --expert classical`` runs at ``--resolution`` (long side; 256 px gives 256×192 on fern) with
-each optimisation budget; the written .ply is rendered at the held-out ground-truth cameras at the same working size
+each optimisation step count; the written .ply is rendered at the held-out ground-truth cameras at the same working size
 (white background) and compared with the images (PSNR of :mod:`twoxplat.metrics.image`). Also reported: MVS, init
-and optimisation seconds, optimisation steps, Gaussian count, and the PSNR of the MVS start alone (budget 0).
+and optimisation seconds, Gaussian count, and the PSNR of the MVS start alone (0 steps).
 
-    python benchmarks/splat.py --part classical                          # budgets 60 and 180 s on fern
-    python benchmarks/splat.py --part classical --budgets 0 60 --scene PATH   # any scene in the test-scene layout
+    python benchmarks/splat.py --part classical                          # 0, 1000 (the default) and 3000 steps
+    python benchmarks/splat.py --part classical --steps 0 500 --scene PATH   # any scene in the test-scene layout
 
-Budgets are wall seconds of the optimisation only (the clock starts after the first step, which may compile the
-CPU kernels); MVS and init come on top and are listed. Other processes on the machine slow the optimisation down
-(fewer steps in the same budget), so the load average before and after each run is stored with the results.
+Step counts make the PSNR reproducible; the seconds depend on the machine and on other processes on it, so the load
+average before and after each run is stored with the results (a first run also compiles the CPU kernels).
 
 MVP part (``--part mvp``): forward time and peak memory of the full-size 2Xplat appearance expert
 (:data:`~twoxplat.experts.mvp.MVP_2XPLAT`, random weights built on the meta device and materialised) at
@@ -57,14 +56,14 @@ RESULTS = REPO / "benchmarks" / "results" / "splat.json"
 DEFAULT_SCENE = REPO.parent / "shared" / "data" / "fern"
 
 
-def classical_run(scene: Path, budget_s: float, resolution: int, seed: int, workdir: Path) -> dict:
-    """One classical splat of ``scene``'s train views with ``budget_s`` (0: the MVS start, no optimisation)."""
+def classical_run(scene: Path, steps: int, resolution: int, seed: int, workdir: Path) -> dict:
+    """One classical splat of ``scene``'s train views with ``steps`` optimisation steps (0: the MVS start)."""
     split = json.loads((scene / "split.json").read_text())
     config = splat.SplatConfig(
-        expert="classical", views=",".join(split["train"]), resolution=resolution, budget_s=budget_s,
-        optimise=budget_s > 0, seed=seed, overwrite=True,
+        expert="classical", views=",".join(split["train"]), resolution=resolution, iterations=steps,
+        optimise=steps > 0, seed=seed, overwrite=True,
     )
-    out = workdir / f"budget{budget_s:g}.ply"
+    out = workdir / f"steps{steps}.ply"
     load_before = os.getloadavg()[0]
     start = time.perf_counter()
     summary = splat.main(scene / "images", scene / "sparse" / "0", out, config)
@@ -73,10 +72,9 @@ def classical_run(scene: Path, budget_s: float, resolution: int, seed: int, work
     values = splat.heldout_psnr(read_ply(out), scene / "images", test, resolution)
     seconds = summary["seconds"]
     return {
-        "scene": scene.name, "budget_s": budget_s, "resolution": summary["resolution"],
+        "scene": scene.name, "steps": steps, "resolution": summary["resolution"],
         "psnr_mean": float(np.mean(values)), "psnr_per_view": dict(zip(split["test"], values)),
         "gaussians": summary["gaussians"], "initial_gaussians": summary["stats"]["initial_gaussians"],
-        "steps": summary["stats"].get("optimise", {}).get("iterations", 0),
         "mvs_s": seconds["mvs"], "init_s": seconds["init"], "optimise_s": seconds.get("optimise", 0.0),
         "total_s": wall, "matched_fraction": summary["stats"]["matched_fraction"],
         "load_before": load_before, "load_after": os.getloadavg()[0],
@@ -235,20 +233,20 @@ def mvp_part(view_counts: list[int], precisions: list[str], size: int) -> dict:
     return {"matmul_gflops": rates, "forward": rows}
 
 
-def classical_part(scene: Path, budgets: list[float], resolution: int, seed: int) -> list[dict]:
+def classical_part(scene: Path, step_counts: list[int], resolution: int, seed: int) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for budget in budgets:
-            rows.append(classical_run(scene, budget, resolution, seed, Path(tmp)))
+        for steps in step_counts:
+            rows.append(classical_run(scene, steps, resolution, seed, Path(tmp)))
             r = rows[-1]
-            print(f"budget {budget:>5g} s: PSNR {r['psnr_mean']:.2f} dB ({r['steps']} steps, "
+            print(f"{steps:>5} steps: PSNR {r['psnr_mean']:.2f} dB ("
                   f"{r['gaussians']} Gaussians, MVS {r['mvs_s']:.1f} s, total {r['total_s']:.1f} s, "
                   f"load {r['load_before']:.1f}->{r['load_after']:.1f})", flush=True)
-    header = f"{'scene':<8}{'budget s':>9}{'PSNR dB':>9}{'steps':>7}{'Gaussians':>11}{'MVS s':>7}{'init s':>8}" \
+    header = f"{'scene':<8}{'steps':>7}{'PSNR dB':>9}{'Gaussians':>11}{'MVS s':>7}{'init s':>8}" \
              f"{'opt s':>7}{'total s':>9}{'load':>6}"
     print(header)
     for r in rows:
-        print(f"{r['scene']:<8}{r['budget_s']:>9g}{r['psnr_mean']:>9.2f}{r['steps']:>7}{r['gaussians']:>11}"
+        print(f"{r['scene']:<8}{r['steps']:>7}{r['psnr_mean']:>9.2f}{r['gaussians']:>11}"
               f"{r['mvs_s']:>7.1f}{r['init_s']:>8.1f}{r['optimise_s']:>7.1f}{r['total_s']:>9.1f}"
               f"{r['load_before']:>6.1f}")
     return rows
@@ -258,7 +256,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--part", choices=("classical", "mvp", "all"), default="all")
     parser.add_argument("--scene", type=Path, default=DEFAULT_SCENE)
-    parser.add_argument("--budgets", type=float, nargs="+", default=[60.0, 180.0])
+    parser.add_argument("--steps", type=int, nargs="+", default=[0, 1000, 3000])
     parser.add_argument("--resolution", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--mvp-views", type=int, nargs="+", default=[6, 12, 24])
@@ -275,7 +273,7 @@ def main() -> None:
         "torch_threads": torch.get_num_threads(), "machine": platform.machine(), "load_start": os.getloadavg(),
     }
     if args.part in ("classical", "all"):
-        results["classical"] = classical_part(args.scene, args.budgets, args.resolution, args.seed)
+        results["classical"] = classical_part(args.scene, args.steps, args.resolution, args.seed)
     if args.part in ("mvp", "all"):
         results["mvp"] = mvp_part(args.mvp_views, args.mvp_precisions, args.mvp_size)
     args.output.parent.mkdir(parents=True, exist_ok=True)

@@ -12,8 +12,9 @@ simple densification: every ``--densify-every`` steps during the first 60 % of t
 screen-space gradient exceeds 2e-4 (NDC units, as 3DGS) are cloned (small) or split in two (larger than 1 % of the
 scene extent), and Gaussians below opacity 0.005 are pruned.
 
-Both methods' budgets are wall seconds of optimisation; the classical expert's MVS and initialisation come on top
-and are listed separately (``pre_s``).
+Both methods' budgets are wall seconds of optimisation (for the classical expert a cap on its fixed schedule of
+:data:`~twoxplat.optimise.CLASSICAL_STEPS` steps, so a budget longer than the schedule leaves it finished early); the
+classical expert's MVS and initialisation come on top and are listed separately (``pre_s``).
 
     python benchmarks/splat_baseline.py                        # budget 60 s on ../shared/data/fern
     python benchmarks/splat_baseline.py --budgets 60 180 --scene PATH
@@ -186,7 +187,7 @@ def classical_run(images, cameras, points, budget_s: float, seed: int) -> tuple[
                                    torch.Generator().manual_seed(seed))
     total = time.perf_counter() - start
     opt = stats["optimise"]
-    return g, {"iterations": opt["iterations"], "seconds": opt["seconds"], "pre_s": total - opt["seconds"],
+    return g, {"iterations": opt["steps_done"], "seconds": opt["seconds"], "pre_s": total - opt["seconds"],
                "initial_gaussians": stats["initial_gaussians"]}
 
 

@@ -59,7 +59,7 @@ def test_fits_and_is_reproducible(scene, preset):
                      backend="cpu")
     runs = [optimise_gaussians(start, images, cameras, config, torch.Generator().manual_seed(3)) for _ in range(2)]
     (g1, cams1, stats1), (g2, _, _) = runs
-    assert stats1["iterations"] == 40 and len(stats1["loss_curve"]) == 40
+    assert stats1["steps_done"] == 40 and len(stats1["loss_curve"]) == 40
     assert _mse(g1, cameras, images) < 0.7 * _mse(start, cameras, images)
     for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
         assert torch.equal(getattr(g1, name), getattr(g2, name)), name
@@ -138,7 +138,7 @@ def test_the_budget_is_a_limit(scene, monkeypatch, capsys, first, budget, steps_
     config = replace(CLASSICAL, iterations=40, budget_s=budget, backend="cpu")
     _, _, stats = optimise_gaussians(_gaussians(150, 1, opacity_sh=False), images, cameras, config)
     assert (stats["steps_done"], stats["steps_planned"], stats["stopped_by_budget"]) == (steps_done, 40, True)
-    assert stats["iterations"] == steps_done and len(stats["loss_curve"]) == steps_done
+    assert len(stats["loss_curve"]) == steps_done
     assert clock.renders == steps_done
     # Overshoot: at most 5 % plus one step (here the last step's length).
     last_step = first if steps_done == 1 else 1.0

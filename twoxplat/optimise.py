@@ -125,7 +125,7 @@ def optimise_gaussians(
     """Fit ``gaussians`` to ``images`` (``[3, H_i, W_i]`` in ``[0, 1]`` at the cameras' sizes) seen by ``cameras``.
 
     Returns the Gaussians (float32 on the CPU; same frame, SH degree and metadata), the cameras (optimised with
-    ``with_poses``, else unchanged) and stats: ``steps_done`` (also as ``iterations``), ``steps_planned``,
+    ``with_poses``, else unchanged) and stats: ``steps_done``, ``steps_planned``,
     ``stopped_by_budget``, ``seconds``, ``pruned``, ``final_loss`` (mean of the last 10 steps) and ``loss_curve``.
     Shows a progress bar (loss and PSNR of the step's view, Gaussian count) and warns when ``budget_s`` cut the
     schedule short.
@@ -214,8 +214,7 @@ def optimise_gaussians(
     if result.opacity_sh is not None:
         result = replace(result, opacity_logits=SH_C0 * result.opacity_sh[:, 0])
     out_cams = replace(cameras, w2c=w2c.detach().to(cameras.w2c)) if config.with_poses else cameras
-    # ``iterations`` repeats ``steps_done`` under the name that refine's record reads.
-    stats = {"steps_done": step, "steps_planned": planned, "stopped_by_budget": step < planned, "iterations": step,
+    stats = {"steps_done": step, "steps_planned": planned, "stopped_by_budget": step < planned,
              "seconds": seconds, "pruned": pruned, "final_loss": sum(losses[-10:]) / max(len(losses[-10:]), 1),
              "loss_curve": losses}
     return result, out_cams, stats

@@ -265,7 +265,7 @@ def run_gaussians(gaussians: Gaussians, cameras: Cameras, views: list[str], imag
             "lr_means_definition": "lr_means x 1.1 x largest distance of a camera centre from their mean (3DGS)",
             "ssim": "7x7 box window (training loss)",
         },
-        "iterations": stats["iterations"], "seconds": stats["seconds"], "loss_curve": stats["loss_curve"],
+        "iterations": stats["steps_done"], "seconds": stats["seconds"], "loss_curve": stats["loss_curve"],
         "per_view": [
             {"name": n, "mse_after": float(mse[i]), "psnr_after": _psnr(float(mse[i])),
              "rotation_change_deg": float(rot[i]), "center_change": float(dist[i])}
