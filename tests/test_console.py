@@ -48,3 +48,17 @@ def test_quiet_prints_nothing(capsys):
     finally:
         console.set_quiet(False)
     assert capsys.readouterr().err == ""
+
+
+def test_module_progress_counts_forward_passes_and_removes_its_hooks(capsys, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(console, "is_interactive", lambda: False)
+    console.set_quiet(False)
+    net = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.ReLU(), torch.nn.Linear(2, 1))
+    with console.module_progress([net[0], net[2]], "net: forward pass"):
+        net(torch.ones(1, 2))
+    assert capsys.readouterr().err.startswith("[2xplat] net: forward pass: 2/2 layers in ")
+    assert not net[0]._forward_hooks and not net[2]._forward_hooks
+    net(torch.ones(1, 2))  # no progress block open: nothing is reported
+    assert capsys.readouterr().err == ""

@@ -80,6 +80,9 @@ def test_auto_picks_mvp_and_writes_an_inria_ply(vdo_run):
     assert "appearance expert: mvp" in result.output
     n = VIEWS * SIZE * SIZE
     assert f"wrote {n} Gaussians" in result.output and "mvp: " in result.output  # count and per-stage times
+    # one progress line for the forward pass: every transformer block, then the DPT head once (no chunking here)
+    layers = sum(MVP_TINY.depths) + 1
+    assert f"mvp: forward pass on cpu, fp32: {layers}/{layers} layers in " in result.output
     names = [p.name for p in plyfile.PlyData.read(str(out))["vertex"].properties]
     assert names[:62] == INRIA and names[62:] == [f"opacity_sh_{i}" for i in range(9)]
     g = read_ply(out)

@@ -132,6 +132,21 @@ def progress(description: str, total: int | None = None, unit: str = "items") ->
     _state["closed"] = description
 
 
+@contextmanager
+def module_progress(modules: Iterable, description: str, total: int | None = None,
+                    unit: str = "layers") -> Iterator[Advance]:
+    """A :func:`progress` report advanced each time one of the torch ``modules`` finishes a forward pass (forward
+    hooks, removed on exit: the model itself is not changed). ``total`` defaults to one call per module."""
+    modules = list(modules)
+    with progress(description, len(modules) if total is None else total, unit) as advance:
+        hooks = [module.register_forward_hook(lambda *_: advance()) for module in modules]
+        try:
+            yield advance
+        finally:
+            for hook in hooks:
+                hook.remove()
+
+
 def track(items: Iterable[T], description: str, total: int | None = None, unit: str = "items") -> Iterator[T]:
     """Iterate ``items`` inside a :func:`progress` block, advancing once per item."""
     if total is None and hasattr(items, "__len__"):

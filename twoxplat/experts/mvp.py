@@ -30,7 +30,6 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from twoxplat import console
 from twoxplat.cameras import intrinsics_matrix, invert_se3, pixel_rays, scene_normalization
 from twoxplat.experts.checkpoints import LoadReport, load_into, read_state_dict
 from twoxplat.experts.gaussian_decode import DecodedGaussians, GaussianHeadConfig, decode_gaussians, unpatchify
@@ -408,11 +407,7 @@ class MVP(nn.Module):
 
         tokens = []
         step = dpt_chunk or b * v
-        chunks = range(0, b * v, step)
-        if len(chunks) > 1:  # the head dominates the run time: report progress over its view chunks
-            chunks = console.track(chunks, f"mvp: DPT head ({step} view{'s' if step > 1 else ''} a chunk)",
-                                   total=len(chunks))
-        for i in chunks:
+        for i in range(0, b * v, step):
             feats = self.dpt_head([s[i : i + step] for s in (s1, s2, s3)], grids, (h, w))
             tokens.append(self.gaussian_decoder(feats))
         return torch.cat(tokens)

@@ -419,14 +419,8 @@ def _forward_with_progress(geometry, images: "torch.Tensor", description: str) -
 
     net = geometry.model
     counted = [*net.backbone.pretrained.blocks, net.head if net.head is not None else net.cam_dec]
-    with console.progress(description, total=len(counted), unit="layers") as advance:
-        hooks = [module.register_forward_hook(lambda *_: advance()) for module in counted]
-        try:
-            with torch.inference_mode():
-                return geometry(images)
-        finally:
-            for hook in hooks:
-                hook.remove()
+    with console.module_progress(counted, description), torch.inference_mode():
+        return geometry(images)
 
 
 def run_da3(

@@ -381,8 +381,12 @@ def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: Sp
     console.log(f"{views} context views, {size}x{size} centre crops (mvp expert, {device})")
 
     start = time.perf_counter()
-    gaussians = predict_world_gaussians(model, loaded.images[order], c2w, fxfycxcy, dpt_chunk=memory["dpt_chunk"],
-                                        autocast_dtype=autocast)
+    blocks = [*model.stage1, *model.stage2, *model.stage3]
+    chunks = math.ceil(len(order) / (memory["dpt_chunk"] or len(order)))  # the DPT head runs once per view chunk
+    with console.module_progress([*blocks, model.dpt_head], f"mvp: forward pass on {device}, "
+                                 f"{precision_label(autocast)}", total=len(blocks) + chunks):
+        gaussians = predict_world_gaussians(model, loaded.images[order], c2w, fxfycxcy,
+                                            dpt_chunk=memory["dpt_chunk"], autocast_dtype=autocast)
     gaussians = gaussians.subset(torch.arange(views * size * size, device=gaussians.means.device)).to("cpu")
     if not config.vdo:
         gaussians = replace(gaussians, opacity_sh=None)
