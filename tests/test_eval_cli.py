@@ -136,7 +136,8 @@ def test_a_perturbed_copy_gives_the_expected_errors(data_dir, tmp_path):
     trans = poses["relative_translation_error_deg"]
     assert trans["median"] < 1e-4 and 0.1 < trans["max"] <= 7.5 + 1e-6
     per_view = {r["name"]: r for r in poses["per_view"]}
-    assert per_view[ref.names[3]]["v1_err_R_deg"] == pytest.approx(7.5, abs=1e-6)
+    # V1 per-view errors are float32 (the official recipe): at 7.5° one rounding step of the cosine is ~2.6e-5°
+    assert per_view[ref.names[3]]["v1_err_R_deg"] == pytest.approx(7.5, abs=1e-4)
     assert per_view[ref.names[0]]["v1_err_R_deg"] is None  # the anchor
     center = poses["center_error"]
     assert center["max"] < 1e-9 and center["alignment"]["scale"] == pytest.approx(0.5)
