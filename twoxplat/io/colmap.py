@@ -182,7 +182,7 @@ def _checked_w2c(images: list, model_dir: Path) -> list[np.ndarray]:
     for im in images:
         pose = im.cam_from_world()
         q, t = np.asarray(pose.rotation.quat, dtype=np.float64), np.asarray(pose.translation, dtype=np.float64)
-        qw_first = " ".join(f"{v:g}" for v in q[[3, 0, 1, 2]])  # the files' QW QX QY QZ order
+        qw_first = " ".join(f"{v + 0.0:g}" for v in q[[3, 0, 1, 2]])  # the files' QW QX QY QZ order; no "-0"
         if not (np.isfinite(q).all() and np.isfinite(t).all()):
             raise bad_input(pose_file, f"image {im.name!r} has a non-finite pose (quaternion {qw_first}, "
                             f"translation {' '.join(f'{v:g}' for v in t)})")
