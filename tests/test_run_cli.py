@@ -102,3 +102,16 @@ def test_run_hands_its_precision_to_both_learned_stages(example, tmp_path):
         geometry="sfm", appearance="classical", precision="bf16"))
     assert poses_config.precision == splat_config.precision == "bf16"
     assert not (tmp_path / "ws").exists()  # checked, nothing written
+
+
+def test_run_says_when_held_out_views_cannot_be_scored(example, tmp_path):
+    """A held-out view without a camera (it did not register) is not silently dropped from the score."""
+    from twoxplat.io.colmap import read_cameras, write_model
+
+    cams = read_cameras(example / "sparse" / "0")
+    write_model(cams.select_names([n for n in cams.names if n != "0000.png"]), tmp_path / "ws" / "sparse" / "0")
+    result = runner.invoke(app, ["run", str(example / "images"), "-o", str(tmp_path / "ws"), "--holdout", "8",
+                                 "--iterations", "2"])
+    assert result.exit_code == 0, result.output
+    assert "1 of 2 held-out views did not register and are not scored (0000.png)" in result.output
+    assert json.loads((tmp_path / "ws" / "run.json").read_text())["held_out"] == ["0008.png"]

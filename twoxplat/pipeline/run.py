@@ -181,7 +181,13 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
             "options": asdict(poses_config)},
            lambda: poses.main(images, workspace, poses_config), provided=True)
     registered = read_cameras(model_dir).names
-    test = [n for n in held_out(names, config.holdout) if n in registered]
+    wanted = held_out(names, config.holdout)
+    test = [n for n in wanted if n in registered]
+    if len(test) < len(wanted):  # an unregistered view has no camera to render it from: it cannot be scored
+        lost = [n for n in wanted if n not in registered]
+        console.warn(f"{len(lost)} of {len(wanted)} held-out views did not register and are not scored "
+                     f"({', '.join(lost[:5])}{', ...' if len(lost) > 5 else ''})"
+                     + ("; no held-out score at all" if not test else ""))
     context = [n for n in registered if n not in test]
     if len(context) < 2:
         raise bad_input(model_dir, f"only {len(context)} registered view(s) left for the splat after holding out "

@@ -281,8 +281,7 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     start = time.perf_counter()
     write_ply(output, gaussians, overwrite=config.overwrite)
     timings["write"] = time.perf_counter() - start
-    for name, seconds in timings.items():
-        console.log(f"  {name}: {seconds:.2f} s")
+    console.log("splat: " + ", ".join(f"{name} {seconds:.2f} s" for name, seconds in timings.items()))
     console.log(f"wrote {len(gaussians)} Gaussians to {output} ({pruned} pruned below opacity "
                 f"{config.prune_opacity:g})")
     return {
