@@ -14,6 +14,7 @@ import contextlib
 import errno
 import json
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -31,12 +32,15 @@ Owned = Callable[[str], bool]
 
 
 def _files(folder: Path) -> list[str]:
-    """Relative POSIX paths of every non-folder entry below ``folder`` (links are not followed)."""
+    """Relative POSIX paths of every non-folder entry below ``folder`` (links are not followed), and of every empty
+    folder with a trailing ``/`` (a folder someone made is theirs too, even with nothing in it yet)."""
     out = []
     for root, dirs, files in os.walk(folder):
         rel = Path(root).relative_to(folder)
         out += [(rel / f).as_posix() for f in files]
         out += [(rel / d).as_posix() for d in dirs if (Path(root) / d).is_symlink()]
+        if not dirs and not files and rel != Path("."):
+            out.append(rel.as_posix() + "/")
     return sorted(out)
 
 
@@ -86,7 +90,7 @@ def check_writable(path: str | os.PathLike, overwrite: bool, *, is_dir: bool = F
     not write (``owned`` names the files the command itself writes, for folders made by other tools or older
     versions, e.g. a COLMAP model).
     """
-    path = Path(path)
+    path = _normalised(path, is_dir)
     real = Path(os.path.realpath(path))
     for item in inputs:
         if item is None:
@@ -94,6 +98,8 @@ def check_writable(path: str | os.PathLike, overwrite: bool, *, is_dir: bool = F
         src = Path(os.path.realpath(item))
         if _inside(src, real):
             raise UsageError(f"{path}: the output would replace the input {item}; choose another output path")
+        if is_dir and src.is_dir() and _inside(real, src):  # e.g. a workspace inside the photo folder
+            raise UsageError(f"{path}: lies inside the input {item}; choose an output folder outside it")
     empty_folder = is_dir and path.is_dir() and not path.is_symlink() and not any(path.iterdir())
     if (path.exists() or path.is_symlink()) and not empty_folder:
         if is_dir and not path.is_dir():
@@ -109,6 +115,13 @@ def check_writable(path: str | os.PathLike, overwrite: bool, *, is_dir: bool = F
             raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
     _writable_location(path)
     return path
+
+
+def _normalised(path: str | os.PathLike, is_dir: bool) -> Path:
+    """The output as an absolute path (``-o .`` has no name to put a temporary beside); a folder output given as a
+    symbolic link is the folder it points to (the link stays, the folder's contents are replaced)."""
+    path = Path(os.path.abspath(path))
+    return Path(os.path.realpath(path)) if is_dir and path.is_symlink() and path.is_dir() else path
 
 
 def _pid_alive(pid: int) -> bool:
@@ -127,9 +140,12 @@ def remove_stale_temporaries(dest: Path) -> list[Path]:
     parent = dest.parent
     if not parent.is_dir():
         return removed
+    # ``.2xplat-tmp.NAME.<pid>.<random>[suffix]`` or ``...<pid>.old``; anchored so that the temporaries of an output
+    # named ``NAME.123`` are not read as those of ``NAME`` with pid 123
+    pattern = re.compile(rf"{re.escape(TMP_PREFIX + dest.name)}\.(\d+)\.(?:old|[a-z0-9_]+{re.escape(dest.suffix)})")
     for entry in parent.glob(f"{TMP_PREFIX}{dest.name}.*"):
-        pid_text = entry.name[len(TMP_PREFIX) + len(dest.name) + 1:].split(".", 1)[0]
-        if not pid_text.isdigit() or int(pid_text) == os.getpid() or _pid_alive(int(pid_text)):
+        match = pattern.fullmatch(entry.name)
+        if match is None or int(match[1]) == os.getpid() or _pid_alive(int(match[1])):
             continue
         if entry.is_dir() and not entry.is_symlink():
             shutil.rmtree(entry, ignore_errors=True)

@@ -48,10 +48,11 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
     """Render ``ply`` at the cameras of the COLMAP model ``poses`` into the folder ``output``.
 
     Returns a summary dict (``images``, ``gaussians``, ``seconds``, ``output``). An existing ``output`` is replaced
-    (with ``overwrite``) only when it holds nothing but renders: files 2xplat wrote there, or the names this call
-    writes.
+    (with ``overwrite``) only when it holds nothing but files 2xplat wrote there (its manifest).
     """
     config = config or RenderConfig()
+    # Only the manifest says which files are ours: renders are named like the photos (a.jpg -> a.png), so a folder
+    # of PNG photos would otherwise look like old renders.
     output = check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses])
     cameras = read_cameras(poses)
     if config.names:
@@ -59,14 +60,11 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
         if missing:
             raise bad_input(poses, f"no camera named {missing[0]!r} in the model ({len(missing)} names not found)")
         cameras = cameras.select_names(config.names)
-    ours = owned(cameras.names)
-    check_writable(output, config.overwrite, is_dir=True, owned=ours)
     device = resolve_device(config.device)
     pick_backend(config.backend, device)  # an explicit backend that cannot run fails before any work
     gaussians = read_ply(ply)
     gaussians = gaussians.to(device, torch.float32)
-    with console.stage("render") as timing, atomic_path(output, overwrite=config.overwrite, is_dir=True,
-                                                        owned=ours) as tmp:
+    with console.stage("render") as timing, atomic_path(output, overwrite=config.overwrite, is_dir=True) as tmp:
         for i in console.track(range(len(cameras)), "render", total=len(cameras), unit="views"):
             view = cameras.select([i])
             out = render_gaussians(
