@@ -706,6 +706,10 @@ NUMERIC = [
     ("finetune", "--reverse-prob", "2"), ("finetune", "--warmup", "-1"), ("finetune", "--save-every", "0"),
     ("finetune", "--dpt-chunk", "0"), ("finetune", "--perceptual-weight", "-1"), ("finetune", "--grad-clip", "-1"),
     ("convert", "--bounds", "0,1"), ("convert", "--bounds", "2,1"),
+    # huge or non-finite values, which used to reach pycolmap as an "internal error" or a file holding inf
+    ("poses", "--resolution", "1000000000000"), ("poses", "--threads", "1000000000000"),
+    ("poses", "--intrinsics", "inf,100,80,60"), ("splat", "--resolution", "100000"),
+    ("eval", "--resolution", "100000"), ("convert", "--bounds", "1,inf"),
 ]  # fmt: skip
 
 
@@ -735,7 +739,7 @@ def _help_row(command: str, option: str) -> str:
     raise AssertionError(f"{option} not in `2xplat {command} -h`")
 
 
-RANGED = sorted({(c, o) for c, o, _ in NUMERIC if o not in ("--background", "--bounds")})
+RANGED = sorted({(c, o) for c, o, _ in NUMERIC if o not in ("--background", "--bounds", "--intrinsics")})
 
 
 @pytest.mark.parametrize("command,option", RANGED, ids=[" ".join(c) for c in RANGED])

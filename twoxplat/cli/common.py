@@ -40,9 +40,13 @@ def parse_floats(text: str, count: int, option: str, meaning: str,
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
         values = ()
-    if len(values) != count or not all(lo <= v <= hi for v in values):
+    if len(values) != count or not all(math.isfinite(v) and lo <= v <= hi for v in values):
         raise UsageError(f"{option} {text!r}: expected {count} comma-separated numbers ({meaning})")
     return values
+
+
+#: Largest image side any stage accepts: beyond it every expert runs out of memory (and pycolmap's int options end).
+MAX_RESOLUTION = 16384
 
 
 def check_range(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,

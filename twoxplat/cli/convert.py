@@ -7,17 +7,14 @@ from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, print_json
+from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, print_json
 from twoxplat.errors import UsageError
 
 
 def _bounds(text: str | None) -> tuple[float, float] | None:
     if text is None:
         return None
-    try:
-        near, far = (float(v) for v in text.split(","))
-    except ValueError:
-        raise UsageError(f"--bounds {text!r}: expected NEAR,FAR, e.g. 0.5,100") from None
+    near, far = parse_floats(text, 2, "--bounds", "NEAR,FAR, e.g. 0.5,100")
     if not 0 < near < far:
         raise UsageError(f"--bounds {text!r}: need 0 < NEAR < FAR")
     return near, far

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from twoxplat.cli.common import (
-    Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Vgg16Weights, execute, print_json,
+    MAX_RESOLUTION, Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Vgg16Weights, execute, print_json,
 )
 
 
@@ -55,7 +55,8 @@ def register(app: typer.Typer) -> None:
             "--max-scenes", min=1, help="Only the first N scenes of the index.", show_default="all",
             rich_help_panel="Benchmark protocols")] = None,
         resolution: Annotated[Optional[int], typer.Option(
-            "--resolution", min=16, help="Override the protocol's 224 (multiples of 112 work for both experts).",
+            "--resolution", min=16, max=MAX_RESOLUTION, help="Override the protocol's 224, 16-16384 (multiples of 112 "
+            "work for both experts).",
             show_default="224", rich_help_panel="Benchmark protocols")] = None,
         precision: Annotated[str, typer.Option(
             "--precision", help="MVP autocast on CUDA: bf16 (official inference) | fp32.",

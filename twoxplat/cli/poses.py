@@ -7,7 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, print_json
+from twoxplat.cli.common import (
+    MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, print_json,
+)
 
 _EPILOG = (
     "Output: WORKSPACE/sparse/0 with PINHOLE cameras at the images' stored resolution, w2c with OpenCV axes "
@@ -47,8 +49,9 @@ def register(app: typer.Typer) -> None:
         max_views: Annotated[Optional[int], typer.Option(
             min=2, help="Use at most this many images, evenly spaced over the sorted names.", show_default="all")] = None,
         resolution: Annotated[Optional[int], typer.Option(
-            min=16, help="da3: network input side (upstream DA3 files: the long side, sides rounded to multiples of 14; "
-                 "2Xplat expert: the square crop side); sfm: largest image side SIFT works at.",
+            min=16, max=MAX_RESOLUTION, help="Pixels, 16-16384. da3: network input side (upstream DA3 files: the long "
+                 "side, sides rounded to multiples of 14; 2Xplat expert: the square crop side); sfm: largest image "
+                 "side SIFT works at.",
             show_default="da3: 504 upstream, 224 2Xplat; sfm: COLMAP's default")] = None,
         ref_view: Annotated[str, typer.Option(
             help="first | middle: the image whose camera is the world frame (da3 re-anchors its prediction).",
@@ -71,7 +74,8 @@ def register(app: typer.Typer) -> None:
             help="sfm: COLMAP vocabulary tree file; enables loop detection in sequential matching.",
             show_default="none: no loop detection")] = None,
         threads: Annotated[int, typer.Option(
-            min=1, help="sfm: pycolmap CPU threads; more is faster, but the same seed no longer gives the same model.")] = 1,
+            min=1, max=1024, help="sfm: pycolmap CPU threads, 1-1024; more is faster, but the same seed no longer gives "
+            "the same model.")] = 1,
         text: Annotated[bool, typer.Option(
             "--text", help="Write the text format instead of binary (image names must not contain whitespace). "
                            "(default: off)")] = False,

@@ -7,7 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, print_json
+from twoxplat.cli.common import (
+    MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, print_json,
+)
 
 #: The classical expert's step schedule (twoxplat.optimise.CLASSICAL_STEPS, which imports torch: kept in step by
 #: tests/test_splat_cli.py so that --help stays fast).
@@ -37,7 +39,7 @@ def register(app: typer.Typer) -> None:
             callback=_views, help="Context views: all | N >= 2 (farthest-point sampling over camera centres) | "
             "comma-separated image names (at least 2).")] = "all",
         resolution: Annotated[Optional[int], typer.Option(
-            min=16, help="Pixels, >= 16. mvp: side of the square network input (resize to cover + centre crop; a "
+            min=16, max=MAX_RESOLUTION, help="Pixels, 16-16384. mvp: side of the square network input (resize to cover + centre crop; a "
             "multiple of 4x the patch size, 224 for the published checkpoints). classical: long side of the working "
             "images (never upsampled).", show_default="224 for mvp, 256 for classical")] = None,
         prune_opacity: Annotated[float, typer.Option(
