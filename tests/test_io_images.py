@@ -247,6 +247,18 @@ def test_write_exr_depth_exact_and_atomic(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.exr"]  # no temporary leftovers
 
 
+def test_written_files_hold_no_timestamp(tmp_path):
+    """The same pixels give the same bytes, whenever they are written (EXR headers would hold the time)."""
+    import time
+
+    depth = (RNG.random((6, 5)) * 100).astype(np.float32)
+    rgb = RNG.random((6, 5, 3)).astype(np.float32)
+    first = [write_image(tmp_path / f"a{ext}", arr).read_bytes() for ext, arr in ((".exr", depth), (".png", rgb))]
+    time.sleep(1.05)  # the EXR date has whole seconds
+    second = [write_image(tmp_path / f"b{ext}", arr).read_bytes() for ext, arr in ((".exr", depth), (".png", rgb))]
+    assert first == second
+
+
 # ----------------------------------------------------------------------------------------- preprocessing
 def test_plan_square_crop_of_rectangular_target():
     plan = plan_resize_crop(30, 40, (12, 20))  # cover 12x20 -> 15x20, then a 12x12 square (quirk 14)

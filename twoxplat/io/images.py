@@ -274,9 +274,11 @@ def write_image(path: str | os.PathLike, array: np.ndarray | Tensor, *, overwrit
     else:
         raise ValueError(f"{path}: unsupported image extension {ext!r} (use .png, .jpg or .exr)")
     h, w, c = arr.shape
+    spec = oiio.ImageSpec(w, h, c, fmt)
+    spec.attribute("DateTime", "")  # OpenImageIO stamps EXRs with the time otherwise: same pixels, other bytes
     with atomic_path(path, overwrite=overwrite) as tmp:
         out = oiio.ImageOutput.create(str(tmp))
-        if out is None or not out.open(str(tmp), oiio.ImageSpec(w, h, c, fmt)):
+        if out is None or not out.open(str(tmp), spec):
             raise OSError(f"{path}: cannot open for writing ({_oiio_error()})")
         ok = out.write_image(arr)
         out.close()
