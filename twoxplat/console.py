@@ -53,7 +53,7 @@ def warn(message: str) -> None:
 
 
 class _Rate(ProgressColumn):
-    """Items per second (or seconds per item when slower than one a second)."""
+    """Items per second, with two significant digits below one a second."""
 
     def __init__(self, unit: str) -> None:
         super().__init__()
@@ -68,6 +68,10 @@ def _rate(done: float, seconds: float, unit: str) -> str:
         return f"- {unit}/s"
     per_second = done / seconds
     return f"{per_second:.1f} {unit}/s" if per_second >= 1 else f"{per_second:.2g} {unit}/s"
+
+
+def _fit(text: str, width: int) -> str:
+    return text if len(text) <= width else (text[: width - 1] + "…" if width > 1 else "")
 
 
 #: Without a terminal, long work still says it is alive: at most one line this often (seconds).
@@ -109,14 +113,18 @@ def progress(description: str, total: int | None = None, unit: str = "items") ->
         yield Advance(description, total, unit, lambda a: None)
         return
     if is_interactive():
+        bar = 40 if err_console.width >= 140 else 16
         columns = (
-            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), _Rate(unit),
+            TextColumn("{task.description}"), BarColumn(bar_width=bar), MofNCompleteColumn(), _Rate(unit),
             TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[status]}"),
         )
+        # What the other columns take (counts and rates up to ~12 characters each): the status gets the rest of
+        # the line, shortened, so that the bar never wraps on a narrow terminal.
+        room = err_console.width - len(description) - bar - 50
         with Progress(*columns, console=err_console, transient=False) as bars:
             task = bars.add_task(description, total=total, status="")
             yield Advance(description, total, unit,
-                          lambda a: bars.update(task, completed=a.done, status=a.status))
+                          lambda a: bars.update(task, completed=a.done, status=_fit(a.status, room)))
         _state["closed"] = description
         return
 

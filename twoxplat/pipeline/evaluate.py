@@ -87,11 +87,11 @@ def _stats(values: list[float]) -> dict[str, float | None]:
 def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str, Any]:
     """Per-image and aggregate PSNR/SSIM/LPIPS of the renders against the ground truth (matched by name)."""
     pairs, unmatched_pred, unmatched_gt = match_images(renders, images)
-    if unmatched_pred:  # a render without its photo is a mistake; photos without renders are usual (held out)
+    # A render without its photo is a mistake; photos without renders are usual (e.g. a run's training views, when
+    # only the held-out ones were rendered), so they are listed in the JSON but not announced.
+    if unmatched_pred:
         console.warn(f"not evaluated: {len(unmatched_pred)} render(s) {_some(unmatched_pred)} have no ground-truth "
                      f"image of the same name in {images} (listed in the metrics JSON)")
-    if unmatched_gt:
-        console.log(f"{len(pairs)} render(s) scored; {len(unmatched_gt)} other ground-truth image(s) have no render")
     device = resolve_device(config.device)
     lpips_model, lpips_reason = None, None
     if not config.lpips:

@@ -77,5 +77,6 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
                 write_image(tmp / "depth" / output_name(name, ".exr"), out["depth"][0].cpu().numpy().astype(np.float32))
             if config.alpha:
                 write_image(tmp / "alpha" / output_name(name), out["alpha"][0].clamp(0, 1).cpu().numpy())
-    console.log(f"rendered {len(cameras)} views of {len(gaussians)} Gaussians into {output}")
+    views = f"{len(cameras)} view{'s' if len(cameras) != 1 else ''}"
+    console.log(f"rendered {views} of {len(gaussians)} Gaussians into {output}")
     return {"output": str(output), "images": len(cameras), "gaussians": len(gaussians), "seconds": timing["seconds"]}
