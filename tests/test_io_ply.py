@@ -252,3 +252,16 @@ def test_only_unusable_rows_is_bad_input(tmp_path, capsys):
         read_ply(_foreign_ply(tmp_path / "nan.ply", cols))
     assert str(exc.value).startswith(str(tmp_path / "nan.ply")) and "\n" not in str(exc.value)
     assert len(read_ply(tmp_path / "nan.ply", allow_empty=True)) == 0
+
+
+def test_an_understated_vertex_count_is_reported(tmp_path, capsys):
+    g = _gaussians(n=5, degree=0, opacity_sh=False)
+    path = write_ply(tmp_path / "g.ply", g)
+    data = path.read_bytes()
+    short = tmp_path / "short.ply"
+    short.write_bytes(data.replace(b"element vertex 5\n", b"element vertex 3\n", 1))
+    assert len(read_ply(short)) == 3
+    err = capsys.readouterr().err
+    assert f"{short}: " in err and "after the 3 vertices its header announces are not read" in err
+    read_ply(path)
+    assert "not read" not in capsys.readouterr().err  # an exact file: nothing to say

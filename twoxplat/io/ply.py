@@ -129,6 +129,7 @@ def read_ply(path: str | os.PathLike, *, allow_empty: bool = False) -> Gaussians
         problem = "compressed splat PLY ('chunk' element) is not supported" if "chunk" in elements else (
             f"no 'vertex' element (found: {', '.join(elements) or 'none'})")  # fmt: skip
         raise bad_input(path, problem)
+    _warn_trailing_bytes(path, ply)
     vertex = ply["vertex"].data
     props = set(vertex.dtype.names or ())
     missing = [name for name in _REQUIRED if name not in props]
@@ -162,6 +163,23 @@ def read_ply(path: str | os.PathLike, *, allow_empty: bool = False) -> Gaussians
         metadata=header.get("metadata", {}),
     )
     return _usable(path, gaussians, allow_empty)
+
+
+def _warn_trailing_bytes(path: Path, ply: PlyData) -> None:
+    """Warn when a binary file holds more data than its header announces (an understated vertex count: the rows
+    past it are not read)."""
+    if ply.text or any(e.data.dtype.hasobject for e in ply.elements):  # text, or list properties: no fixed size
+        return
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    end = head.find(b"end_header")
+    if end < 0:
+        return
+    start = head.index(b"\n", end) + 1
+    extra = path.stat().st_size - start - sum(e.data.nbytes for e in ply.elements)
+    if extra > 0:
+        warn(f"{path}: {extra} bytes after the {len(ply['vertex'].data)} vertices its header announces are not read "
+             "(is the vertex count in the header too small?)")
 
 
 def _usable(path: Path, g: Gaussians, allow_empty: bool) -> Gaussians:
