@@ -32,7 +32,10 @@ def register(app: typer.Typer) -> None:
                                              "pixelSplat .torch chunks, nerfstudio transforms.json scenes, or "
                                              "COLMAP workspaces (images/ + sparse/0).")],
         output: Annotated[Path, typer.Option("-o", "--output", help="Run folder (checkpoints/, log.jsonl, "
-                                             "log.csv, run.json).")],
+                                             "log.csv, run.json). An existing run is continued with --resume or "
+                                             "replaced with --overwrite; --overwrite deletes only those files, and "
+                                             "only once every input is checked. A folder holding any other file "
+                                             "is refused (exit 4).")],
         geometry: Annotated[Optional[str], typer.Option(help="DA3 weights: HF folder, model.safetensors, "
                                                         "da3_large.safetensors or a 2xplat .pt (default: from --init).",
                                                         rich_help_panel=_M)] = None,

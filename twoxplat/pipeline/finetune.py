@@ -7,6 +7,10 @@ Output folder layout::
     OUTPUT/checkpoints/ckpt_{step:016}.pt the official container (model, ema, optimizer, lr_scheduler,
                                           fwdbwd_pass_step, param_update_step) plus rng and run
 
+The folder holds nothing else: one holding any other file is refused (exit 4), whatever the flags. An existing run
+is continued with ``--resume`` or deleted with ``--overwrite``, and deleted only once every input (data, weights,
+options) is checked, right before the first write.
+
 ``2xplat poses --checkpoint OUTPUT/checkpoints`` / ``splat`` / ``run`` read the lexicographically last
 checkpoint's ``ema`` (geometry keys ``pose_regressor.model.*``, appearance keys at the root).
 """
@@ -14,6 +18,8 @@ checkpoint's ``ema`` (geometry keys ``pose_regressor.model.*``, appearance keys 
 from __future__ import annotations
 
 import json
+import os
+import re
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -22,14 +28,30 @@ import torch
 
 from twoxplat import __version__, console
 from twoxplat.errors import MissingWeightsError, OutputExistsError, UsageError, bad_input
-from twoxplat.io.atomic import atomic_path, check_writable
+from twoxplat.io.atomic import MANIFEST, TMP_PREFIX, atomic_path, check_writable
 from twoxplat.runtime import resolve_device
 from twoxplat.training.losses import CameraLossWeights
-from twoxplat.training.trainer import TrainConfig
+from twoxplat.training.trainer import CHECKPOINT_DIR, TrainConfig
 
 PRESETS = ("code", "paper")
 #: What differs between the paper and the official code (REFERENCE §5.4); the code is the default.
 PRESET_VALUES = {"code": {"perceptual_weight": 0.2, "beta2": 0.95}, "paper": {"perceptual_weight": 0.5, "beta2": 0.99}}
+
+
+def _or_its_temporary(name: str) -> str:
+    """A pattern for the file ``name`` or the temporary :func:`atomic_path` writes it through (left by a killed
+    run)."""
+    return f"(?:{name}|{re.escape(TMP_PREFIX)}{name}\\.\\d+\\.[^/]+)"
+
+
+#: The files finetune writes in its run folder (see the module docstring).
+_OWNED = re.compile("|".join([_or_its_temporary(r"run\.json"), r"log\.jsonl", r"log\.csv", f"{CHECKPOINT_DIR}/",
+                              f"{CHECKPOINT_DIR}/" + _or_its_temporary(r"ckpt_\d+\.pt")]))
+
+
+def owned(relative: str) -> bool:
+    """Whether ``relative`` (a POSIX path inside the run folder) is a file ``finetune`` writes."""
+    return _OWNED.fullmatch(relative) is not None
 
 
 @dataclass
@@ -99,6 +121,8 @@ def _validate(config: FinetuneConfig) -> None:
         raise UsageError(f"--resolution {config.resolution}: too small")
     if config.perceptual_weight < 0:
         raise UsageError("--perceptual-weight must be >= 0")
+    if config.resume and config.overwrite:
+        raise UsageError("--resume and --overwrite: choose one (continue the run, or delete it and start over)")
 
 
 def _check_perceptual_weights(config: FinetuneConfig) -> None:
@@ -121,22 +145,44 @@ def _check_model_inputs(model, settings, resolution: int) -> None:
                          f"size {c.group_size}")
 
 
-def _prepare_output(output: Path, config: FinetuneConfig) -> Path | None:
-    """The checkpoint to resume from (or None); refuses to mix runs unless --resume or --overwrite."""
-    from twoxplat.training.trainer import CHECKPOINT_DIR
+def _files(output: Path) -> list[str]:
+    """Relative POSIX paths of the files (and links) below ``output``, and of its empty folders with a trailing
+    ``/`` (as :func:`twoxplat.io.atomic.foreign_files` sees them); none when it does not exist."""
+    out = []
+    for root, dirs, files in os.walk(output):
+        rel = Path(root).relative_to(output)
+        out += [(rel / n).as_posix() for n in files + [d for d in dirs if (Path(root) / d).is_symlink()]]
+        if not dirs and not files and rel != Path("."):
+            out.append(rel.as_posix() + "/")
+    return sorted(out)
 
+
+def _check_output(output: Path, data: str | Path, config: FinetuneConfig) -> None:
+    """Before any work: ``output`` holds nothing but a finetune run, and an existing run is only continued or
+    replaced when asked for."""
+    check_writable(output, True, is_dir=True, inputs=[data, config.scene_list], owned=owned)
+    files = _files(output)
+    # Stricter than check_writable: files another 2xplat command wrote (in a manifest) are not a run's either.
+    others = sorted((f for f in files if not owned(f)), key=lambda f: f == MANIFEST)  # name a file, not the list
+    if others:
+        raise OutputExistsError(f"{output}: holds files finetune does not write (e.g. {others[0]!r}; {len(others)} "
+                                "in all); --overwrite replaces only a finetune run: choose another output folder")
+    if files and not (config.resume or config.overwrite):
+        raise OutputExistsError(f"{output}: holds a finetune run (pass --resume to continue it or --overwrite "
+                                "to start over)")
+
+
+def _prepare_output(output: Path, config: FinetuneConfig) -> Path | None:
+    """Called once everything is checked, right before training writes: the checkpoint to resume from, or None
+    after removing the previous run (--overwrite, or --resume with no checkpoint: its log rows belong to none)."""
     checkpoints = sorted((output / CHECKPOINT_DIR).glob("ckpt_*.pt"))
+    if config.resume and checkpoints:
+        return checkpoints[-1]
     if config.resume:
-        if checkpoints:
-            return checkpoints[-1]
         console.log(f"--resume: no checkpoint in {output / CHECKPOINT_DIR}; starting a new run")
-        return None
-    if checkpoints or (output / "log.jsonl").exists():
-        if not config.overwrite:
-            raise OutputExistsError(f"{output}: holds a finetune run (pass --resume to continue it or --overwrite "
-                                    "to start over)")
-        for path in checkpoints + [output / n for n in ("log.jsonl", "log.csv", "run.json")]:
-            path.unlink(missing_ok=True)
+    for name in _files(output):
+        if owned(name) and not name.endswith("/"):  # only our names: a file put there since _check_output stays
+            (output / name).unlink(missing_ok=True)
     return None
 
 
@@ -160,17 +206,11 @@ def main(data: str | Path, output: str | Path, config: FinetuneConfig | None = N
     output = Path(output)
     if not Path(data).exists():
         raise bad_input(data, "no such file or folder (the training data)")
-    # The run folder may hold other files: finetune writes and replaces only its own names in it.
-    check_writable(output, True, is_dir=True, inputs=[data, config.scene_list], owned=lambda _: True)
+    _check_output(output, data, config)
     settings = training_data.parse_settings(config.views, config.targets, config.batch, config.window)
     par = init_parallel(resolve_device(config.device))
     if not par.main:
         console.set_quiet(True)
-    resume_from = _prepare_output(output, config) if par.main else None
-    if par.world_size > 1:
-        shared = [str(resume_from) if resume_from else None]
-        torch.distributed.broadcast_object_list(shared, src=0)
-        resume_from = Path(shared[0]) if shared[0] else None
     if par.device.type == "cuda":  # the official train.py disables TF32
         torch.backends.cuda.matmul.allow_tf32 = False
         torch.backends.cudnn.allow_tf32 = False
@@ -204,6 +244,12 @@ def main(data: str | Path, output: str | Path, config: FinetuneConfig | None = N
         "options": {k: v for k, v in asdict(config).items() if k not in ("overwrite", "resume")},
     }
     trainer = Trainer(model, sampler.batch, train, output, par, perceptual, run_record=record)
+    # Every input is checked: only now may the previous run be removed.
+    resume_from = _prepare_output(output, config) if par.main else None
+    if par.world_size > 1:
+        shared = [str(resume_from) if resume_from else None]
+        torch.distributed.broadcast_object_list(shared, src=0)
+        resume_from = Path(shared[0]) if shared[0] else None
     if resume_from is not None:
         trainer.resume(resume_from)
         console.log(f"resumed from {resume_from} (step {trainer.step})")
