@@ -13,10 +13,30 @@ from pathlib import Path
 from typing import Annotated, Any, Callable, Optional
 
 import typer
+import typer.core
+import typer.rich_utils
 
 from twoxplat import console
 from twoxplat.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_OUT_OF_MEMORY, TwoxplatError, UsageError
 from twoxplat.runtime import seed_everything
+
+# Typer's rich help shows "<bool>" after on/off flags, which reads as if they took a value: show none.
+_display_type = typer.core.TyperOption.display_type_rich
+typer.core.TyperOption.display_type_rich = lambda self, ctx: None if self.is_flag else _display_type(self, ctx)
+
+
+_rich_format_error = typer.rich_utils.rich_format_error
+
+
+def _one_line_usage_error(exc) -> None:
+    """Typer draws parse errors (a bad option value, a missing argument) in a box; ours are one line."""
+    if not exc.format_message().strip():  # no arguments at all: typer shows the help
+        return _rich_format_error(exc)
+    where = f" (see '{exc.ctx.command_path} -h')" if getattr(exc, "ctx", None) is not None else ""
+    typer.echo(f"2xplat: error: {' '.join(exc.format_message().split())}{where}", err=True)
+
+
+typer.rich_utils.rich_format_error = _one_line_usage_error
 
 Seed = Annotated[int, typer.Option("--seed", help="Random seed; the same seed gives the same outputs on CPU.")]
 Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace existing outputs (otherwise refuse). (default: off)")]
