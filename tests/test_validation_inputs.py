@@ -194,3 +194,12 @@ def test_verify_images_decodes_a_changed_file_again(tmp_path, monkeypatch):
     path.write_bytes(path.read_bytes()[:40])  # rewritten, truncated
     with pytest.raises(BadInputError, match="a.png: cannot decode image"):
         verify_images(tmp_path, ["a.png"])
+
+
+def test_an_image_whose_camera_is_missing_is_named(tmp_path):
+    model = _model(tmp_path, "txt-colmap3", lambda rec: None)
+    cameras_txt = model / "cameras.txt"
+    cameras_txt.write_text(cameras_txt.read_text().replace("\n1 PINHOLE", "\n2 PINHOLE"))
+    with pytest.raises(BadInputError) as exc:
+        read_model(model)
+    assert str(exc.value) == f"{model / 'images.txt'}: image 'a.png' uses camera 1, which cameras.txt does not define"

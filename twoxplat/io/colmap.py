@@ -140,8 +140,8 @@ def _nonfinite(fields: list[str]) -> bool:
 
 
 def _explain_text_failure(model_dir: Path) -> Exception | None:
-    """A precise error for a text model that pycolmap refused because of a NaN/Inf value (its own message names
-    no image or camera), or None. Poses are looked for where :func:`_pose_file` says they are read from."""
+    """A precise error for a text model that pycolmap refused because of a NaN/Inf value or an image whose camera
+    is missing (its own messages name no image or camera), or None. Poses are looked for where :func:`_pose_file` says they are read from."""
     if (model_dir / "cameras.bin").exists():
         return None
     names = {f[0]: f[9] for f in _text_records(model_dir / "images.txt", 2) if len(f) > 9}
@@ -157,9 +157,15 @@ def _explain_text_failure(model_dir: Path) -> Exception | None:
                 who = ", ".join(f"image {names[i]!r}" for i in ids if i in names) or f"frame {fields[0]}"
             return bad_input(path, f"{who} has a non-finite pose ({' '.join(fields[span])})")
     path = model_dir / "cameras.txt"
+    camera_ids = set()
     for fields in _text_records(path, 1):
         if _nonfinite(fields[4:]):
             return bad_input(path, f"camera {fields[0]} has non-finite parameters ({' '.join(fields[4:])})")
+        camera_ids.add(fields[0])
+    for fields in _text_records(model_dir / "images.txt", 2):
+        if len(fields) > 9 and fields[8] not in camera_ids:
+            return bad_input(model_dir / "images.txt", f"image {fields[9]!r} uses camera {fields[8]}, which "
+                             f"{path.name} does not define")
     return None
 
 
