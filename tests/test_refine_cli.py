@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import torch
@@ -140,3 +141,42 @@ def test_errors(workspace, tmp_path):
         refused = _refine(*args, "-o", tmp_path / "exists", *extra)
         assert refused.exit_code == 4 and "thesis.txt" in refused.output, refused.output
     assert (tmp_path / "exists" / "thesis.txt").read_text() == "not ours"
+
+
+@pytest.mark.parametrize("foreign", ["renders/thesis.txt", "sparse/0/project.ini", "renders/02.png", "notes.md"])
+def test_overwrite_refuses_a_folder_holding_files_refine_does_not_write(workspace, tmp_path, foreign):
+    """Issue 9 §1: `refine -o Y --overwrite` deleted Y/renders/thesis.txt and Y/sparse/0/project.ini. A render of a
+    view this call does not optimise (02.png, targets 01.png) is not refine's either."""
+    root, _ = workspace
+    out = tmp_path / "Y"
+    (out / foreign).parent.mkdir(parents=True)
+    (out / foreign).write_text("important\n")
+    refused = _refine(root / "scene.ply", "--poses", root / "sparse" / "0", "--images", root / "images", "-o", out,
+                      "--overwrite", "--iters", "1", "--size", "0", "--targets", "01.png")
+    assert refused.exit_code == 4 and repr(foreign) in refused.output, refused.output
+    assert (out / foreign).read_text() == "important\n"
+
+
+def test_overwrite_replaces_a_refine_output_without_a_manifest(workspace, tmp_path):
+    """A folder an older version wrote (no manifest) holding only the names refine writes is replaced."""
+    root, _ = workspace
+    out = tmp_path / "Y"
+    args = [root / "scene.ply", "--poses", root / "sparse" / "0", "--images", root / "images", "-o", out,
+            "--iters", "1", "--size", "0", "--targets", "01.png,03.png", "--mode", "gaussians"]
+
+    def files():
+        return sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
+
+    assert _refine(*args).exit_code == 0
+    first = files()
+    assert {"2xplat.json", "scene.ply", "renders/01.png", "renders/03.png", "sparse/0/cameras.bin"} < set(first)
+    (out / ".2xplat-manifest.json").unlink()
+    again = _refine(*args, "--overwrite")
+    assert again.exit_code == 0, again.output
+    assert files() == first
+
+
+def test_help_says_what_overwrite_replaces():
+    text = re.sub(r"[│\s]+", " ", runner.invoke(app, ["refine", "--help"], env={"COLUMNS": "120"}).output)
+    assert "replaced only when it holds nothing but those files (renders of the views it refines)" in text
+    assert "any other file is refused (exit 4)" in text

@@ -33,7 +33,10 @@ def register(app: typer.Typer) -> None:
         ply: Annotated[Path, typer.Argument(help="Input .ply Gaussians (INRIA layout).")],
         poses: Annotated[Path, typer.Option("--poses", help="COLMAP model of the cameras (sparse/0 or a workspace).")],
         images: Annotated[Path, typer.Option("--images", help="Folder of the images named in the model.")],
-        output: Annotated[Path, typer.Option("-o", "--output", help="Output workspace folder.")],
+        output: Annotated[Path, typer.Option("-o", "--output", help=(
+            "Output workspace folder (sparse/0, scene.ply, renders/, 2xplat.json). With --overwrite an existing one "
+            "is replaced only when it holds nothing but those files (renders of the views it refines); any other "
+            "file is refused (exit 4)."))],
         mode: Annotated[str, typer.Option(
             help="epa: align target cameras, Gaussians frozen | gaussians: post-optimise the Gaussians.")] = "epa",
         targets: Annotated[Optional[str], typer.Option(

@@ -22,7 +22,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import torch
 from torch import Tensor
@@ -31,12 +31,14 @@ from twoxplat import __version__, console
 from twoxplat.cameras import Cameras, camera_centers
 from twoxplat.errors import MissingWeightsError, UsageError, bad_input
 from twoxplat.gaussians import Gaussians
-from twoxplat.io.atomic import atomic_path, check_writable
+from twoxplat.io.atomic import MANIFEST, Owned, atomic_path, check_writable
 from twoxplat.io.colmap import read_model, write_model
 from twoxplat.io.images import load_image, load_views, write_image
+from twoxplat.io.layout import model_file
 from twoxplat.io.ply import read_ply, write_ply
 from twoxplat.metrics.image import finite_or_none
 from twoxplat.optimise import POST_OPTIMISATION, optimise_gaussians
+from twoxplat.pipeline.render import output_name
 from twoxplat.pose_alignment import (
     LOSSES,
     VARIANTS,
@@ -55,11 +57,21 @@ FRAMES = ("context", "world")
 #: Metadata key (list of image names) under which a producer records the views the Gaussians were made from.
 CONTEXT_KEY = "context_views"
 SIDECAR = "2xplat.json"
+#: Where the output's COLMAP model lies in it (written by :func:`write_model`, with its own manifest).
+MODEL = "sparse/0/"
 
 
-def owned(relative: str) -> bool:
-    """The files ``refine`` writes in its output folder (an existing one holding others is not replaced)."""
-    return relative in (SIDECAR, "scene.ply") or relative.startswith(("sparse/0/", "renders/"))
+def owned(names: Iterable[str]) -> Owned:
+    """Whether a file in an existing output folder is one that refining the views ``names`` writes (an existing
+    folder holding others is not replaced)."""
+    renders = {f"renders/{output_name(n)}" for n in names}
+
+    def ours(relative: str) -> bool:
+        model = relative.removeprefix(MODEL)
+        return (relative in (SIDECAR, "scene.ply", MODEL + MANIFEST) or relative in renders
+                or (model != relative and model_file(model)))
+
+    return ours
 
 
 @dataclass
@@ -285,13 +297,14 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
     config = config or RefineConfig()
     _validate(config)
     ply, poses, images, output = Path(ply), Path(poses), Path(images), Path(output)
-    check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses, images], owned=owned)
-    device = resolve_device(config.device)
-    pick_backend(config.backend, device)
     gaussians = read_ply(ply)
     model = read_model(poses)
     cameras = model.cameras
     targets = choose_targets(gaussians, cameras, config, poses)
+    ours = owned(targets)  # the renders it writes are named after the targets
+    check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses, images], owned=ours)
+    device = resolve_device(config.device)
+    pick_backend(config.backend, device)
     torch.manual_seed(config.seed)
     with console.stage(f"refine ({config.mode})") as timing:
         if config.mode == "epa":
@@ -305,16 +318,14 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
         "background": list(config.background), "versions": {"twoxplat": __version__, "torch": torch.__version__},
         **record, "total_seconds": timing["seconds"],
     }
-    with atomic_path(output, overwrite=config.overwrite, is_dir=True, owned=owned) as tmp:
-        write_model(out_cams, tmp / "sparse" / "0", points=model.points, colors=model.colors)
+    with atomic_path(output, overwrite=config.overwrite, is_dir=True, owned=ours) as tmp:
+        write_model(out_cams, tmp / MODEL, points=model.points, colors=model.colors)
         if refined is not None:
             refined = replace(refined, metadata={**gaussians.metadata, "refine": {
                 "mode": "gaussians", "iterations": record["iterations"], "with_poses": config.with_poses,
                 "seed": config.seed}})
             write_ply(tmp / "scene.ply", refined)
         if config.write_renders:
-            from twoxplat.pipeline.render import output_name
-
             for name, img in zip(targets, renders):
                 write_image(tmp / "renders" / output_name(name), img.permute(1, 2, 0).clamp(0, 1).cpu().numpy())
         (tmp / SIDECAR).write_text(json.dumps({"refine": summary}, indent=2, allow_nan=False, default=str) + "\n")
