@@ -105,6 +105,11 @@ def background_option(value: str) -> tuple[float, float, float]:
     return parse_floats(value, 3, "--background", "RGB, each in [0, 1], e.g. 1,1,1", 0.0, 1.0)
 
 
+def _one_line(exc: BaseException) -> str:
+    """An error's message on one line (messages quoting other libraries may span several)."""
+    return " ".join(str(exc).split())
+
+
 def execute(fn: Callable[..., Any], *, seed: int, debug: bool, quiet: bool, **kwargs: Any) -> Any:
     """Seed, run ``fn(**kwargs)``, and map failures to a one-line message and a documented exit code."""
     console.set_quiet(quiet)
@@ -114,7 +119,7 @@ def execute(fn: Callable[..., Any], *, seed: int, debug: bool, quiet: bool, **kw
     except TwoxplatError as exc:
         if debug:
             traceback.print_exc()
-        print(f"2xplat: error: {exc}", file=sys.stderr)
+        print(f"2xplat: error: {_one_line(exc)}", file=sys.stderr)
         raise typer.Exit(exc.exit_code) from None
     except MemoryError:
         if debug:
@@ -134,7 +139,8 @@ def execute(fn: Callable[..., Any], *, seed: int, debug: bool, quiet: bool, **kw
         if debug:
             traceback.print_exc()
         else:
-            print(f"2xplat: internal error: {type(exc).__name__}: {exc} (rerun with --debug for a traceback)",
+            print(f"2xplat: internal error: {type(exc).__name__}: {_one_line(exc)} "
+                  "(rerun with --debug for a traceback)",
                   file=sys.stderr)
         raise typer.Exit(EXIT_INTERNAL) from None
 

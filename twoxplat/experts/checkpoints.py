@@ -127,7 +127,9 @@ def _read_file(path: Path) -> dict[str, Tensor]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # pickle/zip errors of all kinds: the file is not a plain weights checkpoint
-        raise bad_input(path, f"cannot read as a PyTorch checkpoint with weights_only=True ({err})") from err
+        # torch's message is a paragraph of advice to load unsafely; keep the reason it gives
+        reason = str(err).split("WeightsUnpickler error:")[-1].strip().splitlines()[0] if str(err) else repr(err)
+        raise bad_input(path, f"cannot read as a PyTorch checkpoint with weights_only=True ({reason})") from err
     if isinstance(obj, dict) and isinstance(obj.get("ema"), dict):
         obj = obj["ema"]
     if not isinstance(obj, dict) or not obj or not all(isinstance(v, Tensor) for v in obj.values()):
