@@ -31,7 +31,7 @@ MANIFEST = ".2xplat-manifest.json"
 Owned = Callable[[str], bool]
 
 
-def _files(folder: Path) -> list[str]:
+def listing(folder: Path) -> list[str]:
     """Relative POSIX paths of every non-folder entry below ``folder`` (links are not followed), and of every empty
     folder with a trailing ``/`` (a folder someone made is theirs too, even with nothing in it yet)."""
     out = []
@@ -55,7 +55,7 @@ def _manifest(folder: Path) -> set[str]:
 def foreign_files(folder: Path, owned: Owned | None = None) -> list[str]:
     """Files in the existing output ``folder`` that 2xplat did not write: neither in its manifest nor ``owned``."""
     ours = _manifest(folder) | {MANIFEST}
-    return [f for f in _files(folder) if f not in ours and not (owned and owned(f))]
+    return [f for f in listing(folder) if f not in ours and not (owned and owned(f))]
 
 
 def _inside(path: Path, folder: Path) -> bool:
@@ -195,7 +195,7 @@ def atomic_path(dest: str | os.PathLike, overwrite: bool = False, is_dir: bool =
     try:
         yield tmp
         if is_dir:
-            (tmp / MANIFEST).write_text(json.dumps({"files": _files(tmp)}, indent=1) + "\n")
+            (tmp / MANIFEST).write_text(json.dumps({"files": listing(tmp)}, indent=1) + "\n")
         _replace(tmp, dest)
     except BaseException:
         if tmp.is_dir():

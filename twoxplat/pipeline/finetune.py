@@ -18,7 +18,6 @@ checkpoint's ``ema`` (geometry keys ``pose_regressor.model.*``, appearance keys 
 from __future__ import annotations
 
 import json
-import os
 import re
 import time
 from dataclasses import asdict, dataclass, replace
@@ -28,7 +27,7 @@ import torch
 
 from twoxplat import __version__, console
 from twoxplat.errors import MissingWeightsError, OutputExistsError, UsageError, bad_input
-from twoxplat.io.atomic import MANIFEST, TMP_PREFIX, atomic_path, check_writable
+from twoxplat.io.atomic import MANIFEST, TMP_PREFIX, atomic_path, check_writable, listing
 from twoxplat.runtime import resolve_device
 from twoxplat.training.losses import CameraLossWeights
 from twoxplat.training.trainer import CHECKPOINT_DIR, TrainConfig
@@ -145,23 +144,11 @@ def _check_model_inputs(model, settings, resolution: int) -> None:
                          f"size {c.group_size}")
 
 
-def _files(output: Path) -> list[str]:
-    """Relative POSIX paths of the files (and links) below ``output``, and of its empty folders with a trailing
-    ``/`` (as :func:`twoxplat.io.atomic.foreign_files` sees them); none when it does not exist."""
-    out = []
-    for root, dirs, files in os.walk(output):
-        rel = Path(root).relative_to(output)
-        out += [(rel / n).as_posix() for n in files + [d for d in dirs if (Path(root) / d).is_symlink()]]
-        if not dirs and not files and rel != Path("."):
-            out.append(rel.as_posix() + "/")
-    return sorted(out)
-
-
 def _check_output(output: Path, data: str | Path, config: FinetuneConfig) -> None:
     """Before any work: ``output`` holds nothing but a finetune run, and an existing run is only continued or
     replaced when asked for."""
     check_writable(output, True, is_dir=True, inputs=[data, config.scene_list], owned=owned)
-    files = _files(output)
+    files = listing(output)
     # Stricter than check_writable: files another 2xplat command wrote (in a manifest) are not a run's either.
     others = sorted((f for f in files if not owned(f)), key=lambda f: f == MANIFEST)  # name a file, not the list
     if others:
@@ -180,7 +167,7 @@ def _prepare_output(output: Path, config: FinetuneConfig) -> Path | None:
         return checkpoints[-1]
     if config.resume:
         console.log(f"--resume: no checkpoint in {output / CHECKPOINT_DIR}; starting a new run")
-    for name in _files(output):
+    for name in listing(output):
         if owned(name) and not name.endswith("/"):  # only our names: a file put there since _check_output stays
             (output / name).unlink(missing_ok=True)
     return None
