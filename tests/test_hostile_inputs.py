@@ -710,6 +710,8 @@ NUMERIC = [
     ("poses", "--resolution", "1000000000000"), ("poses", "--threads", "1000000000000"),
     ("poses", "--intrinsics", "inf,100,80,60"), ("splat", "--resolution", "100000"),
     ("eval", "--resolution", "100000"), ("convert", "--bounds", "1,inf"),
+    ("refine", "--lpips-weight", "inf"), ("finetune", "--grad-clip", "inf"), ("finetune", "--weight-decay", "inf"),
+    ("finetune", "--opacity-weight", "nan"),
 ]  # fmt: skip
 
 

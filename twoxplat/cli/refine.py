@@ -51,7 +51,7 @@ def register(app: typer.Typer) -> None:
         loss: Annotated[Optional[str], typer.Option(
             help="mse | mse+lpips | l1+ssim.", show_default="2xplat mse, yonosplat mse+lpips, gaussians l1+ssim")] = None,
         lpips_weight: Annotated[Optional[float], typer.Option(
-            min=0.0, help="Weight of LPIPS in mse+lpips.", show_default="0.05")] = None,
+            callback=check_range(0), help="Weight of LPIPS in mse+lpips, >= 0.", show_default="0.05")] = None,
         size: Annotated[int, typer.Option(
             callback=zero_or_at_least(16), help="Work on the paper's resize + centre crop to SIZE x SIZE (the pixels the Gaussians were predicted "
             "from); 0 = the stored images, else at least 16.")] = 224,
