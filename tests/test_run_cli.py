@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 
 import numpy as np
@@ -13,6 +14,7 @@ from typer.testing import CliRunner
 from twoxplat.cli.main import app
 from twoxplat.io.images import load_image
 from twoxplat.metrics.image import psnr
+from twoxplat.pipeline import poses, render, splat
 from twoxplat.synthetic import make_example
 
 runner = CliRunner()
@@ -115,3 +117,202 @@ def test_run_says_when_held_out_views_cannot_be_scored(example, tmp_path):
     assert result.exit_code == 0, result.output
     assert "1 of 2 held-out views did not register and are not scored (0000.png)" in result.output
     assert json.loads((tmp_path / "ws" / "run.json").read_text())["held_out"] == ["0008.png"]
+
+
+# ---------------------------------------------------------------------------------- the record and its reuse
+#: Small and fast: the classical expert for two steps on 32-pixel working images.
+FAST = ["--appearance", "classical", "--iterations", "2", "--resolution", "32", "--device", "cpu"]
+
+
+def _run(images, ws, *extra, quiet: bool = True):
+    return runner.invoke(app, ["run", str(images), "-o", str(ws), *FAST, *(["-q"] if quiet else []), *extra])
+
+
+def _with_model(example, ws):
+    """A workspace whose poses are the ground-truth model, put there by hand ("provided")."""
+    shutil.copytree(example / "sparse", ws / "sparse")
+    return ws
+
+
+def _stages(ws) -> list[tuple[str, str]]:
+    return [(s["stage"], s["status"]) for s in json.loads((ws / "run.json").read_text())["stages"]]
+
+
+def _error(result) -> str:
+    errors = [line for line in result.output.splitlines() if line.startswith("2xplat: error:")]
+    assert len(errors) == 1, result.output
+    return errors[0]
+
+
+def _interrupted(*args, **kwargs):
+    raise KeyboardInterrupt
+
+
+def _bump_mtime(path):
+    st = path.stat()
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+
+
+@pytest.mark.parametrize("when", ["in-the-splat", "just-after-poses-wrote-the-model"])
+def test_an_interrupted_run_keeps_the_record_of_the_poses_it_computed(example, tmp_path, monkeypatch, when):
+    """Without a record the model run computed itself counted as "provided" and was reused for other images."""
+    images = tmp_path / "images"
+    shutil.copytree(example / "images", images)
+    ws = tmp_path / "ws"
+    real_poses = poses.main
+
+    def poses_then_interrupted(*args, **kwargs):
+        real_poses(*args, **kwargs)
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        if when == "in-the-splat":
+            m.setattr(splat, "main", _interrupted)
+        else:
+            m.setattr(poses, "main", poses_then_interrupted)
+        first = _run(images, ws, "--geometry", "sfm")
+    assert first.exit_code == 130, first.output
+    if when == "in-the-splat":
+        assert _stages(ws) == [("poses", "computed")]
+        _bump_mtime(images / "0003.png")
+        changed = _run(images, ws, "--geometry", "sfm")
+        assert changed.exit_code == 4, changed.output
+        assert str(ws / "sparse" / "0") in _error(changed) and "changed: images" in _error(changed)
+    else:  # the model is complete, but whether its record would have matched is unknown
+        assert _stages(ws) == [("poses", "unfinished")]
+        again = _run(images, ws, "--geometry", "sfm")
+        assert again.exit_code == 4, again.output
+        assert str(ws / "sparse" / "0") in _error(again) and "an earlier run failed after writing it" in _error(again)
+
+
+def test_a_splat_survives_a_failure_of_a_later_stage(example, tmp_path, monkeypatch):
+    ws = _with_model(example, tmp_path / "ws")
+    with monkeypatch.context() as m:
+        m.setattr(render, "main", _interrupted)
+        first = _run(example / "images", ws)
+    assert first.exit_code == 130, first.output
+    again = _run(example / "images", ws)
+    assert again.exit_code == 0, again.output
+    assert _stages(ws) == [("poses", "provided"), ("splat", "reused"), ("render", "computed")]
+
+
+def test_the_same_paths_spelled_another_way_are_the_same_inputs(example, tmp_path, monkeypatch):
+    ws = _with_model(example, tmp_path / "ws")
+    assert _run(example / "images", ws).exit_code == 0
+    monkeypatch.chdir(tmp_path)
+    again = _run(os.path.relpath(example / "images", tmp_path), "ws")
+    assert again.exit_code == 0, again.output
+    assert _stages(ws) == [("poses", "provided"), ("splat", "reused"), ("render", "reused")]
+
+
+def test_a_copied_workspace_matches_its_own_outputs_and_still_sees_changed_images(example, tmp_path):
+    images = tmp_path / "images"
+    shutil.copytree(example / "images", images)
+    ws, copy = tmp_path / "ws", tmp_path / "copy"
+    assert _run(images, ws, "--geometry", "sfm").exit_code == 0
+    shutil.copytree(ws, copy, symlinks=True)  # as `cp -a`: modification times kept
+    again = _run(images, copy, "--geometry", "sfm")
+    assert again.exit_code == 0, again.output
+    assert _stages(copy) == [("poses", "reused"), ("splat", "reused"), ("render", "reused")]
+    _bump_mtime(images / "0003.png")  # the copy's model is run's own, not "provided": its images are compared
+    changed = _run(images, copy, "--geometry", "sfm")
+    assert changed.exit_code == 4 and "changed: images" in _error(changed)
+
+
+def test_a_missing_upstream_output_is_refused_before_any_work(example, tmp_path):
+    ws = _with_model(example, tmp_path / "ws")
+    assert _run(example / "images", ws).exit_code == 0
+    (ws / "scene.ply").unlink()
+    refused = _run(example / "images", ws)
+    assert refused.exit_code == 4, refused.output
+    error = _error(refused)
+    assert str(ws / "scene.ply") in error and str(ws / "renders") in error and "--overwrite" in error
+    assert not (ws / "scene.ply").exists()  # the splat was not recomputed only to be refused at render
+    redone = _run(example / "images", ws, "--overwrite")
+    assert redone.exit_code == 0, redone.output
+    assert _stages(ws) == [("poses", "provided"), ("splat", "computed"), ("render", "computed")]
+
+
+@pytest.mark.parametrize("folder", ["renders", "heldout"])
+def test_run_refuses_an_image_folder_inside_a_stage_output(example, tmp_path, folder):
+    """`run WS/renders -o WS --overwrite` replaced the very folder it read; heldout/ is not written without
+    --holdout, but an earlier run's scores there are removed."""
+    ws = _with_model(example, tmp_path / "ws")
+    assert _run(example / "images", ws, "--holdout", "8").exit_code == 0
+    before = {p: p.read_bytes() for p in (ws / folder).iterdir()}
+    result = _run(ws / folder, ws, "--overwrite")
+    assert result.exit_code == 2, result.output
+    assert _error(result).startswith(f"2xplat: error: {ws / folder}:")
+    assert {p: p.read_bytes() for p in (ws / folder).iterdir()} == before
+
+
+def test_run_looks_for_cuda_before_the_first_stage(example, tmp_path, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    result = _run(example / "images", tmp_path / "ws", "--geometry", "sfm", "--device", "cuda")
+    assert result.exit_code == 2, result.output
+    assert "--device cuda: no CUDA device" in _error(result)
+    assert not (tmp_path / "ws").exists()  # SfM did not run first
+
+
+def test_a_run_without_held_out_views_removes_only_the_scores_an_earlier_run_made(example, tmp_path):
+    ws = _with_model(example, tmp_path / "ws")
+    assert _run(example / "images", ws, "--holdout", "8").exit_code == 0
+    (ws / "heldout" / "notes.txt").write_text("mine\n")
+    result = _run(example / "images", ws, "--holdout", "0", "--overwrite", quiet=False)
+    assert result.exit_code == 0, result.output
+    assert not (ws / "metrics.json").exists()
+    assert sorted(p.name for p in (ws / "heldout").iterdir()) == ["notes.txt"]
+    removed = [line for line in result.output.splitlines() if "eval: removed" in line]
+    assert len(removed) == 1 and "kept 1 file(s)" in removed[0], result.output
+    record = json.loads((ws / "run.json").read_text())
+    assert "eval" not in [s["stage"] for s in record["stages"] + record.get("earlier", [])]
+    # scores run.json does not record as run's own are left alone
+    (ws / "metrics.json").write_text("{}\n")
+    again = _run(example / "images", ws, "--holdout", "0")
+    assert again.exit_code == 0, again.output
+    assert (ws / "metrics.json").read_text() == "{}\n"
+
+
+@pytest.mark.parametrize("corrupt", ["inputs-a-list", "result-a-string", "status-a-number"])
+def test_a_malformed_record_counts_as_none(example, tmp_path, corrupt):
+    ws = _with_model(example, tmp_path / "ws")
+    assert _run(example / "images", ws).exit_code == 0
+    record = json.loads((ws / "run.json").read_text())
+    key, value = {"inputs-a-list": ("inputs", [1]), "result-a-string": ("result", "x"),
+                  "status-a-number": ("status", 5)}[corrupt]
+    for stage in record["stages"]:
+        stage[key] = value
+    (ws / "run.json").write_text(json.dumps(record))
+    result = _run(example / "images", ws)
+    assert result.exit_code == 4, result.output
+    assert str(ws / "scene.ply") in _error(result) and "no record of how it was made" in _error(result)
+
+
+@pytest.mark.parametrize("args, code, message", [
+    (["--geometry", "x"], 2, "--geometry x: expected one of auto, da3, sfm"),
+    (["--appearance", "x"], 2, "--appearance x: expected one of"),
+    (["--geometry", "da3"], 5, ("pass --geometry-checkpoint PATH|HUB_ID or set $TWOXPLAT_DA3_CHECKPOINT "
+                                "(or use --geometry sfm)")),
+])
+def test_errors_of_the_stage_checks_name_runs_options(example, tmp_path, monkeypatch, args, code, message):
+    monkeypatch.delenv("TWOXPLAT_DA3_CHECKPOINT", raising=False)
+    result = _run(example / "images", tmp_path / "ws", *args)
+    assert result.exit_code == code, result.output
+    assert message in _error(result) and "--expert" not in _error(result)
+    assert not (tmp_path / "ws").exists()
+
+
+def test_refine_without_holdout_is_a_usage_error(example, tmp_path):
+    result = _run(example / "images", tmp_path / "ws", "--refine")
+    assert result.exit_code == 2, result.output
+    assert "--refine" in _error(result) and "--holdout" in _error(result)
+    assert not (tmp_path / "ws").exists()
+
+
+def test_a_provided_model_is_recorded_by_its_own_files_only(example, tmp_path):
+    ws = _with_model(example, tmp_path / "ws")
+    assert _run(example / "images", ws).exit_code == 0
+    row = json.loads((ws / "run.json").read_text())["stages"][0]
+    assert row["stage"] == "poses" and row["status"] == "provided" and "inputs" not in row
+    files = sorted(p.name for p in (ws / "sparse" / "0").iterdir())
+    assert [path for path, _, _ in row["result"]] == [f"sparse/0/{name}" for name in files]

@@ -28,7 +28,8 @@ def register(app: typer.Typer) -> None:
             help="Hold every N-th image (0, N, 2N, ...) out of the splat and score it in metrics.json (0: none; "
                  "else N >= 2).")] = 0,
         refine: Annotated[bool, typer.Option(
-            "--refine", help="Align the held-out cameras to their images (EPA) before scoring them. (default: off)")] = False,
+            "--refine", help="Align the held-out cameras to their images (EPA) before scoring them; needs --holdout. "
+                       "(default: off)")] = False,
         budget_s: Annotated[Optional[float], typer.Option(
             "--budget-s", callback=check_range(0, lo_open=True),
             help="Classical splat: optional wall-clock cap of the optimisation, seconds (> 0); the step schedule "

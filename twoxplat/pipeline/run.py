@@ -4,32 +4,47 @@ Workspace ``WS/``: ``sparse/0`` (cameras), ``2xplat.json`` (the poses record), `
 camera), ``refined/`` (with ``refine``), ``heldout/`` + ``metrics.json`` (with ``holdout``), ``run.json`` (this
 summary). Only these names are written; other files in the workspace (e.g. ``WS/images``) are left alone.
 
-A stage is reused when its output exists and ``run.json`` recorded it from the same inputs (the files' names, sizes
-and modification times) and options; a stage whose inputs changed is recomputed with ``overwrite`` and refused
-(exit 4) without (``overwrite`` recomputes only such stages; up-to-date ones are still reused). A COLMAP model put in ``sparse/0`` by hand is used as given ("provided"), so any stage's poses
-can be replaced, e.g. by a COLMAP reconstruction. All options and weights are checked before the first stage.
+A stage is reused when its output exists and ``run.json`` recorded it from the same inputs (the files' resolved
+paths, sizes and modification times; the workspace's own files relative to it, so a copied workspace still matches)
+and options; a stage whose inputs changed is recomputed with ``overwrite`` and refused (exit 4) without
+(``overwrite`` recomputes only such stages; up-to-date ones are still reused). ``run.json`` is rewritten after every
+stage that changes an output, so a failed or interrupted run leaves a true record. A COLMAP model put in
+``sparse/0`` by hand is used as given ("provided"), so any stage's poses can be replaced, e.g. by a COLMAP
+reconstruction. All options, weights, the device and every output are checked before the first stage.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import re
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
-from pathlib import Path
-from typing import Any, Callable
+from pathlib import Path, PurePosixPath
+from typing import Any
 
 from rich.table import Table
 
 from twoxplat import console
-from twoxplat.errors import OutputExistsError, UsageError, bad_input
+from twoxplat.errors import OutputExistsError, TwoxplatError, UsageError, bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import has_model, read_cameras
 from twoxplat.io.images import list_images
 from twoxplat.io.layout import model_file
 from twoxplat.pipeline import evaluate, poses, refine, render, splat
+from twoxplat.runtime import check_device_name, resolve_device
 
 RECORD = "run.json"
+#: Each stage's outputs, relative to the workspace, in the order the stages run.
+OUTPUTS = {"poses": ("sparse/0",), "splat": ("scene.ply",), "refine": ("refined",), "render": ("renders",),
+           "eval": ("metrics.json", "heldout")}
+#: The stages whose outputs each stage reads.
+USES = {"splat": ("poses",), "refine": ("poses", "splat"), "render": ("poses", "splat"),
+        "eval": ("poses", "splat", "refine")}
+#: ``unfinished``: a run wrote it and then failed or was interrupted, so what is there is of unknown origin.
+STATUSES = ("computed", "reused", "provided", "unfinished")
 
 
 @dataclass
@@ -39,7 +54,7 @@ class RunConfig:
     appearance: str = "auto"  #: splat expert: auto | mvp | classical
     appearance_checkpoint: str | None = None
     holdout: int = 0  #: every N-th image (0, N, 2N, ...) is held out of the splat and scored (0: use all; N >= 2)
-    refine: bool = False  #: align the held-out cameras to their images (EPA) before scoring them
+    refine: bool = False  #: align the held-out cameras to their images (EPA) before scoring them (needs holdout)
     budget_s: float | None = None  #: classical splat: optional wall-clock cap of the optimisation, seconds
     iterations: int | None = None  #: classical splat: optimisation steps (None: the expert's schedule)
     resolution: int | None = None  #: splat working resolution (None: the appearance expert's default)
@@ -54,14 +69,17 @@ def held_out(names: list[str], every: int) -> list[str]:
     return names[::every] if every > 0 else []
 
 
-def fingerprint(*paths: Path) -> list[list]:
-    """``[relative path, size, mtime_ns]`` of every file at or below ``paths`` (sorted): what a stage read."""
+def fingerprint(*paths: Path, base: Path | None = None) -> list[list]:
+    """``[path, size, mtime_ns]`` of every file at or below ``paths`` (sorted): what a stage read or wrote. Paths are
+    relative to ``base`` (the workspace, for its own files: a moved workspace still matches them) or else resolved
+    (the same file spelled another way is the same input)."""
     out = []
     for path in paths:
         files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
         for f in files:
             st = f.stat()
-            out.append([str(f), st.st_size, st.st_mtime_ns])
+            out.append([f.relative_to(base).as_posix() if base is not None else os.path.realpath(f),
+                        st.st_size, st.st_mtime_ns])
     return out
 
 
@@ -70,54 +88,166 @@ def _weights(checkpoint: str | None) -> list[list]:
     return fingerprint(Path(checkpoint)) if checkpoint and Path(checkpoint).exists() else []
 
 
+def _options(config: Any) -> dict[str, Any]:
+    """A stage's options as recorded: a local checkpoint by its resolved path, like every other input."""
+    options = asdict(config)
+    if options.get("checkpoint") and Path(options["checkpoint"]).exists():
+        options["checkpoint"] = os.path.realpath(options["checkpoint"])
+    return options
+
+
 def _normalise(value: Any) -> Any:
     """The JSON form (tuples as lists), so a record read back compares equal to a fresh one."""
     return json.loads(json.dumps(value, default=str))
 
 
+def _exists(workspace: Path, stage: str) -> bool:
+    """Whether ``stage``'s output is there (a model folder needs its model files; eval needs both its outputs)."""
+    if stage == "poses":
+        return has_model(workspace / "sparse" / "0")
+    if stage == "refine":
+        return has_model(workspace / "refined" / "sparse" / "0")
+    return all((workspace / out).exists() for out in OUTPUTS[stage])
+
+
+def _is_fingerprint(value: Any, stage: str) -> bool:
+    """A list of ``[path, size, mtime_ns]`` whose paths lie in ``stage``'s outputs (no hand-edited path leads
+    elsewhere: the record decides what run may remove)."""
+    def inside(path: str) -> bool:
+        parts = PurePosixPath(path).parts
+        return not PurePosixPath(path).is_absolute() and ".." not in parts and any(
+            parts[:len(PurePosixPath(out).parts)] == PurePosixPath(out).parts for out in OUTPUTS[stage])
+
+    return isinstance(value, list) and all(
+        isinstance(e, list) and len(e) == 3 and isinstance(e[0], str) and inside(e[0])
+        and all(type(n) is int for n in e[1:]) for e in value)
+
+
+def _valid(record: Any) -> bool:
+    """A stage record as run writes it; anything else (e.g. hand-edited with other types) counts as none."""
+    if not isinstance(record, dict) or record.get("stage") not in OUTPUTS or record.get("status") not in STATUSES:
+        return False
+    stage, status = record["stage"], record["status"]
+    if not _is_fingerprint(record.get("result"), stage):
+        return False
+    if status == "provided":  # only a model can be put there by hand; it has no inputs
+        return stage == "poses"
+    return isinstance(record.get("inputs"), dict)
+
+
 def _read_records(workspace: Path) -> dict[str, dict]:
+    """The stage records of ``run.json``: this run's (``stages``) and the earlier ones it kept (``earlier``)."""
     try:
-        stages = json.loads((workspace / RECORD).read_text())["stages"]
-        return {s["stage"]: s for s in stages if isinstance(s, dict) and "inputs" in s}
-    except (OSError, ValueError, KeyError, TypeError):
+        record = json.loads((workspace / RECORD).read_text())
+    except (OSError, ValueError):
         return {}
+    rows = [r for key in ("stages", "earlier") if isinstance(record, dict) and isinstance(record.get(key), list)
+            for r in record[key]]
+    return {r["stage"]: r for r in rows if _valid(r)}
+
+
+@contextlib.contextmanager
+def _named_as_in_run(names: dict[str, str]) -> Iterator[None]:
+    """Re-raise a stage's error with its option names as ``run`` spells them (``--expert`` -> ``--geometry``)."""
+    try:
+        yield
+    except TwoxplatError as exc:
+        message = str(exc)
+        for old, new in names.items():
+            message = re.sub(rf"(?<![\w-]){old}(?![\w-])", new, message)
+        raise type(exc)(message) from None
 
 
 class _Stages:
-    """Runs or reuses each stage and keeps what ``run.json`` records about it."""
+    """Runs or reuses each stage and keeps ``run.json`` true to the disk: written after every stage that changes
+    an output (a reused or provided one changes nothing, and the record there already implies it), with what this
+    run did so far and the earlier records of the stages it has not (yet) touched, whose outputs are still theirs."""
 
-    def __init__(self, workspace: Path, overwrite: bool) -> None:
-        self.previous = _read_records(workspace)
+    def __init__(self, workspace: Path, overwrite: bool, summary: dict[str, Any]) -> None:
+        self.workspace = workspace
+        self.earlier = _read_records(workspace)
         self.overwrite = overwrite
+        self.summary = summary
         self.rows: list[dict[str, Any]] = []
 
-    def __call__(self, name: str, outputs: list[Path], exists: bool, inputs: dict, fn: Callable[[], Any],
-                 provided: bool = False) -> None:
+    def record(self) -> dict[str, Any]:
+        done = {r["stage"] for r in self.rows}
+        earlier = [self.earlier[s] for s in OUTPUTS if s in self.earlier and s not in done
+                   and any((self.workspace / out).exists() for out in OUTPUTS[s])]
+        return {**self.summary, "stages": self.rows, **({"earlier": earlier} if earlier else {})}
+
+    def write(self) -> None:
+        with atomic_path(self.workspace / RECORD, overwrite=True) as tmp:
+            tmp.write_text(json.dumps(self.record(), indent=2) + "\n")
+
+    def _result(self, name: str) -> list[list]:
+        return _normalise(fingerprint(*(self.workspace / out for out in OUTPUTS[name]), base=self.workspace))
+
+    def __call__(self, name: str, inputs: dict, fn: Callable[[], Any], provided: bool = False) -> None:
         inputs = _normalise(inputs)
-        row = {"stage": name, "output": str(outputs[0]), "inputs": inputs}
-        if exists:
-            before = self.previous.get(name)
-            result = _normalise(fingerprint(*outputs))
+        output = OUTPUTS[name][0]
+        shown = self.workspace / output
+        if _exists(self.workspace, name):
+            before = self.earlier.get(name)
+            status = before["status"] if before else None
+            result = self._result(name)
             same_output = before is not None and before.get("result") == result
-            if same_output and before["inputs"] == inputs and before.get("status") != "provided":
-                console.log(f"{name}: {outputs[0]} is up to date, reused")
-                self.rows.append({**row, "result": result, "status": "reused", "seconds": 0.0})
+            if provided and (before is None or status == "provided" or not same_output):
+                # put there by hand (or replaced since): used as given, and identified by its own files only
+                console.log(f"{name}: using the model in {shown} as given")
+                self.rows.append({"stage": name, "output": output, "result": result, "status": "provided",
+                                  "seconds": 0.0})
                 return
-            by_hand = before is None or before.get("status") == "provided" or not same_output
-            if provided and by_hand:  # put there by hand (or replaced since): used as given
-                console.log(f"{name}: using the model in {outputs[0]} as given")
-                self.rows.append({**row, "result": result, "status": "provided", "seconds": 0.0})
+            if same_output and status != "unfinished" and before["inputs"] == inputs:
+                console.log(f"{name}: {shown} is up to date, reused")
+                self.rows.append({"stage": name, "output": output, "inputs": inputs, "result": result,
+                                  "status": "reused", "seconds": 0.0})
                 return
             why = ("no record of how it was made" if before is None else
+                   "an earlier run failed after writing it" if status == "unfinished" else
                    _changed(before["inputs"], inputs) if same_output else "changed since it was made")
             if not self.overwrite:
-                raise OutputExistsError(f"{outputs[0]}: exists but was not made from the current inputs and "
+                raise OutputExistsError(f"{shown}: exists but was not made from the current inputs and "
                                         f"options ({why}); pass --overwrite to recompute it")
-            console.log(f"{name}: recomputing {outputs[0]} ({why})")
+            console.log(f"{name}: recomputing {shown} ({why})")
+        row = {"stage": name, "output": output, "inputs": inputs}
+        old = self._result(name)
         start = time.perf_counter()
-        fn()
-        self.rows.append({**row, "result": _normalise(fingerprint(*outputs)), "status": "computed",
+        try:
+            fn()
+        except BaseException:
+            if self._result(name) != old:  # it wrote its output (atomically) and then failed
+                self.rows.append({**row, "result": self._result(name), "status": "unfinished"})
+                self.write()
+            raise
+        self.rows.append({**row, "result": self._result(name), "status": "computed",
                           "seconds": round(time.perf_counter() - start, 3)})
+        self.write()
+
+    def remove_earlier(self, name: str) -> None:
+        """Remove the outputs an earlier run made for ``name`` (this run does not make them, so they would describe
+        something else): only the files its record lists and unchanged since; any other file stays."""
+        before = self.earlier.get(name)
+        if before is None:  # only what run recorded as its own goes (this stage is never "provided")
+            return
+        removed = 0
+        for rel, size, mtime_ns in before["result"]:
+            path = self.workspace / rel
+            if not path.is_file() or os.path.realpath(path) != os.path.join(os.path.realpath(self.workspace), rel):
+                continue  # gone, or reached through a link: not the file run wrote there
+            if (path.stat().st_size, path.stat().st_mtime_ns) == (size, mtime_ns):
+                path.unlink()
+                removed += 1
+        outputs = [self.workspace / out for out in OUTPUTS[name]]
+        for folder in outputs:
+            if folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
+                folder.rmdir()
+        del self.earlier[name]
+        kept = len(fingerprint(*(p for p in outputs if p.exists())))
+        if removed:
+            console.log(f"{name}: removed {removed} file(s) of an earlier run's "
+                        f"{' and '.join(OUTPUTS[name])} (this run scores no held-out view)"
+                        + (f"; kept {kept} file(s) it did not write or that changed since" if kept else ""))
 
 
 def _changed(before: dict, now: dict) -> str:
@@ -127,42 +257,80 @@ def _changed(before: dict, now: dict) -> str:
 
 def _check(images: Path, workspace: Path, config: RunConfig) -> tuple[list[str], poses.PosesConfig,
                                                                        splat.SplatConfig]:
-    """Everything that can be checked before the first stage: folders, options, experts and their weights."""
+    """Everything that can be checked before the first stage: folders, options, experts and their weights, the
+    device, and every output."""
     names = list_images(images)
     if os.path.realpath(workspace) == os.path.realpath(images):
         raise UsageError(f"-o {workspace}: the workspace cannot be the image folder itself (use e.g. its parent)")
     if config.holdout == 1 or config.holdout < 0:
         raise UsageError(f"--holdout {config.holdout}: expected 0 (none) or N >= 2 (every N-th image)")
+    if config.refine and not config.holdout:
+        raise UsageError("--refine aligns the held-out cameras before scoring them: it needs --holdout N (N >= 2)")
     if config.holdout and len(names) - len(held_out(names, config.holdout)) < 2:
         raise UsageError(f"--holdout {config.holdout}: {len(names)} images leave fewer than 2 for the splat")
-    _check_outputs(workspace, names, config)
+    _check_outputs(workspace, images, names, config)
     common = {"seed": config.seed, "device": config.device, "overwrite": True}
     poses_config = poses.PosesConfig(expert=config.geometry, checkpoint=config.geometry_checkpoint,
                                      precision=config.precision, **common)
-    poses.validate(poses_config)
-    poses_config.expert, poses_config.checkpoint = poses.choose_expert(poses_config)
+    with _named_as_in_run({"--expert": "--geometry", "--checkpoint": "--geometry-checkpoint"}):
+        poses.validate(poses_config)
+        poses_config.expert, poses_config.checkpoint = poses.choose_expert(poses_config)
     schedule = {k: v for k, v in (("iterations", config.iterations), ("budget_s", config.budget_s)) if v is not None}
     splat_config = splat.SplatConfig(expert=config.appearance, checkpoint=config.appearance_checkpoint,
                                      resolution=config.resolution, precision=config.precision, **schedule, **common)
-    splat.validate(splat_config)
-    splat_config.expert, splat_config.checkpoint = splat.resolve_expert(splat_config)
+    with _named_as_in_run({"--expert": "--appearance", "--checkpoint": "--appearance-checkpoint"}):
+        splat.validate(splat_config)
+        splat_config.expert, splat_config.checkpoint = splat.resolve_expert(splat_config)
+    check_device_name(config.device)
+    if config.device.startswith("cuda"):
+        resolve_device(config.device)  # looks for CUDA now, not after SfM has written sparse/0
+    if not config.overwrite:
+        _check_order(workspace, config)
     return names, poses_config, splat_config
 
 
-def _check_outputs(workspace: Path, names: list[str], config: RunConfig) -> None:
-    """Every output a stage will write is of the right kind, writable, and holds nothing 2xplat did not write; an
-    output made from other inputs is dealt with when its stage comes (reused, refused or recomputed)."""
+def _check_outputs(workspace: Path, images: Path, names: list[str], config: RunConfig) -> None:
+    """Every output a stage will write is of the right kind, writable, holds nothing 2xplat did not write, and is not
+    the image folder nor holds it; an output made from other inputs is dealt with when its stage comes (reused,
+    refused or recomputed)."""
     model_dir = workspace / "sparse" / "0"
-    if not has_model(model_dir):  # a model there is used as given: only an absent one is written
-        check_writable(model_dir, True, is_dir=True, owned=model_file)
-    check_writable(workspace / "scene.ply", True)
-    check_writable(workspace / "renders", True, is_dir=True, owned=render.owned(names))
+    unchecked = []  # outputs this run leaves alone, or may only remove: the images must not lie there either
+    if has_model(model_dir):  # a model there is used as given: only an absent one is written
+        unchecked.append(model_dir)
+    else:
+        check_writable(model_dir, True, is_dir=True, inputs=[images], owned=model_file)
+    check_writable(workspace / "scene.ply", True, inputs=[images])
+    check_writable(workspace / "renders", True, is_dir=True, inputs=[images], owned=render.owned(names))
     if config.holdout:
-        check_writable(workspace / "heldout", True, is_dir=True, owned=render.owned(names))
-        check_writable(workspace / "metrics.json", True)
-        if config.refine:
-            check_writable(workspace / "refined", True, is_dir=True, owned=refine.owned)
-    check_writable(workspace / RECORD, True)
+        check_writable(workspace / "heldout", True, is_dir=True, inputs=[images], owned=render.owned(names))
+        check_writable(workspace / "metrics.json", True, inputs=[images])
+    else:
+        unchecked += [workspace / "heldout", workspace / "metrics.json"]
+    if config.refine:
+        check_writable(workspace / "refined", True, is_dir=True, inputs=[images], owned=refine.owned)
+    else:
+        unchecked.append(workspace / "refined")
+    check_writable(workspace / RECORD, True, inputs=[images])
+    real = Path(os.path.realpath(images))
+    for output in unchecked:
+        if real == Path(os.path.realpath(output)) or Path(os.path.realpath(output)) in real.parents:
+            raise UsageError(f"{output}: a stage output of the workspace cannot be or hold the image folder "
+                             f"{images}; move the images elsewhere")
+
+
+def _check_order(workspace: Path, config: RunConfig) -> None:
+    """A missing output is made anew, and then every existing output made from it is refused: say so before any
+    work (a predictable refusal after a long stage wastes it)."""
+    chain = ["poses", "splat", *(["refine"] if config.refine else []), "render", *(["eval"] if config.holdout else [])]
+    for i, upstream in enumerate(chain):
+        if _exists(workspace, upstream):
+            continue
+        for downstream in chain[i + 1:]:
+            if upstream in USES[downstream] and _exists(workspace, downstream):
+                raise OutputExistsError(
+                    f"{workspace / OUTPUTS[upstream][0]} is missing and will be made anew, so "
+                    f"{workspace / OUTPUTS[downstream][0]} (which exists) would no longer match it; pass --overwrite "
+                    "to recompute both")
 
 
 def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict[str, Any]:
@@ -172,13 +340,16 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
     if not images.is_dir():
         raise bad_input(images, "image folder not found")
     names, poses_config, splat_config = _check(images, workspace, config)
-    stages = _Stages(workspace, config.overwrite)
+    summary: dict[str, Any] = {"workspace": str(workspace), "images": len(names)}
+    stages = _Stages(workspace, config.overwrite, summary)
     model_dir, ply = workspace / "sparse" / "0", workspace / "scene.ply"
     options = {"seed": config.seed, "device": config.device}
 
-    stages("poses", [model_dir], has_model(model_dir),
-           {"images": fingerprint(*(images / n for n in names)), "weights": _weights(poses_config.checkpoint),
-            "options": asdict(poses_config)},
+    def own(*paths: Path) -> list[list]:
+        return fingerprint(*paths, base=workspace)
+
+    stages("poses", {"images": fingerprint(*(images / n for n in names)), "weights": _weights(poses_config.checkpoint),
+                     "options": _options(poses_config)},
            lambda: poses.main(images, workspace, poses_config), provided=True)
     registered = read_cameras(model_dir).names
     wanted = held_out(names, config.holdout)
@@ -192,31 +363,27 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
     if len(context) < 2:
         raise bad_input(model_dir, f"only {len(context)} registered view(s) left for the splat after holding out "
                         f"{len(test)}")
+    summary.update(registered=len(registered), context_views=len(context), held_out=test)
     splat_config.views = ",".join(context)
-    stages("splat", [ply], ply.exists(),
-           {"model": fingerprint(model_dir), "images": fingerprint(*(images / n for n in context)),
-            "weights": _weights(splat_config.checkpoint), "options": asdict(splat_config)},
+    stages("splat", {"model": own(model_dir), "images": fingerprint(*(images / n for n in context)),
+                     "weights": _weights(splat_config.checkpoint), "options": _options(splat_config)},
            lambda: splat.main(images, model_dir, ply, splat_config))
 
     scored_model = model_dir
     if test and config.refine:
         refined = workspace / "refined"
-        stages("refine", [refined], has_model(refined / "sparse" / "0"),
-               {"ply": fingerprint(ply), "model": fingerprint(model_dir), "targets": test, "options": options},
+        stages("refine", {"ply": own(ply), "model": own(model_dir), "targets": test, "options": options},
                lambda: refine.main(ply, model_dir, images, refined, refine.RefineConfig(
                    targets=test, seed=config.seed, device=config.device, overwrite=True)))
         scored_model = refined / "sparse" / "0"
     renders = workspace / "renders"
-    stages("render", [renders], renders.exists(), {"ply": fingerprint(ply), "model": fingerprint(model_dir)},
+    stages("render", {"ply": own(ply), "model": own(model_dir)},
            lambda: render.main(ply, model_dir, renders, render.RenderConfig(device=config.device, overwrite=True)))
 
-    summary: dict[str, Any] = {"workspace": str(workspace), "images": len(names), "registered": len(registered),
-                               "context_views": len(context), "held_out": test}
     if test:
         scored, metrics_path = workspace / "heldout", workspace / "metrics.json"
-        stages("eval", [metrics_path, scored], metrics_path.exists() and scored.exists(),
-               {"ply": fingerprint(ply), "model": fingerprint(scored_model),
-                "images": fingerprint(*(images / n for n in test)), "options": options},
+        stages("eval", {"ply": own(ply), "model": own(scored_model),
+                        "images": fingerprint(*(images / n for n in test)), "options": options},
                lambda: (
                    render.main(ply, scored_model, scored, render.RenderConfig(names=test, device=config.device,
                                                                              overwrite=True)),
@@ -224,15 +391,15 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
                        device=config.device, overwrite=True, seed=config.seed))))
         image_metrics = json.loads(metrics_path.read_text())["images"]["summary"]
         summary["metrics"] = {k: v["mean"] for k, v in image_metrics.items()}
-    summary["stages"] = stages.rows
-    with atomic_path(workspace / RECORD, overwrite=True) as tmp:
-        tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    _print_summary(stages.rows, summary)
-    return summary
+    else:  # the earlier scores are of another splat, or of views this run trains on
+        stages.remove_earlier("eval")
+    stages.write()
+    _print_summary(workspace, stages.rows, summary)
+    return stages.record()
 
 
-def _print_summary(rows: list[dict[str, Any]], summary: dict[str, Any]) -> None:
-    cells = [(r["stage"], r["status"], f"{r['seconds']:.1f}", r["output"]) for r in rows]
+def _print_summary(workspace: Path, rows: list[dict[str, Any]], summary: dict[str, Any]) -> None:
+    cells = [(r["stage"], r["status"], f"{r['seconds']:.1f}", str(workspace / r["output"])) for r in rows]
     if console.is_interactive() and not console.is_quiet():
         table = Table(title="2xplat run")
         for column in ("stage", "status", "seconds", "output"):
