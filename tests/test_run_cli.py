@@ -316,3 +316,14 @@ def test_a_provided_model_is_recorded_by_its_own_files_only(example, tmp_path):
     assert row["stage"] == "poses" and row["status"] == "provided" and "inputs" not in row
     files = sorted(p.name for p in (ws / "sparse" / "0").iterdir())
     assert [path for path, _, _ in row["result"]] == [f"sparse/0/{name}" for name in files]
+
+
+def test_run_refine_refuses_a_foreign_file_in_refined_before_the_first_stage(example, tmp_path):
+    ws = tmp_path / "ws"
+    (ws / "refined" / "renders").mkdir(parents=True)
+    (ws / "refined" / "renders" / "thesis.txt").write_text("mine")
+    result = runner.invoke(app, ["run", str(example / "images"), "-o", str(ws), "--holdout", "8", "--refine",
+                                 "--iterations", "2", "-q"])
+    assert result.exit_code == 4 and "renders/thesis.txt" in result.output, result.output
+    assert sorted(p.name for p in ws.iterdir()) == ["refined"]  # nothing computed
+    assert (ws / "refined" / "renders" / "thesis.txt").read_text() == "mine"

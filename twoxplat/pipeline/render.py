@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Callable
 
 import numpy as np
 import torch
@@ -34,14 +33,6 @@ class RenderConfig:
 def output_name(image_name: str, suffix: str = ".png") -> str:
     """``sub/IMG_01.JPG`` -> ``sub/IMG_01.png``: renders keep the image's relative path and stem."""
     return str(PurePosixPath(image_name).with_suffix(suffix))
-
-
-def owned(names: list[str]) -> Callable[[str], bool]:
-    """Whether a file in an existing output folder is one that rendering the cameras ``names`` writes."""
-    ours = set()
-    for n in names:
-        ours |= {output_name(n), f"depth/{output_name(n, '.exr')}", f"alpha/{output_name(n)}"}
-    return ours.__contains__
 
 
 def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = None) -> dict:

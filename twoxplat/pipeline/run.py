@@ -300,14 +300,15 @@ def _check_outputs(workspace: Path, images: Path, names: list[str], config: RunC
     else:
         check_writable(model_dir, True, is_dir=True, inputs=[images], owned=model_file)
     check_writable(workspace / "scene.ply", True, inputs=[images])
-    check_writable(workspace / "renders", True, is_dir=True, inputs=[images], owned=render.owned(names))
+    check_writable(workspace / "renders", True, is_dir=True, inputs=[images])  # renders trust their manifest only
     if config.holdout:
-        check_writable(workspace / "heldout", True, is_dir=True, inputs=[images], owned=render.owned(names))
+        check_writable(workspace / "heldout", True, is_dir=True, inputs=[images])
         check_writable(workspace / "metrics.json", True, inputs=[images])
     else:
         unchecked += [workspace / "heldout", workspace / "metrics.json"]
     if config.refine:
-        check_writable(workspace / "refined", True, is_dir=True, inputs=[images], owned=refine.owned)
+        check_writable(workspace / "refined", True, is_dir=True, inputs=[images],
+                       owned=refine.owned(held_out(names, config.holdout)))
     else:
         unchecked.append(workspace / "refined")
     check_writable(workspace / RECORD, True, inputs=[images])
