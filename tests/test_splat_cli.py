@@ -52,7 +52,7 @@ def test_help_shows_every_option_with_defaults():
     text = " ".join(result.output.replace("│", " ").split())
     assert "default: (no cap)" in text and f"default: (the expert's schedule, {CLASSICAL_STEPS})" in text
     assert f"a fixed schedule of {CLASSICAL_STEPS} optimisation steps" in text
-    for stated in ("x>=16", "0 <= p < 1", "x>=1", "x>=0", "(> 0;", "0 < s <= 1", "N >= 2", "auto | fp32 | bf16"):
+    for stated in ("16<=x<=16384", "0 <= p < 1", "x>=1", "x>=0", "(> 0;", "0 < s <= 1", "N >= 2", "auto | fp32 | bf16"):
         assert stated in text, stated
 
 
