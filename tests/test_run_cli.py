@@ -205,12 +205,14 @@ def test_the_same_paths_spelled_another_way_are_the_same_inputs(example, tmp_pat
     assert _stages(ws) == [("poses", "provided"), ("splat", "reused"), ("render", "reused")]
 
 
-def test_a_copied_workspace_matches_its_own_outputs_and_still_sees_changed_images(example, tmp_path):
+@pytest.mark.parametrize("keep_times", [True, False], ids=["cp -a", "cp -r"])
+def test_a_copied_workspace_matches_its_own_outputs_and_still_sees_changed_images(example, tmp_path, keep_times):
     images = tmp_path / "images"
     shutil.copytree(example / "images", images)
     ws, copy = tmp_path / "ws", tmp_path / "copy"
     assert _run(images, ws, "--geometry", "sfm").exit_code == 0
-    shutil.copytree(ws, copy, symlinks=True)  # as `cp -a`: modification times kept
+    # `cp -a` keeps modification times, `cp -r` does not: the workspace's own files are known by their content
+    shutil.copytree(ws, copy, symlinks=True, copy_function=shutil.copy2 if keep_times else shutil.copyfile)
     again = _run(images, copy, "--geometry", "sfm")
     assert again.exit_code == 0, again.output
     assert _stages(copy) == [("poses", "reused"), ("splat", "reused"), ("render", "reused")]
@@ -230,7 +232,8 @@ def test_a_missing_upstream_output_is_refused_before_any_work(example, tmp_path)
     assert not (ws / "scene.ply").exists()  # the splat was not recomputed only to be refused at render
     redone = _run(example / "images", ws, "--overwrite")
     assert redone.exit_code == 0, redone.output
-    assert _stages(ws) == [("poses", "provided"), ("splat", "computed"), ("render", "computed")]
+    # the same seed gives the same .ply bytes, so the renders made from the deleted one still match it
+    assert _stages(ws) == [("poses", "provided"), ("splat", "computed"), ("render", "reused")]
 
 
 @pytest.mark.parametrize("folder", ["renders", "heldout"])

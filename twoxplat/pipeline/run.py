@@ -16,6 +16,7 @@ reconstruction. All options, weights, the device and every output are checked be
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import re
@@ -70,17 +71,31 @@ def held_out(names: list[str], every: int) -> list[str]:
 
 
 def fingerprint(*paths: Path, base: Path | None = None) -> list[list]:
-    """``[path, size, mtime_ns]`` of every file at or below ``paths`` (sorted): what a stage read or wrote. Paths are
-    relative to ``base`` (the workspace, for its own files: a moved workspace still matches them) or else resolved
-    (the same file spelled another way is the same input)."""
+    """What a stage read or wrote, for every file at or below ``paths`` (sorted).
+
+    Inputs (no ``base``): ``[resolved path, size, mtime_ns]`` (the same file spelled another way is the same input;
+    photos are not read twice to be hashed). The workspace's own files (``base``: the workspace): ``[path relative
+    to it, size, sha256]``, so a workspace moved or copied, with or without its times, still matches them, and a
+    file replaced by hand does not, whatever its time.
+    """
     out = []
     for path in paths:
         files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
         for f in files:
-            st = f.stat()
-            out.append([f.relative_to(base).as_posix() if base is not None else os.path.realpath(f),
-                        st.st_size, st.st_mtime_ns])
+            if base is None:
+                st = f.stat()
+                out.append([os.path.realpath(f), st.st_size, st.st_mtime_ns])
+            else:
+                out.append([f.relative_to(base).as_posix(), f.stat().st_size, _sha256(f)])
     return out
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def _weights(checkpoint: str | None) -> list[list]:
@@ -111,7 +126,7 @@ def _exists(workspace: Path, stage: str) -> bool:
 
 
 def _is_fingerprint(value: Any, stage: str) -> bool:
-    """A list of ``[path, size, mtime_ns]`` whose paths lie in ``stage``'s outputs (no hand-edited path leads
+    """A list of ``[path, size, sha256]`` whose paths lie in ``stage``'s outputs (no hand-edited path leads
     elsewhere: the record decides what run may remove)."""
     def inside(path: str) -> bool:
         parts = PurePosixPath(path).parts
@@ -120,7 +135,7 @@ def _is_fingerprint(value: Any, stage: str) -> bool:
 
     return isinstance(value, list) and all(
         isinstance(e, list) and len(e) == 3 and isinstance(e[0], str) and inside(e[0])
-        and all(type(n) is int for n in e[1:]) for e in value)
+        and type(e[1]) is int and isinstance(e[2], str) for e in value)
 
 
 def _valid(record: Any) -> bool:
@@ -231,11 +246,11 @@ class _Stages:
         if before is None:  # only what run recorded as its own goes (this stage is never "provided")
             return
         removed = 0
-        for rel, size, mtime_ns in before["result"]:
+        for rel, size, digest in before["result"]:
             path = self.workspace / rel
             if not path.is_file() or os.path.realpath(path) != os.path.join(os.path.realpath(self.workspace), rel):
                 continue  # gone, or reached through a link: not the file run wrote there
-            if (path.stat().st_size, path.stat().st_mtime_ns) == (size, mtime_ns):
+            if [rel, size, digest] == fingerprint(path, base=self.workspace)[0]:
                 path.unlink()
                 removed += 1
         outputs = [self.workspace / out for out in OUTPUTS[name]]
