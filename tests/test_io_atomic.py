@@ -97,3 +97,13 @@ def test_a_failed_write_leaves_nothing(tmp_path):
         tmp.write_bytes(b"half")
         raise RuntimeError("killed")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_one_commands_folder_is_not_anothers_to_replace(tmp_path):
+    """A manifest names the kind of output it belongs to: --overwrite of render does not replace a refine output."""
+    out = tmp_path / "out"
+    with atomic_path(out, is_dir=True, by="refined") as tmp:
+        (tmp / "2xplat.json").write_text("{}")
+    with pytest.raises(OutputExistsError, match="'2xplat.json'"):
+        check_writable(out, True, is_dir=True, by="renders")
+    check_writable(out, True, is_dir=True, by="refined")  # its own kind: replaceable

@@ -34,6 +34,7 @@ from torch import Tensor
 from twoxplat.cameras import Cameras, camera_centers, invert_se3, look_at_c2w, pixel_rays, scale_intrinsics
 from twoxplat.errors import UsageError
 from twoxplat.io.atomic import atomic_path, check_writable
+from twoxplat.io.layout import EXAMPLE
 from twoxplat.io.colmap import write_model
 
 F64 = torch.float64
@@ -648,7 +649,7 @@ def write_example(example: SyntheticExample, out_dir: str | Path, overwrite: boo
 
     Raises :class:`OutputExistsError` when ``out_dir`` exists and ``overwrite`` is false.
     """
-    with atomic_path(out_dir, overwrite=overwrite, is_dir=True) as tmp:
+    with atomic_path(out_dir, overwrite=overwrite, is_dir=True, by=EXAMPLE) as tmp:
         (tmp / "images").mkdir()
         for name, image in zip(example.cameras.names, example.images):
             Image.fromarray(image.numpy()).save(tmp / "images" / name, format="PNG")
@@ -673,7 +674,7 @@ def make_example(
     supersample: int = DEFAULT_SUPERSAMPLE,
 ) -> SyntheticExample:
     """Generate the example and write it to ``out_dir``; refuses an existing ``out_dir`` before rendering."""
-    check_writable(out_dir, overwrite, is_dir=True)
+    check_writable(out_dir, overwrite, is_dir=True, by=EXAMPLE)
     example = generate(num_views, size, seed, supersample)
     write_example(example, out_dir, overwrite)
     return example

@@ -44,17 +44,19 @@ def listing(folder: Path) -> list[str]:
     return sorted(out)
 
 
-def _manifest(folder: Path) -> set[str]:
+def _manifest(folder: Path, by: str | None) -> set[str]:
+    """The files the manifest of ``folder`` lists, if it was written by the same kind of output ``by``."""
     try:
-        names = json.loads((folder / MANIFEST).read_text())["files"]
-        return {str(n) for n in names}
-    except (OSError, ValueError, KeyError, TypeError):
+        record = json.loads((folder / MANIFEST).read_text())
+        return {str(n) for n in record["files"]} if record.get("by") == by else set()
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return set()
 
 
-def foreign_files(folder: Path, owned: Owned | None = None) -> list[str]:
-    """Files in the existing output ``folder`` that 2xplat did not write: neither in its manifest nor ``owned``."""
-    ours = _manifest(folder) | {MANIFEST}
+def foreign_files(folder: Path, owned: Owned | None = None, by: str | None = None) -> list[str]:
+    """Files in the existing output ``folder`` that this kind of output (``by``) did not write: neither in a manifest
+    of the same kind nor ``owned`` (a folder another command wrote is not ours to replace)."""
+    ours = _manifest(folder, by) | {MANIFEST}
     return [f for f in listing(folder) if f not in ours and not (owned and owned(f))]
 
 
@@ -80,7 +82,8 @@ def _writable_location(path: Path) -> None:
 
 
 def check_writable(path: str | os.PathLike, overwrite: bool, *, is_dir: bool = False,
-                 inputs: Iterable[str | os.PathLike | None] = (), owned: Owned | None = None) -> Path:
+                   inputs: Iterable[str | os.PathLike | None] = (), owned: Owned | None = None,
+                   by: str | None = None) -> Path:
     """Check an output before any work is done; return it as a :class:`Path`.
 
     Raises :class:`UsageError` (exit 2) for a folder where a file is expected or the reverse, and for an output
@@ -88,7 +91,8 @@ def check_writable(path: str | os.PathLike, overwrite: bool, *, is_dir: bool = F
     (exit 3) when its location cannot be written; :class:`OutputExistsError` (exit 4) when it exists and
     ``overwrite`` is off (an empty folder counts as absent), or when an existing folder holds a file 2xplat did
     not write (``owned`` names the files the command itself writes, for folders made by other tools or older
-    versions, e.g. a COLMAP model).
+    versions, e.g. a COLMAP model; ``by`` names the kind of output, so that one command's folder is not taken for
+    another's: ``render -o`` a refine output is refused).
     """
     path = _normalised(path, is_dir)
     real = Path(os.path.realpath(path))
@@ -106,7 +110,7 @@ def check_writable(path: str | os.PathLike, overwrite: bool, *, is_dir: bool = F
             raise UsageError(f"{path}: exists and is not a folder (this output is a folder)")
         if not is_dir and path.is_dir():
             raise UsageError(f"{path}: is a folder (this output is a file)")
-        foreign = foreign_files(path, owned) if is_dir else []
+        foreign = foreign_files(path, owned, by) if is_dir else []
         if foreign:  # named first: --overwrite would not help
             raise OutputExistsError(
                 f"{path}: holds files 2xplat did not write (e.g. {foreign[0]!r}; {len(foreign)} in all); "
@@ -173,14 +177,14 @@ def _replace(tmp: Path, dest: Path) -> None:
 
 @contextlib.contextmanager
 def atomic_path(dest: str | os.PathLike, overwrite: bool = False, is_dir: bool = False,
-                owned: Owned | None = None) -> Iterator[Path]:
+                owned: Owned | None = None, by: str | None = None) -> Iterator[Path]:
     """Yield a temporary path next to ``dest``; on success it is renamed onto ``dest``.
 
     ``dest`` is checked as by :func:`check_writable` (again, in case it changed while the command worked). A
-    folder gets a :data:`MANIFEST` of its files before the rename. On an exception the temporary is removed and ``dest``
+    folder gets a :data:`MANIFEST` of its files (and of ``by``, the kind of output) before the rename. On an exception the temporary is removed and ``dest``
     is untouched.
     """
-    dest = check_writable(dest, overwrite, is_dir=is_dir, owned=owned)
+    dest = check_writable(dest, overwrite, is_dir=is_dir, owned=owned, by=by)
     dest.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(dest)
     prefix = f"{TMP_PREFIX}{dest.name}.{os.getpid()}."
@@ -195,7 +199,7 @@ def atomic_path(dest: str | os.PathLike, overwrite: bool = False, is_dir: bool =
     try:
         yield tmp
         if is_dir:
-            (tmp / MANIFEST).write_text(json.dumps({"files": listing(tmp)}, indent=1) + "\n")
+            (tmp / MANIFEST).write_text(json.dumps({"by": by, "files": listing(tmp)}, indent=1) + "\n")
         _replace(tmp, dest)
     except BaseException:
         if tmp.is_dir():

@@ -19,7 +19,7 @@ from twoxplat.cameras import Cameras
 from twoxplat.console import warn
 from twoxplat.errors import UsageError, bad_input
 from twoxplat.io.atomic import atomic_path
-from twoxplat.io.layout import model_file
+from twoxplat.io.layout import MODEL, model_file
 
 pycolmap.logging.minloglevel = 2
 
@@ -333,7 +333,7 @@ def write_model(
     if text:
         check_text_names(cameras.names)
     rec = build_reconstruction(cameras, points, colors, camera_mode)
-    with atomic_path(model_dir, overwrite=overwrite, is_dir=True, owned=model_file) as tmp:
+    with atomic_path(model_dir, overwrite=overwrite, is_dir=True, owned=model_file, by=MODEL) as tmp:
         if text:
             rec.write_text(str(tmp))
         else:

@@ -15,3 +15,7 @@ def model_file(relative: str) -> bool:
     """Whether ``relative`` (a path inside a model folder) is a file of a COLMAP sparse model."""
     path = PurePosixPath(relative)
     return len(path.parts) == 1 and path.stem in COLMAP_MODEL_STEMS and path.suffix in (".bin", ".txt")
+
+
+#: The kinds of output folder, as their manifests name them: ``--overwrite`` replaces a folder of its own kind only.
+RENDERS, REFINED, MODEL, DEPTH, EXAMPLE = "renders", "refined", "colmap model", "depth maps", "example scene"

@@ -18,7 +18,7 @@ from twoxplat.errors import BadInputError, UsageError, bad_input
 from twoxplat.io import convert as formats
 from twoxplat.io.atomic import check_writable
 from twoxplat.io.colmap import SparseModel, find_model_dir, read_model, write_model
-from twoxplat.io.layout import model_file
+from twoxplat.io.layout import MODEL, model_file
 
 FORMATS = ("colmap", "transforms", "llff")
 
@@ -123,8 +123,9 @@ def main(input: Path, output: Path, config: ConvertConfig | None = None) -> dict
     else:
         dest = _output_file(output, formats.POSES_BOUNDS_FILE, ".npy")
     sources = _source_files(input, source)
-    check_writable(dest, config.overwrite, is_dir=config.target == "colmap", inputs=[input, config.images, *sources],
-                   owned=model_file if config.target == "colmap" else None)
+    colmap = config.target == "colmap"
+    check_writable(dest, config.overwrite, is_dir=colmap, inputs=[input, config.images, *sources],
+                   owned=model_file if colmap else None, by=MODEL if colmap else None)
 
     model, bounds, images = _read(sources, source, config)
     cameras, points = model.cameras, model.points if len(model.points) else None

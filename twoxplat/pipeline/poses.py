@@ -45,7 +45,7 @@ from twoxplat.errors import BadInputError, MissingWeightsError, OutOfMemoryError
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import check_text_names
 from twoxplat.io.images import list_images, write_image
-from twoxplat.io.layout import model_file
+from twoxplat.io.layout import DEPTH, MODEL, model_file
 from twoxplat.runtime import PRECISIONS, check_device_name, precision_name
 from twoxplat.sfm import CAMERA_MODES, MAPPERS, MATCHERS, SfMOptions, camera_centers, reconstruct
 
@@ -542,7 +542,7 @@ def _depth_file(relative: str) -> bool:
 
 def _write_depth(depth_dir: Path, depth: dict[str, np.ndarray], scale: float, overwrite: bool) -> None:
     """``depth_dir/<name>.exr`` for every map, multiplied by ``scale`` (the model's), written as one folder."""
-    with atomic_path(depth_dir, overwrite=overwrite, is_dir=True, owned=_depth_file) as tmp:
+    with atomic_path(depth_dir, overwrite=overwrite, is_dir=True, owned=_depth_file, by=DEPTH) as tmp:
         for name, z in depth.items():
             path = tmp / f"{name}.exr"
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -564,10 +564,10 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
     model_dir = workspace / "sparse" / "0"
     validate(config)
     # Fail before minutes of work; only the model (and depth) folders are replaced, never the workspace.
-    check_writable(model_dir, config.overwrite, is_dir=True, inputs=[image_dir], owned=model_file)
+    check_writable(model_dir, config.overwrite, is_dir=True, inputs=[image_dir], owned=model_file, by=MODEL)
     depth_dir = workspace / DEPTH_DIR
     if config.depth:
-        check_writable(depth_dir, config.overwrite, is_dir=True, inputs=[image_dir], owned=_depth_file)
+        check_writable(depth_dir, config.overwrite, is_dir=True, inputs=[image_dir], owned=_depth_file, by=DEPTH)
     names = list_images(image_dir)
     if len(names) < 2:
         raise bad_input(image_dir, f"found {len(names)} image ({names[0]}); poses need at least 2 images")
@@ -597,7 +597,7 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         + ("scale: the camera centre farthest from it is at distance 1" if out.unit_scale else "scale: the expert's")
     )
     write_start = time.perf_counter()
-    with atomic_path(model_dir, overwrite=config.overwrite, is_dir=True, owned=model_file) as tmp:
+    with atomic_path(model_dir, overwrite=config.overwrite, is_dir=True, owned=model_file, by=MODEL) as tmp:
         if config.text:
             rec.write_text(str(tmp))
         else:

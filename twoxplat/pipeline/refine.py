@@ -34,7 +34,7 @@ from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import MANIFEST, Owned, atomic_path, check_writable
 from twoxplat.io.colmap import read_model, write_model
 from twoxplat.io.images import load_image, load_views, write_image
-from twoxplat.io.layout import model_file
+from twoxplat.io.layout import REFINED, model_file
 from twoxplat.io.ply import read_ply, write_ply
 from twoxplat.metrics.image import finite_or_none
 from twoxplat.optimise import POST_OPTIMISATION, optimise_gaussians
@@ -302,7 +302,7 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
     cameras = model.cameras
     targets = choose_targets(gaussians, cameras, config, poses)
     ours = owned(targets)  # the renders it writes are named after the targets
-    check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses, images], owned=ours)
+    check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses, images], owned=ours, by=REFINED)
     device = resolve_device(config.device)
     pick_backend(config.backend, device)
     torch.manual_seed(config.seed)
@@ -318,7 +318,7 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
         "background": list(config.background), "versions": {"twoxplat": __version__, "torch": torch.__version__},
         **record, "total_seconds": timing["seconds"],
     }
-    with atomic_path(output, overwrite=config.overwrite, is_dir=True, owned=ours) as tmp:
+    with atomic_path(output, overwrite=config.overwrite, is_dir=True, owned=ours, by=REFINED) as tmp:
         write_model(out_cams, tmp / MODEL, points=model.points, colors=model.colors)
         if refined is not None:
             refined = replace(refined, metadata={**gaussians.metadata, "refine": {

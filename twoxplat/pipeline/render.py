@@ -11,6 +11,7 @@ import torch
 from twoxplat import console
 from twoxplat.errors import bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
+from twoxplat.io.layout import RENDERS
 from twoxplat.io.colmap import read_cameras
 from twoxplat.io.images import write_image
 from twoxplat.io.ply import read_ply
@@ -44,7 +45,7 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
     config = config or RenderConfig()
     # Only the manifest says which files are ours: renders are named like the photos (a.jpg -> a.png), so a folder
     # of PNG photos would otherwise look like old renders.
-    output = check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses])
+    output = check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses], by=RENDERS)
     cameras = read_cameras(poses)
     if config.names:
         missing = [n for n in config.names if n not in cameras.names]
@@ -55,7 +56,8 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
     pick_backend(config.backend, device)  # an explicit backend that cannot run fails before any work
     gaussians = read_ply(ply)
     gaussians = gaussians.to(device, torch.float32)
-    with console.stage("render") as timing, atomic_path(output, overwrite=config.overwrite, is_dir=True) as tmp:
+    with console.stage("render") as timing, atomic_path(output, overwrite=config.overwrite, is_dir=True,
+                                                        by=RENDERS) as tmp:
         for i in console.track(range(len(cameras)), "render", total=len(cameras), unit="views"):
             view = cameras.select([i])
             out = render_gaussians(

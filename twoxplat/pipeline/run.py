@@ -33,7 +33,7 @@ from twoxplat.errors import OutputExistsError, TwoxplatError, UsageError, bad_in
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import has_model, read_cameras
 from twoxplat.io.images import list_images
-from twoxplat.io.layout import model_file
+from twoxplat.io.layout import MODEL, REFINED, RENDERS, model_file
 from twoxplat.pipeline import evaluate, poses, refine, render, splat
 from twoxplat.runtime import check_device_name, resolve_device
 
@@ -313,17 +313,17 @@ def _check_outputs(workspace: Path, images: Path, names: list[str], config: RunC
     if has_model(model_dir):  # a model there is used as given: only an absent one is written
         unchecked.append(model_dir)
     else:
-        check_writable(model_dir, True, is_dir=True, inputs=[images], owned=model_file)
+        check_writable(model_dir, True, is_dir=True, inputs=[images], owned=model_file, by=MODEL)
     check_writable(workspace / "scene.ply", True, inputs=[images])
-    check_writable(workspace / "renders", True, is_dir=True, inputs=[images])  # renders trust their manifest only
+    check_writable(workspace / "renders", True, is_dir=True, inputs=[images], by=RENDERS)  # manifest only
     if config.holdout:
-        check_writable(workspace / "heldout", True, is_dir=True, inputs=[images])
+        check_writable(workspace / "heldout", True, is_dir=True, inputs=[images], by=RENDERS)
         check_writable(workspace / "metrics.json", True, inputs=[images])
     else:
         unchecked += [workspace / "heldout", workspace / "metrics.json"]
     if config.refine:
         check_writable(workspace / "refined", True, is_dir=True, inputs=[images],
-                       owned=refine.owned(held_out(names, config.holdout)))
+                       owned=refine.owned(held_out(names, config.holdout)), by=REFINED)
     else:
         unchecked.append(workspace / "refined")
     check_writable(workspace / RECORD, True, inputs=[images])
