@@ -69,8 +69,12 @@ def test_dot_and_symlinked_folder_outputs(tmp_path, monkeypatch):
     work = tmp_path / "work"
     work.mkdir()
     monkeypatch.chdir(work)
-    _write_folder(".", ["a.png"])  # an empty current folder: written in place, no "empty name" failure
-    assert sorted(p.name for p in work.iterdir()) == [MANIFEST, "a.png"]
+    # the current folder (or one holding it) is never replaced: the shell would be left in a deleted folder
+    for dest in (".", "./", str(work)):
+        with pytest.raises(UsageError, match="is the current folder"):
+            _write_folder(dest, ["b.png"], overwrite=True)
+    _write_folder("sub", ["a.png"])  # a relative output below it is fine
+    assert sorted(p.name for p in (work / "sub").iterdir()) == [MANIFEST, "a.png"]
     target = tmp_path / "target"
     _write_folder(target, ["old.png"])
     (tmp_path / "link").symlink_to(target)

@@ -113,10 +113,14 @@ def check_writable(path: str | os.PathLike, overwrite: bool, *, is_dir: bool = F
         foreign = foreign_files(path, owned, by) if is_dir else []
         if foreign:  # named first: --overwrite would not help
             raise OutputExistsError(
-                f"{path}: holds files 2xplat did not write (e.g. {foreign[0]!r}; {len(foreign)} in all); "
-                "--overwrite replaces only 2xplat's own outputs: move them or choose another output folder")
+                f"{path}: holds files this command did not write (e.g. {foreign[0]!r}; {len(foreign)} in all); "
+                "--overwrite replaces only its own outputs: move them or choose another output folder")
         if not overwrite:
             raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
+    # A folder output is replaced as a whole: were it the current folder, the shell would be left in a deleted one.
+    if is_dir and path.is_dir() and _inside(Path(os.path.realpath(os.getcwd())), real):
+        raise UsageError(f"{path}: is the current folder (or holds it); run from elsewhere or name another "
+                         "output folder")
     _writable_location(path)
     return path
 
