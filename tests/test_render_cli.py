@@ -95,3 +95,12 @@ def test_render_bad_inputs_are_one_line_errors(tmp_path, what):
     assert result.exit_code == (2 if what == "background" else 3)
     assert len([line for line in result.output.splitlines() if line.strip()]) == 1
     assert not (tmp_path / "r").exists()
+
+
+def test_renders_go_into_the_workspace_given_as_poses(tmp_path):
+    """`--poses WS` means WS/sparse/0: WS/renders is beside the model, not inside an input."""
+    _scene(tmp_path)
+    ply, ws = str(tmp_path / "scene.ply"), tmp_path / "ws"
+    assert runner.invoke(app, ["render", ply, "--poses", str(ws), "-o", str(ws / "renders"), "-q"]).exit_code == 0
+    inside = runner.invoke(app, ["render", ply, "--poses", str(ws), "-o", str(ws / "sparse" / "0" / "r"), "-q"])
+    assert inside.exit_code == 2 and "lies inside the input" in inside.output

@@ -32,7 +32,7 @@ from twoxplat.cameras import Cameras, camera_centers
 from twoxplat.errors import MissingWeightsError, UsageError, bad_input
 from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import MANIFEST, Owned, atomic_path, check_writable
-from twoxplat.io.colmap import read_model, write_model
+from twoxplat.io.colmap import find_model_dir, read_model, write_model
 from twoxplat.io.images import load_image, load_views, write_image
 from twoxplat.io.layout import REFINED, model_file
 from twoxplat.io.ply import read_ply, write_ply
@@ -302,7 +302,8 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
     cameras = model.cameras
     targets = choose_targets(gaussians, cameras, config, poses)
     ours = owned(targets)  # the renders it writes are named after the targets
-    check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses, images], owned=ours, by=REFINED)
+    check_writable(output, config.overwrite, is_dir=True, inputs=[ply, find_model_dir(poses), images], owned=ours,
+                   by=REFINED)
     device = resolve_device(config.device)
     pick_backend(config.backend, device)
     torch.manual_seed(config.seed)

@@ -12,7 +12,7 @@ from twoxplat import console
 from twoxplat.errors import bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.layout import RENDERS
-from twoxplat.io.colmap import read_cameras
+from twoxplat.io.colmap import find_model_dir, read_cameras
 from twoxplat.io.images import write_image
 from twoxplat.io.ply import read_ply
 from twoxplat.render import pick_backend
@@ -45,7 +45,8 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
     config = config or RenderConfig()
     # Only the manifest says which files are ours: renders are named like the photos (a.jpg -> a.png), so a folder
     # of PNG photos would otherwise look like old renders.
-    output = check_writable(output, config.overwrite, is_dir=True, inputs=[ply, poses], by=RENDERS)
+    # the model folder itself, not the workspace it may be given as (WS/renders beside WS/sparse/0 is fine)
+    output = check_writable(output, config.overwrite, is_dir=True, inputs=[ply, find_model_dir(poses)], by=RENDERS)
     cameras = read_cameras(poses)
     if config.names:
         missing = [n for n in config.names if n not in cameras.names]
