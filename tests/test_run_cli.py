@@ -330,3 +330,25 @@ def test_run_refine_refuses_a_foreign_file_in_refined_before_the_first_stage(exa
     assert result.exit_code == 4 and "renders/thesis.txt" in result.output, result.output
     assert sorted(p.name for p in ws.iterdir()) == ["refined"]  # nothing computed
     assert (ws / "refined" / "renders" / "thesis.txt").read_text() == "mine"
+
+
+def test_run_refuses_a_junk_checkpoint_before_the_first_stage(example, tmp_path):
+    import torch
+    from safetensors.torch import save_file
+
+    from twoxplat.experts.checkpoints import probe_file
+
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint at all")
+    result = runner.invoke(app, ["run", str(example / "images"), "-o", str(tmp_path / "ws"),
+                                 "--appearance-checkpoint", str(junk)])
+    assert result.exit_code == 3 and f"{junk}: not a PyTorch checkpoint" in result.output, result.output
+    assert not (tmp_path / "ws").exists()
+    # real files pass the probe: a torch.save archive, a safetensors file
+    torch.save({"w": torch.zeros(2)}, tmp_path / "ok.pt")
+    save_file({"w": torch.zeros(2)}, str(tmp_path / "ok.safetensors"))
+    probe_file(tmp_path / "ok.pt")
+    probe_file(tmp_path / "ok.safetensors")
+    (tmp_path / "bad.safetensors").write_bytes(b"\x10" + b"\0" * 7 + b"{not json}xxxxxx")
+    with pytest.raises(Exception, match="not a readable .safetensors file"):
+        probe_file(tmp_path / "bad.safetensors")

@@ -19,6 +19,7 @@ import fnmatch
 import json
 import os
 import re
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -115,6 +116,29 @@ def resolve_checkpoint(source: str | Path, *, download: bool = False, hint: str 
 
 
 # --------------------------------------------------------------------------------------------- reading
+def probe_file(path: str | os.PathLike) -> None:
+    """Raise :class:`BadInputError` when the weight file ``path`` cannot be a checkpoint, reading only its first
+    bytes (a .safetensors header; a .pt zip archive or pickle): for checks before any work, where loading the
+    weights themselves would cost seconds and gigabytes."""
+    path = Path(path)
+    if path.is_dir() or not path.exists():
+        return
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if path.suffix == ".safetensors":
+            size = int.from_bytes(head, "little") if len(head) == 8 else 0
+            header = f.read(min(size, 100 << 20)) if size else b""
+            try:
+                ok = len(header) == size > 0 and isinstance(json.loads(header), dict)
+            except ValueError:
+                ok = False
+            if not ok:
+                raise bad_input(path, "not a readable .safetensors file (its header is not a JSON table)")
+            return
+    if not (zipfile.is_zipfile(path) or head[:1] == b"\x80"):
+        raise bad_input(path, "not a PyTorch checkpoint (neither a zip archive nor a pickle)")
+
+
 def _read_file(path: Path) -> dict[str, Tensor]:
     if path.suffix == ".safetensors":
         from safetensors import SafetensorError
@@ -128,7 +152,8 @@ def _read_file(path: Path) -> dict[str, Tensor]:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # pickle/zip errors of all kinds: the file is not a plain weights checkpoint
         # torch's message is a paragraph of advice to load unsafely; keep the reason it gives
-        reason = str(err).split("WeightsUnpickler error:")[-1].strip().splitlines()[0] if str(err) else repr(err)
+        reason = str(err).split("WeightsUnpickler error:")[-1].strip().splitlines()[0] if str(err) else ""
+        reason = f"{type(err).__name__}: {reason}" if reason else type(err).__name__
         raise bad_input(path, f"cannot read as a PyTorch checkpoint with weights_only=True ({reason})") from err
     if isinstance(obj, dict) and isinstance(obj.get("ema"), dict):
         obj = obj["ema"]

@@ -30,6 +30,7 @@ from rich.table import Table
 
 from twoxplat import console
 from twoxplat.errors import OutputExistsError, TwoxplatError, UsageError, bad_input
+from twoxplat.experts.checkpoints import probe_file, resolve_checkpoint
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import has_model, read_cameras
 from twoxplat.io.images import list_images
@@ -296,6 +297,10 @@ def _check(images: Path, workspace: Path, config: RunConfig) -> tuple[list[str],
     with _named_as_in_run({"--expert": "--appearance", "--checkpoint": "--appearance-checkpoint"}):
         splat.validate(splat_config)
         splat_config.expert, splat_config.checkpoint = splat.resolve_expert(splat_config)
+    for checkpoint in (poses_config.checkpoint, splat_config.checkpoint):  # a junk file fails now, not after SfM
+        if checkpoint is not None:
+            for path in resolve_checkpoint(checkpoint):
+                probe_file(path)
     check_device_name(config.device)
     if config.device.startswith("cuda"):
         resolve_device(config.device)  # looks for CUDA now, not after SfM has written sparse/0
