@@ -102,3 +102,30 @@ def test_unexpected_errors_are_internal_and_debug_shows_the_traceback():
     assert debug.exit_code == 1 and "Traceback" in debug.output
     oom = CliRunner().invoke(_app_raising(MemoryError()), [])
     assert oom.exit_code == 6
+
+
+def test_sigterm_ends_a_command_like_ctrl_c(tmp_path):
+    """`kill`/`timeout` get one line and exit 130, not pycolmap's native stack dump; no temporary is left."""
+    import signal
+
+    from twoxplat.synthetic import make_example
+
+    scene = tmp_path / "scene"
+    make_example(scene, num_views=4, size=32)
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "twoxplat.cli.main", "splat", str(scene / "images"), "--poses", str(scene / "sparse"),
+         "-o", str(out / "s.ply"), "--expert", "classical", "--iterations", "100000000", "--resolution", "32"],
+        stderr=subprocess.PIPE, text=True,
+    )
+    lines = []
+    for line in proc.stderr:  # wait until the long optimisation has started
+        lines.append(line)
+        if "MVS" in line:
+            break
+    proc.send_signal(signal.SIGTERM)
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=60) == 130, lines + [rest]
+    assert rest.strip().splitlines()[-1] == "2xplat: interrupted" and "Aborted" not in rest and "@ 0x" not in rest
+    assert list(out.iterdir()) == []

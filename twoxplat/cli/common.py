@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import threading
 import traceback
 from pathlib import Path
 from typing import Annotated, Any, Callable, Optional
@@ -110,10 +111,29 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split())
 
 
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def _terminate_like_ctrl_c() -> None:
+    """SIGTERM (``kill``, ``timeout``, job schedulers) ends a command as Ctrl-C does: temporaries removed, one line.
+
+    pycolmap's logging library installs a handler that prints a native stack trace of some forty lines instead;
+    it is imported here first so that ours replaces it.
+    """
+    import signal
+
+    import pycolmap  # noqa: F401
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+
+
 def execute(fn: Callable[..., Any], *, seed: int, debug: bool, quiet: bool, **kwargs: Any) -> Any:
     """Seed, run ``fn(**kwargs)``, and map failures to a one-line message and a documented exit code."""
     console.set_quiet(quiet)
     seed_everything(seed)
+    _terminate_like_ctrl_c()
     try:
         return fn(**kwargs)
     except TwoxplatError as exc:
