@@ -711,7 +711,7 @@ NUMERIC = [
     ("poses", "--intrinsics", "inf,100,80,60"), ("splat", "--resolution", "100000"),
     ("eval", "--resolution", "100000"), ("convert", "--bounds", "1,inf"),
     ("refine", "--lpips-weight", "inf"), ("finetune", "--grad-clip", "inf"), ("finetune", "--weight-decay", "inf"),
-    ("finetune", "--opacity-weight", "nan"),
+    ("finetune", "--opacity-weight", "nan"), ("refine", "--size", "100000000"),
 ]  # fmt: skip
 
 

@@ -91,11 +91,12 @@ def check_range(lo: float | None = None, hi: float | None = None, *, lo_open: bo
     return callback
 
 
-def zero_or_at_least(low: int) -> Callable[[Any], Any]:
-    """A typer ``callback`` for counts where 0 means "off": 0 or at least ``low`` (exit 2 otherwise)."""
+def zero_or_at_least(low: int, high: int | None = None) -> Callable[[Any], Any]:
+    """A typer ``callback`` for counts where 0 means "off": 0 or ``low``..``high`` (exit 2 otherwise)."""
     def callback(value):
-        if value is not None and value != 0 and value < low:
-            raise typer.BadParameter(f"{value} is neither 0 (off) nor >= {low}")
+        if value is not None and value != 0 and (value < low or (high is not None and value > high)):
+            span = f">= {low}" if high is None else f"in {low}..{high}"
+            raise typer.BadParameter(f"{value} is neither 0 (off) nor {span}")
         return value
 
     return callback

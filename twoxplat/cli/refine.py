@@ -8,8 +8,8 @@ from typing import Annotated, Optional
 import typer
 
 from twoxplat.cli.common import (
-    Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Vgg16Weights, background_option, check_range, execute,
-    print_json, zero_or_at_least,
+    MAX_RESOLUTION, Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Vgg16Weights, background_option,
+    check_range, execute, print_json, zero_or_at_least,
 )
 
 _EPILOG = (
@@ -53,8 +53,8 @@ def register(app: typer.Typer) -> None:
         lpips_weight: Annotated[Optional[float], typer.Option(
             callback=check_range(0), help="Weight of LPIPS in mse+lpips, >= 0.", show_default="0.05")] = None,
         size: Annotated[int, typer.Option(
-            callback=zero_or_at_least(16), help="Work on the paper's resize + centre crop to SIZE x SIZE (the pixels the Gaussians were predicted "
-            "from); 0 = the stored images, else at least 16.")] = 224,
+            callback=zero_or_at_least(16, MAX_RESOLUTION), help="Work on the paper's resize + centre crop to SIZE x "
+            "SIZE (the pixels the Gaussians were predicted from); 0 = the stored images, else 16 <= SIZE <= 16384.")] = 224,
         frame: Annotated[str, typer.Option(
             help="EPA parameter frame: context (the variant's official normalisation of the context cameras, so "
             "the learning rates mean what they do in the paper) | world.")] = "context",
