@@ -113,14 +113,16 @@ def progress(description: str, total: int | None = None, unit: str = "items") ->
         yield Advance(description, total, unit, lambda a: None)
         return
     if is_interactive():
-        bar = 40 if err_console.width >= 140 else 16
-        columns = (
-            TextColumn("{task.description}"), BarColumn(bar_width=bar), MofNCompleteColumn(), _Rate(unit),
-            TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[status]}"),
-        )
-        # What the other columns take (counts and rates up to ~12 characters each): the status gets the rest of
-        # the line, shortened, so that the bar never wraps on a narrow terminal.
-        room = err_console.width - len(description) - bar - 50
+        wide = err_console.width >= 120
+        bar = 40 if err_console.width >= 140 else 16 if wide else 10
+        times = (TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn()) if wide else (TimeRemainingColumn(),)
+        columns = (TextColumn("{task.description}"), BarColumn(bar_width=bar), MofNCompleteColumn(), _Rate(unit),
+                   *times, TextColumn("{task.fields[status]}"))
+        # The status gets what the other columns leave of the line (count "N/N", rate "12345.6 unit/s", times
+        # 7 characters each, one space between columns), shortened, so that no bar wraps on a narrow terminal.
+        count = 2 * len(str(total or 0)) + 1
+        fixed = len(description) + bar + count + len(unit) + 9 + (18 if wide else 7) + len(columns) - 1
+        room = err_console.width - fixed
         with Progress(*columns, console=err_console, transient=False) as bars:
             task = bars.add_task(description, total=total, status="")
             yield Advance(description, total, unit,
