@@ -204,8 +204,8 @@ def choose_expert(config: PosesConfig) -> tuple[str, str | None]:
             )
         return "da3", checkpoint
     if checkpoint is None:
-        console.log(f"expert: sfm (classical pycolmap SfM; no DA3 checkpoint, pass --checkpoint or set "
-                    f"${ENV_DA3_CHECKPOINT} for da3)")
+        # no option name here: run calls its option --geometry-checkpoint
+        console.log(f"expert: sfm (classical pycolmap SfM; no DA3 checkpoint given or in ${ENV_DA3_CHECKPOINT})")
         return "sfm", None
     console.log(f"expert: da3 (checkpoint {checkpoint})")
     return "da3", checkpoint
