@@ -48,6 +48,20 @@ def image_dirs(tmp_path):
     return render_dir, gt_dir
 
 
+def test_renders_side_outputs_are_not_renders(image_dirs, tmp_path, no_lpips_weights):
+    """`render --alpha --depth` writes alpha/*.png and depth/*.exr beside the renders: not scored, not warned of."""
+    renders, gt = image_dirs
+    (renders / "extra.png").unlink()
+    for sub, name in (("alpha", "a.png"), ("depth", "a.exr")):
+        (renders / sub).mkdir()
+        shutil.copy(renders / "a.png", renders / sub / name)
+    result = runner.invoke(app, ["eval", "--renders", str(renders), "--images", str(gt), "--json"])
+    assert result.exit_code == 0, result.output
+    assert "no ground-truth" not in result.output  # (the only warning is about LPIPS weights)
+    im = json.loads(result.stdout)["images"]
+    assert im["count"] == 2 and im["unmatched_renders"] == []
+
+
 def test_image_metrics_match_by_stem_and_record_the_protocol(image_dirs, tmp_path, no_lpips_weights):
     renders, gt = image_dirs
     out = tmp_path / "metrics.json"
