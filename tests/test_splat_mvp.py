@@ -249,12 +249,13 @@ def test_group_padding():
 
 
 def test_auto_finds_the_mvp_file_in_the_hub_cache(checkpoints, tmp_path, monkeypatch):
-    """The 2Xplat hub repo holds several checkpoints (and the DA3 safetensors): the MVP file is preferred."""
+    """The 2Xplat hub repo holds several checkpoints (and the DA3 safetensors): with only the MVP init file of the
+    appearance files present, it is the one taken."""
     snapshot = tmp_path / "hub" / "models--HwasikJeong--2Xplat" / "snapshots" / "abc123"
     snapshot.mkdir(parents=True)
     (snapshot.parents[1] / "refs").mkdir()
     (snapshot.parents[1] / "refs" / "main").write_text("abc123")
-    for name in ("da3_giant.safetensors", "da3_large.safetensors", "2xplat_dl3dv_lr.pt"):
+    for name in ("da3_giant.safetensors", "da3_large.safetensors", "2xplat_v2_hr.pt"):
         (snapshot / name).write_bytes(b"\0")
     (snapshot / "mvp_dl3dv_lr.pt").symlink_to(checkpoints["pt"])
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))

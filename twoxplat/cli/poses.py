@@ -10,6 +10,7 @@ import typer
 from twoxplat.cli.common import (
     MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, print_json,
 )
+from twoxplat.experts import hub
 
 _EPILOG = (
     "Output: WORKSPACE/sparse/0 with PINHOLE cameras at the images' stored resolution, w2c with OpenCV axes "
@@ -22,7 +23,8 @@ _EPILOG = (
     "to the stored image size.\n\n"
     "Examples:  2xplat poses photos/ -o ws   |   2xplat poses photos/ -o ws --expert da3 --checkpoint "
     "depth-anything/DA3-SMALL --triangulate --ba --depth   |   2xplat poses photos/ -o ws --expert sfm "
-    "--intrinsics 1200,1200,960,540 --text"
+    "--intrinsics 1200,1200,960,540 --text\n\n"
+    "Supported hub repositories (first file present is used; REPO:FILENAME picks one): " + hub.table()
 )
 
 
@@ -35,8 +37,9 @@ def register(app: typer.Typer) -> None:
             help="da3 | sfm | auto (da3 when a checkpoint is found, else sfm; the choice is announced).")] = "auto",
         checkpoint: Annotated[Optional[str], typer.Option(
             help="DA3 checkpoint: a file or folder (model.safetensors + config.json, or a 2Xplat .pt), or a hub id "
-                 "in the local Hugging Face cache (never downloaded).",
-            show_default="$TWOXPLAT_DA3_CHECKPOINT")] = None,
+                 "in the local Hugging Face cache (never downloaded): HwasikJeong/2Xplat gives the 2Xplat-L "
+                 "geometry expert (2xplat_large_dl3dv_lr.pt); REPO:FILENAME picks another published file.",
+            show_default="$TWOXPLAT_DA3_CHECKPOINT, else HwasikJeong/2Xplat if cached")] = None,
         camera_mode: Annotated[str, typer.Option(
             help="single | per-image | auto (sfm: one shared camera; da3: per-image predictions, one shared camera "
                  "with --intrinsics). da3 single: the predicted intrinsics averaged over the images.")] = "auto",

@@ -19,10 +19,12 @@ def register(app: typer.Typer) -> None:
         output: Annotated[Path, typer.Option("-o", "--output", help="Workspace: sparse/0, scene.ply, renders/.")],
         geometry: Annotated[str, typer.Option(help="Poses expert: auto | da3 | sfm.")] = "auto",
         geometry_checkpoint: Annotated[Optional[str], typer.Option(
-            help="DA3 checkpoint path or hub id.", show_default="$TWOXPLAT_DA3_CHECKPOINT")] = None,
+            help="DA3 checkpoint path, hub id or REPO:FILENAME.",
+            show_default="$TWOXPLAT_DA3_CHECKPOINT, else the 2Xplat-L geometry expert of HwasikJeong/2Xplat if cached")] = None,
         appearance: Annotated[str, typer.Option(help="Splat expert: auto | mvp | classical.")] = "auto",
         appearance_checkpoint: Annotated[Optional[str], typer.Option(
-            help="MVP checkpoint path or hub id.", show_default="HwasikJeong/2Xplat from the local hub cache")] = None,
+            help="MVP checkpoint path, hub id or REPO:FILENAME.",
+            show_default="2xplat_large_dl3dv_lr.pt of HwasikJeong/2Xplat from the local hub cache")] = None,
         holdout: Annotated[int, typer.Option(
             callback=zero_or_at_least(2),
             help="Hold every N-th image (0, N, 2N, ...) out of the splat and score it in metrics.json (0: none; "

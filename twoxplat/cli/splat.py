@@ -34,7 +34,9 @@ def register(app: typer.Typer) -> None:
         expert: Annotated[str, typer.Option(help="mvp | classical | auto (mvp when a checkpoint is found, else "
                                             "classical; the choice is printed).")] = "auto",
         checkpoint: Annotated[Optional[str], typer.Option(help="MVP checkpoint path or hub id (default: "
-                                                          "HwasikJeong/2Xplat from the local hub cache).")] = None,
+                                                          "HwasikJeong/2Xplat from the local hub cache, whose "
+                                                          "2xplat_large_dl3dv_lr.pt is preferred); REPO:FILENAME "
+                                                          "picks another published file.")] = None,
         views: Annotated[str, typer.Option(
             callback=_views, help="Context views: all | N >= 2 (farthest-point sampling over camera centres) | "
             "comma-separated image names (at least 2).")] = "all",

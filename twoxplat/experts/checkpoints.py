@@ -27,6 +27,8 @@ import torch
 from torch import Tensor, nn
 
 from twoxplat.errors import MissingWeightsError, NotAvailableError, bad_input
+from twoxplat.experts import hub
+from twoxplat.experts.hub import split_spec
 
 #: ``owner/name`` as on the Hugging Face hub (only tried when no such local path exists).
 HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
@@ -87,9 +89,62 @@ def _weights_in_folder(folder: Path) -> list[Path]:
     raise MissingWeightsError(f"{folder}: no model.safetensors, *.safetensors or *.pt checkpoint in this folder")
 
 
-def resolve_checkpoint(source: str | Path, *, download: bool = False, hint: str | None = None) -> list[Path]:
+def is_hub_spec(source: str | Path) -> bool:
+    """``owner/name`` or ``owner/name:FILENAME`` that is not a local path."""
+    if Path(source).expanduser().exists():
+        return False
+    repo, filename = split_spec(str(source))
+    return bool(HUB_ID.match(repo)) and (filename is not None or not repo.endswith(WEIGHT_SUFFIXES))
+
+
+def _snapshot_or_raise(repo: str, download: bool, hint: str | None) -> Path:
+    snapshot = cached_snapshot(repo)
+    if snapshot is None and download:
+        snapshot = _download(repo)
+    if snapshot is None:
+        raise MissingWeightsError(
+            f"{repo}: not in the local Hugging Face cache ({hub_cache_dir()}); fetch it with "
+            f"`huggingface-cli download {repo}` (or download its weight file and pass that path)"
+            + (f"; {hint}" if hint else "")
+        )
+    return snapshot
+
+
+def resolve_hub(spec: str, expert: str | None = None, *, download: bool = False,
+                hint: str | None = None) -> tuple[Path, str]:
+    """``(file, why)`` for a hub spec: ``REPO:FILENAME`` names the file; for a repository of
+    :data:`twoxplat.experts.hub.REPOS` ``expert`` (``geometry`` | ``appearance``) takes its preferred file present
+    in the snapshot; any other repository goes by the folder rules (:func:`_weights_in_folder`, first file).
+    Raises MissingWeightsError (no snapshot, no such file, none of the expert's files) or BadInputError
+    (an ambiguous unknown repository)."""
+    repo, filename = split_spec(spec)
+    snapshot = _snapshot_or_raise(repo, download, hint)
+    if filename is not None:
+        path = snapshot / filename
+        if not path.is_file():
+            present = sorted(p.name for p in snapshot.iterdir() if p.name.endswith(WEIGHT_SUFFIXES))
+            raise MissingWeightsError(f"{spec}: no file {filename} in the cached snapshot of {repo} "
+                                      f"(it holds {present or 'no weight files'})")
+        entry = hub.lookup(repo, filename)
+        if entry is not None and expert is not None and expert not in hub.ROLES[entry.role]:
+            raise bad_input(spec, f"{filename} holds no {expert} expert ({hub.describe(entry)})")
+        return path, "named explicitly" + (f" ({hub.describe(entry)})" if entry else "")
+    if expert is not None:
+        try:
+            chosen = hub.pick(repo, expert, {p.name for p in snapshot.iterdir() if p.is_file()})
+        except LookupError as err:
+            raise MissingWeightsError(str(err) + (f"; {hint}" if hint else "")) from None
+        if chosen is not None:
+            entry, why = chosen
+            return snapshot / entry.name, f"{why} of {repo} ({hub.describe(entry)})"
+    return _weights_in_folder(snapshot)[0], f"the weight file of {repo}"
+
+
+def resolve_checkpoint(source: str | Path, *, download: bool = False, hint: str | None = None,
+                       expert: str | None = None) -> list[Path]:
     """Weight files for ``source``: a file, a folder (see :func:`_weights_in_folder`) or a hub id
-    ``owner/name`` looked up in the local hub cache only, unless ``download=True``.
+    ``owner/name`` (or ``owner/name:FILENAME``) looked up in the local hub cache only, unless ``download=True``.
+    With ``expert``, a known repository gives that expert's file (:func:`resolve_hub`).
 
     ``hint`` is appended to the missing-weights message (e.g. where the file is published).
     """
@@ -99,17 +154,10 @@ def resolve_checkpoint(source: str | Path, *, download: bool = False, hint: str 
     if path.is_dir():
         return _weights_in_folder(path)
     text = str(source)
-    if HUB_ID.match(text) and not text.endswith(WEIGHT_SUFFIXES):
-        snapshot = cached_snapshot(text)
-        if snapshot is None and download:
-            snapshot = _download(text)
-        if snapshot is not None:
-            return _weights_in_folder(snapshot)
-        raise MissingWeightsError(
-            f"{text}: not in the local Hugging Face cache ({hub_cache_dir()}); fetch it with "
-            f"`huggingface-cli download {text}` (or download its weight file and pass that path)"
-            + (f"; {hint}" if hint else "")
-        )
+    if is_hub_spec(text):
+        if split_spec(text)[1] is not None or expert is not None:
+            return [resolve_hub(text, expert, download=download, hint=hint)[0]]
+        return _weights_in_folder(_snapshot_or_raise(text, download, hint))
     raise MissingWeightsError(
         f"{path}: checkpoint file not found; download it and put it at this path" + (f" ({hint})" if hint else "")
     )

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -63,7 +62,6 @@ DEPTH_DIR = "depth"
 #: da3 network input side when ``resolution`` is not given (REFERENCE.md §3.3, §3.4).
 DA3_UPSTREAM_RESOLUTION = 504  # upstream DA3 files: the API's upper-bound resize of the long side
 DA3_TWOXPLAT_RESOLUTION = 224  # the 2Xplat geometry expert: the training square (cover + centre crop)
-_HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
 
 @dataclass
@@ -176,38 +174,55 @@ def validate(config: PosesConfig) -> None:
 
 
 # --------------------------------------------------------------------------------------------- experts
-def find_da3_checkpoint(spec: str | None) -> str | None:
-    """The DA3 checkpoint to use: ``spec`` or ``$TWOXPLAT_DA3_CHECKPOINT``; None when neither is set.
+def find_da3_checkpoint(spec: str | None) -> tuple[str | None, str]:
+    """``(checkpoint file or folder, why)``: ``spec``, else ``$TWOXPLAT_DA3_CHECKPOINT``, else the geometry expert
+    of the 2Xplat repository when its snapshot is in the local hub cache; ``(None, why)`` when none applies.
 
-    An existing file or folder is returned as a path; ``owner/name`` that is not a local path is returned as a
-    hub id. Anything else raises :class:`MissingWeightsError`.
+    An existing file or folder is used as is. A hub id (``owner/name`` or ``owner/name:FILENAME``) resolves in the
+    local hub cache to the file the geometry expert loads (:func:`twoxplat.experts.checkpoints.resolve_hub`: the
+    2Xplat-L ``.pt`` for ``HwasikJeong/2Xplat``). Anything else raises :class:`MissingWeightsError`.
     """
-    spec = spec or os.environ.get(ENV_DA3_CHECKPOINT) or None
-    if spec is None:
-        return None
-    if Path(spec).expanduser().exists():
-        return str(Path(spec).expanduser())
-    if _HUB_ID.match(spec):
-        return spec
-    raise MissingWeightsError(f"{spec}: DA3 checkpoint not found (pass an existing file, folder or hub id)")
+    from twoxplat.experts.checkpoints import cached_snapshot, is_hub_spec, resolve_hub
+    from twoxplat.experts.hub import DEFAULT_REPO, GEOMETRY
+
+    given = spec or os.environ.get(ENV_DA3_CHECKPOINT) or None
+    if given is None:
+        if cached_snapshot(DEFAULT_REPO) is None:
+            return None, f"no DA3 checkpoint given, in ${ENV_DA3_CHECKPOINT} or cached from {DEFAULT_REPO}"
+        try:
+            path, why = resolve_hub(DEFAULT_REPO, GEOMETRY)
+        except MissingWeightsError as err:
+            return None, str(err)
+        return str(path), f"found in the local hub cache: {why}"
+    origin = "--checkpoint" if spec else f"${ENV_DA3_CHECKPOINT}"
+    if Path(given).expanduser().exists():
+        return str(Path(given).expanduser()), f"{origin}"
+    if is_hub_spec(given):
+        path, why = resolve_hub(given, GEOMETRY)
+        return str(path), f"{origin} {given}: {why}"
+    raise MissingWeightsError(f"{given}: DA3 checkpoint not found (pass an existing file, folder or hub id)")
 
 
 def choose_expert(config: PosesConfig) -> tuple[str, str | None]:
-    """``(expert, checkpoint)``; announces the choice in one line when ``expert`` is ``auto``."""
+    """``(expert, checkpoint file or folder)``; announces the choice and its reason in one line unless the
+    expert was named and the checkpoint given as a path."""
     if config.expert == "sfm":
         return "sfm", None
-    checkpoint = find_da3_checkpoint(config.checkpoint)
+    checkpoint, why = find_da3_checkpoint(config.checkpoint)
     if config.expert == "da3":
         if checkpoint is None:
             raise MissingWeightsError(
-                f"no DA3 checkpoint: pass --checkpoint PATH|HUB_ID or set ${ENV_DA3_CHECKPOINT} (or use --expert sfm)"
+                f"no DA3 checkpoint ({why}): pass --checkpoint PATH|HUB_ID or set ${ENV_DA3_CHECKPOINT} "
+                "(or use --expert sfm)"
             )
+        if config.checkpoint is None or not Path(config.checkpoint).expanduser().exists():
+            console.log(f"expert: da3 (checkpoint {checkpoint}; {why})")
         return "da3", checkpoint
     if checkpoint is None:
         # no option name here: run calls its option --geometry-checkpoint
-        console.log(f"expert: sfm (classical pycolmap SfM; no DA3 checkpoint given or in ${ENV_DA3_CHECKPOINT})")
+        console.log(f"expert: sfm (classical pycolmap SfM; {why})")
         return "sfm", None
-    console.log(f"expert: da3 (checkpoint {checkpoint})")
+    console.log(f"expert: da3 (checkpoint {checkpoint}; {why})")
     return "da3", checkpoint
 
 

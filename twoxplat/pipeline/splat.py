@@ -25,7 +25,7 @@ import torch
 from twoxplat import console
 from twoxplat.cameras import Cameras, camera_centers, intrinsics_vector
 from twoxplat.errors import MissingWeightsError, OutOfMemoryError, ReconstructionError, UsageError, bad_input
-from twoxplat.experts.checkpoints import HUB_ID, cached_snapshot, resolve_checkpoint
+from twoxplat.experts.checkpoints import is_hub_spec, resolve_checkpoint, resolve_hub
 from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import check_writable
 from twoxplat.io.colmap import read_model
@@ -37,9 +37,9 @@ from twoxplat.runtime import precision_name, resolve_device, resolve_precision
 EXPERTS = ("auto", "mvp", "classical")
 #: Where the MVP / 2Xplat weights are published (looked up in the local hub cache only).
 DEFAULT_MVP_CHECKPOINT = "HwasikJeong/2Xplat"
-#: The MVP weight files of the published repos, in order of preference, when ``--checkpoint`` names a folder or a
-#: hub snapshot holding several checkpoints (HwasikJeong/2Xplat also holds the DA3 safetensors).
-MVP_FILES = ("mvp_dl3dv_lr.pt", "2xplat_dl3dv_lr.pt", "2xplat_large_dl3dv_lr.pt", "mvp.pt")
+#: The MVP weight files of the published repos, in order of preference, when ``--checkpoint`` names a local folder
+#: holding several checkpoints (a hub id goes by the table in :mod:`twoxplat.experts.hub`, in the same order).
+MVP_FILES = ("2xplat_large_dl3dv_lr.pt", "2xplat_dl3dv_lr.pt", "mvp_dl3dv_lr.pt", "mvp.pt")
 #: Default ``--resolution``: the square crop side of the published 224² MVP checkpoints; the classical long side.
 MVP_RESOLUTION, CLASSICAL_RESOLUTION = 224, 256
 #: DPT-head chunk sizes (views at a time) tried, in order, when a whole forward pass does not fit in memory.
@@ -145,37 +145,42 @@ def check_images_match(images: Path, cameras: Cameras, context: list[str], poses
 
 # ------------------------------------------------------------------------------------------------- experts
 def resolve_expert(config: SplatConfig) -> tuple[str, str | None]:
-    """(expert, checkpoint path or None). ``auto`` -> mvp when a checkpoint resolves locally, else classical."""
+    """(expert, checkpoint path or None). ``auto`` -> mvp when a checkpoint resolves locally, else classical.
+    The choice is announced with its reason unless the expert was named and the checkpoint given as a path."""
     if config.expert not in EXPERTS:
         raise UsageError(f"--expert {config.expert}: expected one of {', '.join(EXPERTS)}")
     if config.expert == "classical":
         return "classical", None
     source = config.checkpoint or DEFAULT_MVP_CHECKPOINT
     try:
-        checkpoint = find_mvp_checkpoint(source)
+        checkpoint, why = find_mvp_checkpoint(source)
     except MissingWeightsError as exc:
         if config.expert == "mvp" or config.checkpoint is not None:
             raise
         console.log(f"appearance expert: classical (no MVP checkpoint found: {exc})")
         return "classical", None
-    if config.expert == "auto":
-        console.log(f"appearance expert: mvp ({checkpoint})")
+    if config.expert == "auto" or not Path(source).expanduser().exists():
+        console.log(f"appearance expert: mvp ({checkpoint}; {why})")
     return "mvp", str(checkpoint)
 
 
-def find_mvp_checkpoint(source: str) -> Path:
-    """The MVP weight file for ``--checkpoint``: a file as is; in a folder or a cached hub snapshot the first of
-    :data:`MVP_FILES` present, else what :func:`resolve_checkpoint` picks. Raises MissingWeightsError."""
+def find_mvp_checkpoint(source: str) -> tuple[Path, str]:
+    """``(weight file, why)`` for ``--checkpoint``: a file as is; in a local folder the first of :data:`MVP_FILES`
+    present, else what :func:`resolve_checkpoint` picks; a hub id (``owner/name[:FILENAME]``) in the local cache
+    via :func:`twoxplat.experts.checkpoints.resolve_hub` (2Xplat-L first for HwasikJeong/2Xplat). Raises
+    MissingWeightsError."""
+    from twoxplat.experts.hub import APPEARANCE
     from twoxplat.experts.mvp import WEIGHTS_HINT
 
     path = Path(source).expanduser()
-    folder = path if path.is_dir() else None
-    if not path.exists() and HUB_ID.match(str(source)):
-        folder = cached_snapshot(str(source))
-    for name in MVP_FILES if folder is not None else ():
-        if (folder / name).is_file():
-            return folder / name
-    return resolve_checkpoint(source, hint=WEIGHTS_HINT)[0]
+    if path.is_file():
+        return path, "the file given"
+    if is_hub_spec(source):
+        return resolve_hub(str(source), APPEARANCE, hint=WEIGHTS_HINT)
+    for name in MVP_FILES if path.is_dir() else ():
+        if (path / name).is_file():
+            return path / name, f"the first present of {', '.join(MVP_FILES)} in the folder"
+    return resolve_checkpoint(source, hint=WEIGHTS_HINT)[0], "the folder's weight file"
 
 
 def working_size(height: int, width: int, resolution: int) -> tuple[int, int]:
@@ -275,7 +280,7 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
 
     gaussians.metadata = {
         "producer": "2xplat splat", "expert": expert, "context_views": context, "seed": config.seed,
-        "frame": "world frame of the input COLMAP model", "options": _options(config, resolution),
+        "frame": "world frame of the input COLMAP model", "options": _options(config, resolution, checkpoint),
         "stats": _jsonable(_reproducible(stats)),
     }
     start = time.perf_counter()
@@ -417,10 +422,12 @@ def _run_classical(images: torch.Tensor, cameras: Cameras, points, config: Splat
     return classical_gaussians(images, cameras, pts, classical, generator)
 
 
-def _options(config: SplatConfig, resolution: int) -> dict:
+def _options(config: SplatConfig, resolution: int, checkpoint: str | None) -> dict:
+    """The options as used: the expert's resolution and the weight file it loaded (a hub id resolved)."""
     options = asdict(config)
     options.pop("overwrite")
     options["resolution"] = resolution
+    options["checkpoint"] = checkpoint
     return options
 
 
