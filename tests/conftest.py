@@ -65,3 +65,11 @@ def _loud_console():
     from twoxplat import console
 
     console.set_quiet(False)
+
+
+@pytest.fixture(autouse=True)
+def _empty_hub_cache(tmp_path_factory, monkeypatch):
+    """No test sees the user's Hugging Face cache: with the 2Xplat snapshot there, ``auto`` experts would load the
+    real weights. Tests that need a snapshot build one and point ``HF_HUB_CACHE`` at it."""
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path_factory.getbasetemp() / "empty-hub-cache"))
+    monkeypatch.delenv("HF_HOME", raising=False)
