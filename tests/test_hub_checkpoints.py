@@ -13,10 +13,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from PIL import Image
 from typer.testing import CliRunner
 
 from twoxplat.cli.main import app
-from twoxplat.errors import EXIT_BAD_INPUT, EXIT_MISSING_WEIGHTS, BadInputError, MissingWeightsError
+from twoxplat.errors import (
+    EXIT_BAD_INPUT, EXIT_MISSING_WEIGHTS, EXIT_USAGE, BadInputError, MissingWeightsError, UsageError,
+)
 from twoxplat.experts import hub
 from twoxplat.experts.checkpoints import resolve_checkpoint, resolve_hub
 from twoxplat.experts.da3 import DA3Net
@@ -125,12 +128,19 @@ def test_without_the_snapshot_auto_falls_back_and_named_experts_refuse(cache):
         poses.choose_expert(poses.PosesConfig(checkpoint=REPO))
 
 
+def _images(folder: Path) -> Path:
+    folder.mkdir()
+    for i in range(2):
+        Image.new("RGB", (32, 24), (40 * i, 90, 200)).save(folder / f"{i}.png")
+    return folder
+
+
 def test_poses_cli_hub_id_errors_have_their_exit_codes(cache, tmp_path):
     _snapshot(cache, REPO, {"mvp_dl3dv_lr.pt": b"\0"})
-    images = tmp_path / "images"
-    images.mkdir()
+    images = _images(tmp_path / "images")
     result = runner.invoke(app, ["poses", str(images), "-o", str(tmp_path / "ws"), "--checkpoint", REPO])
-    assert result.exit_code in (EXIT_MISSING_WEIGHTS, EXIT_BAD_INPUT), result.output
+    assert result.exit_code == EXIT_MISSING_WEIGHTS, result.output
+    assert "none of the geometry expert's published files" in result.output
     result = runner.invoke(app, ["poses", str(images), "-o", str(tmp_path / "ws"), "--checkpoint",
                                  f"{REPO}:mvp_dl3dv_lr.pt"])
     assert result.exit_code == EXIT_BAD_INPUT, result.output
@@ -168,3 +178,43 @@ def test_the_table_is_in_poses_help():
     assert "da3_giant.safetensors (geometry, giant, CC-BY-NC-4.0)" in hub.table()
     result = runner.invoke(app, ["poses", "--help"], env={"COLUMNS": "2000"})
     assert result.exit_code == 0 and hub.table() in " ".join(result.output.split())
+
+
+def test_variant_picks_the_published_file_of_that_variant(cache, tmp_path):
+    snapshot = _snapshot(cache, REPO, {name: b"\0" for name in ALL_FILES})
+    assert resolve_hub(REPO, hub.GEOMETRY, variant="giant")[0] == snapshot / "2xplat_dl3dv_lr.pt"
+    assert resolve_hub(REPO, hub.APPEARANCE, variant="giant")[0] == snapshot / "2xplat_dl3dv_lr.pt"
+    assert resolve_hub(REPO, hub.APPEARANCE, variant="mvp-224")[0] == snapshot / "mvp_dl3dv_lr.pt"
+    assert resolve_hub(REPO, hub.GEOMETRY, variant="large")[0] == snapshot / "2xplat_large_dl3dv_lr.pt"
+    (snapshot / "2xplat_dl3dv_lr.pt").unlink()
+    assert resolve_hub(REPO, hub.GEOMETRY, variant="giant")[0] == snapshot / "da3_giant.safetensors"
+    with pytest.raises(MissingWeightsError, match="2xplat_dl3dv_lr.pt"):
+        resolve_hub(REPO, hub.APPEARANCE, variant="giant")
+    with pytest.raises(UsageError, match="--variant small: HwasikJeong/2Xplat publishes"):
+        resolve_hub(REPO, hub.GEOMETRY, variant="small")
+    with pytest.raises(UsageError, match="--variant large"):  # a named file and a variant: two choices
+        resolve_hub(f"{REPO}:mvp_dl3dv_lr.pt", hub.APPEARANCE, variant="large")
+    # the pipelines: the default repository, a hub id, and a local path (refused with a variant)
+    assert poses.choose_expert(poses.PosesConfig(variant="large"))[1] == str(snapshot / "2xplat_large_dl3dv_lr.pt")
+    assert splat.resolve_expert(splat.SplatConfig(variant="mvp-224"))[1] == str(snapshot / "mvp_dl3dv_lr.pt")
+    with pytest.raises(UsageError):
+        splat.resolve_expert(splat.SplatConfig(checkpoint=str(snapshot / "mvp_dl3dv_lr.pt"), variant="large"))
+    images = _images(tmp_path / "images")
+    result = runner.invoke(app, ["poses", str(images), "-o", str(tmp_path / "ws"), "--variant", "tiny"])
+    assert result.exit_code == EXIT_USAGE and "--variant tiny" in result.output, result.output
+
+
+def test_variant_without_the_snapshot_is_not_found(cache):
+    with pytest.raises(MissingWeightsError):
+        poses.choose_expert(poses.PosesConfig(variant="large"))
+    with pytest.raises(MissingWeightsError):
+        splat.resolve_expert(splat.SplatConfig(variant="large"))
+
+
+def test_run_passes_variant_to_both_experts(cache, tiny_2xplat, tmp_path):
+    _snapshot(cache, REPO, {"2xplat_large_dl3dv_lr.pt": tiny_2xplat})
+    images = _images(tmp_path / "images")
+    result = runner.invoke(app, ["run", str(images), "-o", str(tmp_path / "ws"), "--variant", "giant"])
+    assert result.exit_code == EXIT_MISSING_WEIGHTS and "2xplat_dl3dv_lr.pt" in result.output, result.output
+    result = runner.invoke(app, ["run", str(images), "-o", str(tmp_path / "ws"), "--variant", "small"])
+    assert result.exit_code == EXIT_USAGE and "--variant small" in result.output, result.output

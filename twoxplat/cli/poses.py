@@ -40,6 +40,9 @@ def register(app: typer.Typer) -> None:
                  "in the local Hugging Face cache (never downloaded): HwasikJeong/2Xplat gives the 2Xplat-L "
                  "geometry expert (2xplat_large_dl3dv_lr.pt); REPO:FILENAME picks another published file.",
             show_default="$TWOXPLAT_DA3_CHECKPOINT, else HwasikJeong/2Xplat if cached")] = None,
+        variant: Annotated[Optional[str], typer.Option(
+            help="Which published file of a supported hub repository to load: large | giant (2Xplat-L / -G; DA3 repositories: small | base | large | giant).",
+            show_default="the repository's documented default (2Xplat-L)")] = None,
         camera_mode: Annotated[str, typer.Option(
             help="single | per-image | auto (sfm: one shared camera; da3: per-image predictions, one shared camera "
                  "with --intrinsics). da3 single: the predicted intrinsics averaged over the images.")] = "auto",
@@ -95,7 +98,7 @@ def register(app: typer.Typer) -> None:
             from twoxplat.pipeline import poses as stage  # lazy: keeps --help fast
 
             config = stage.PosesConfig(
-                expert=expert, checkpoint=checkpoint, camera_mode=camera_mode,
+                expert=expert, checkpoint=checkpoint, variant=variant, camera_mode=camera_mode,
                 intrinsics=None if intrinsics is None else parse_floats(
                     intrinsics, 4, "--intrinsics", "fx,fy,cx,cy in pixels"),
                 focal_prior=focal_prior, max_views=max_views, resolution=resolution, ref_view=ref_view,

@@ -25,6 +25,9 @@ def register(app: typer.Typer) -> None:
         appearance_checkpoint: Annotated[Optional[str], typer.Option(
             help="MVP checkpoint path, hub id or REPO:FILENAME.",
             show_default="2xplat_large_dl3dv_lr.pt of HwasikJeong/2Xplat from the local hub cache")] = None,
+        variant: Annotated[Optional[str], typer.Option(
+            help="Which published file of a supported hub repository to load: large | giant (2Xplat-L / -G, for both learned experts).",
+            show_default="the repository's documented default (2Xplat-L)")] = None,
         holdout: Annotated[int, typer.Option(
             callback=zero_or_at_least(2),
             help="Hold every N-th image (0, N, 2N, ...) out of the splat and score it in metrics.json (0: none; "
@@ -59,7 +62,7 @@ def register(app: typer.Typer) -> None:
 
             return stage.main(images, output, stage.RunConfig(
                 geometry=geometry, geometry_checkpoint=geometry_checkpoint, appearance=appearance,
-                appearance_checkpoint=appearance_checkpoint, holdout=holdout, refine=refine, budget_s=budget_s,
+                appearance_checkpoint=appearance_checkpoint, variant=variant, holdout=holdout, refine=refine, budget_s=budget_s,
                 iterations=iterations, resolution=resolution, precision=precision, seed=seed, device=device,
                 overwrite=overwrite))
 

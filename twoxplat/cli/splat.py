@@ -37,6 +37,9 @@ def register(app: typer.Typer) -> None:
                                                           "HwasikJeong/2Xplat from the local hub cache, whose "
                                                           "2xplat_large_dl3dv_lr.pt is preferred); REPO:FILENAME "
                                                           "picks another published file.")] = None,
+        variant: Annotated[Optional[str], typer.Option(
+            help="Which published file of a supported hub repository to load: large | giant (2Xplat-L / -G; mvp-224: mvp_dl3dv_lr.pt).",
+            show_default="the repository's documented default (2Xplat-L)")] = None,
         views: Annotated[str, typer.Option(
             callback=_views, help="Context views: all | N >= 2 (farthest-point sampling over camera centres) | "
             "comma-separated image names (at least 2).")] = "all",
@@ -85,7 +88,7 @@ def register(app: typer.Typer) -> None:
             from twoxplat.pipeline import splat as stage  # lazy: keeps --help fast
 
             config = stage.SplatConfig(
-                expert=expert, checkpoint=checkpoint, views=views, resolution=resolution,
+                expert=expert, checkpoint=checkpoint, variant=variant, views=views, resolution=resolution,
                 prune_opacity=prune_opacity, vdo=vdo, max_gaussians=max_gaussians, optimise=optimise,
                 iterations=iterations, budget_s=budget_s, mvs_scale=mvs_scale, precision=precision, seed=seed,
                 device=device, overwrite=overwrite,

@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from twoxplat.errors import MissingWeightsError, NotAvailableError, bad_input
+from twoxplat.errors import MissingWeightsError, NotAvailableError, UsageError, bad_input
 from twoxplat.experts import hub
 from twoxplat.experts.hub import split_spec
 
@@ -111,13 +111,17 @@ def _snapshot_or_raise(repo: str, download: bool, hint: str | None) -> Path:
 
 
 def resolve_hub(spec: str, expert: str | None = None, *, download: bool = False,
-                hint: str | None = None) -> tuple[Path, str]:
+                hint: str | None = None, variant: str | None = None) -> tuple[Path, str]:
     """``(file, why)`` for a hub spec: ``REPO:FILENAME`` names the file; for a repository of
     :data:`twoxplat.experts.hub.REPOS` ``expert`` (``geometry`` | ``appearance``) takes its preferred file present
-    in the snapshot; any other repository goes by the folder rules (:func:`_weights_in_folder`, first file).
-    Raises MissingWeightsError (no snapshot, no such file, none of the expert's files) or BadInputError
-    (an ambiguous unknown repository)."""
+    in the snapshot (of ``variant`` only, when given); any other repository goes by the folder rules
+    (:func:`_weights_in_folder`, first file). Raises MissingWeightsError (no snapshot, no such file, none of the
+    expert's files), BadInputError (an ambiguous unknown repository) or UsageError (a variant that does not
+    exist or cannot apply)."""
     repo, filename = split_spec(spec)
+    if variant is not None and (filename is not None or repo not in hub.REPOS or expert is None):
+        raise UsageError(f"--variant {variant}: chooses among the published files of a supported hub repository "
+                         f"({', '.join(hub.REPOS)}), not with {spec}")
     snapshot = _snapshot_or_raise(repo, download, hint)
     if filename is not None:
         path = snapshot / filename
@@ -131,7 +135,9 @@ def resolve_hub(spec: str, expert: str | None = None, *, download: bool = False,
         return path, "named explicitly" + (f" ({hub.describe(entry)})" if entry else "")
     if expert is not None:
         try:
-            chosen = hub.pick(repo, expert, {p.name for p in snapshot.iterdir() if p.is_file()})
+            chosen = hub.pick(repo, expert, {p.name for p in snapshot.iterdir() if p.is_file()}, variant)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
         except LookupError as err:
             raise MissingWeightsError(str(err) + (f"; {hint}" if hint else "")) from None
         if chosen is not None:

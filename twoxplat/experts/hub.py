@@ -79,18 +79,35 @@ def lookup(repo_id: str, filename: str) -> HubFile | None:
     return next((f for f in repo.files if f.name == filename), None) if repo else None
 
 
-def pick(repo_id: str, expert: str, present: set[str] | list[str]) -> tuple[HubFile, str] | None:
+def variants(repo_id: str, expert: str) -> list[str]:
+    """The ``--variant`` values of a known repository for ``expert`` (in table order, no repeats)."""
+    repo = REPOS.get(repo_id)
+    return list(dict.fromkeys(f.variant for f in repo.for_expert(expert))) if repo else []
+
+
+def pick(repo_id: str, expert: str, present: set[str] | list[str],
+         variant: str | None = None) -> tuple[HubFile, str] | None:
     """``(file, reason)``: the file ``expert`` loads from a snapshot of a known repository holding ``present``
-    (names), or None when the repository is unknown. Raises LookupError when it is known but holds none of the
-    files that expert can load."""
+    (names), restricted to ``variant`` when given; None when the repository is unknown. Raises ValueError for a
+    variant the repository does not publish for that expert, LookupError when none of the candidate files is
+    present."""
     repo = REPOS.get(repo_id)
     if repo is None:
         return None
     candidates = repo.for_expert(expert)
+    if variant is not None:
+        if variant not in variants(repo_id, expert):
+            raise ValueError(f"--variant {variant}: {repo_id} publishes the {expert} expert as "
+                             f"{', '.join(variants(repo_id, expert)) or 'nothing'}")
+        candidates = [c for c in candidates if c.variant == variant]
     for rank, entry in enumerate(candidates):
         if entry.name in present:
-            why = "the documented default" if rank == 0 else \
-                f"the first present of {', '.join(c.name for c in candidates)}"
+            if variant is not None:
+                why = f"--variant {variant}"
+            elif rank == 0:
+                why = "the documented default"
+            else:
+                why = f"the first present of {', '.join(c.name for c in candidates)}"
             return entry, why
     raise LookupError(f"{repo_id}: the local snapshot holds none of the {expert} expert's published files "
                       f"({', '.join(c.name for c in candidates)})")

@@ -70,6 +70,7 @@ class PosesConfig:
 
     expert: str = "auto"  #: auto | da3 | sfm (auto: da3 when a checkpoint is found, else sfm)
     checkpoint: str | None = None  #: DA3 checkpoint path or hub id (default: $TWOXPLAT_DA3_CHECKPOINT)
+    variant: str | None = None  #: da3: which published file of a hub repository (large | giant ...; None: default)
     camera_mode: str = "auto"  #: auto | single | per-image
     intrinsics: tuple[float, float, float, float] | None = None  #: known fx, fy, cx, cy at the stored size
     #: (da3: they replace the predicted intrinsics after prediction; the poses are predicted without them)
@@ -174,32 +175,37 @@ def validate(config: PosesConfig) -> None:
 
 
 # --------------------------------------------------------------------------------------------- experts
-def find_da3_checkpoint(spec: str | None) -> tuple[str | None, str]:
+def find_da3_checkpoint(spec: str | None, variant: str | None = None) -> tuple[str | None, str]:
     """``(checkpoint file or folder, why)``: ``spec``, else ``$TWOXPLAT_DA3_CHECKPOINT``, else the geometry expert
     of the 2Xplat repository when its snapshot is in the local hub cache; ``(None, why)`` when none applies.
 
     An existing file or folder is used as is. A hub id (``owner/name`` or ``owner/name:FILENAME``) resolves in the
     local hub cache to the file the geometry expert loads (:func:`twoxplat.experts.checkpoints.resolve_hub`: the
-    2Xplat-L ``.pt`` for ``HwasikJeong/2Xplat``). Anything else raises :class:`MissingWeightsError`.
+    2Xplat-L ``.pt`` for ``HwasikJeong/2Xplat``, or the file of ``variant``). Anything else raises
+    :class:`MissingWeightsError`; ``variant`` with a local path raises :class:`UsageError`.
     """
     from twoxplat.experts.checkpoints import cached_snapshot, is_hub_spec, resolve_hub
     from twoxplat.experts.hub import DEFAULT_REPO, GEOMETRY
 
     given = spec or os.environ.get(ENV_DA3_CHECKPOINT) or None
     if given is None:
-        if cached_snapshot(DEFAULT_REPO) is None:
+        if cached_snapshot(DEFAULT_REPO) is None and variant is None:
             return None, f"no DA3 checkpoint given, in ${ENV_DA3_CHECKPOINT} or cached from {DEFAULT_REPO}"
         try:
-            path, why = resolve_hub(DEFAULT_REPO, GEOMETRY)
+            path, why = resolve_hub(DEFAULT_REPO, GEOMETRY, variant=variant)
         except MissingWeightsError as err:
+            if variant is not None:
+                raise
             return None, str(err)
         return str(path), f"found in the local hub cache: {why}"
     origin = "--checkpoint" if spec else f"${ENV_DA3_CHECKPOINT}"
+    if is_hub_spec(given):
+        path, why = resolve_hub(given, GEOMETRY, variant=variant)
+        return str(path), f"{origin} {given}: {why}"
+    if variant is not None:
+        raise UsageError(f"--variant {variant}: chooses a file of a hub repository, not of the path {given}")
     if Path(given).expanduser().exists():
         return str(Path(given).expanduser()), f"{origin}"
-    if is_hub_spec(given):
-        path, why = resolve_hub(given, GEOMETRY)
-        return str(path), f"{origin} {given}: {why}"
     raise MissingWeightsError(f"{given}: DA3 checkpoint not found (pass an existing file, folder or hub id)")
 
 
@@ -208,7 +214,7 @@ def choose_expert(config: PosesConfig) -> tuple[str, str | None]:
     expert was named and the checkpoint given as a path."""
     if config.expert == "sfm":
         return "sfm", None
-    checkpoint, why = find_da3_checkpoint(config.checkpoint)
+    checkpoint, why = find_da3_checkpoint(config.checkpoint, config.variant)
     if config.expert == "da3":
         if checkpoint is None:
             raise MissingWeightsError(

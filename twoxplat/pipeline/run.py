@@ -55,6 +55,8 @@ class RunConfig:
     geometry_checkpoint: str | None = None
     appearance: str = "auto"  #: splat expert: auto | mvp | classical
     appearance_checkpoint: str | None = None
+    #: which published file of a hub repository both learned experts load (large | giant ...; None: the default)
+    variant: str | None = None
     holdout: int = 0  #: every N-th image (0, N, 2N, ...) is held out of the splat and scored (0: use all; N >= 2)
     refine: bool = False  #: align the held-out cameras to their images (EPA) before scoring them (needs holdout)
     budget_s: float | None = None  #: classical splat: optional wall-clock cap of the optimisation, seconds
@@ -287,16 +289,20 @@ def _check(images: Path, workspace: Path, config: RunConfig) -> tuple[list[str],
     _check_outputs(workspace, images, names, config)
     common = {"seed": config.seed, "device": config.device, "overwrite": True}
     poses_config = poses.PosesConfig(expert=config.geometry, checkpoint=config.geometry_checkpoint,
+                                     variant=config.variant,
                                      precision=config.precision, **common)
     with _named_as_in_run({"--expert": "--geometry", "--checkpoint": "--geometry-checkpoint"}):
         poses.validate(poses_config)
         poses_config.expert, poses_config.checkpoint = poses.choose_expert(poses_config)
+        poses_config.variant = None  # the checkpoint is now the variant's file
     schedule = {k: v for k, v in (("iterations", config.iterations), ("budget_s", config.budget_s)) if v is not None}
     splat_config = splat.SplatConfig(expert=config.appearance, checkpoint=config.appearance_checkpoint,
+                                     variant=config.variant,
                                      resolution=config.resolution, precision=config.precision, **schedule, **common)
     with _named_as_in_run({"--expert": "--appearance", "--checkpoint": "--appearance-checkpoint"}):
         splat.validate(splat_config)
         splat_config.expert, splat_config.checkpoint = splat.resolve_expert(splat_config)
+        splat_config.variant = None
     for checkpoint in (poses_config.checkpoint, splat_config.checkpoint):  # a junk file fails now, not after SfM
         if checkpoint is not None:
             for path in resolve_checkpoint(checkpoint):

@@ -57,6 +57,7 @@ RUNTIME_STATS = ("seconds", "mvs_seconds", "init_seconds", "memory")
 class SplatConfig:
     expert: str = "auto"  #: auto | mvp | classical
     checkpoint: str | None = None  #: MVP checkpoint path or hub id (default: DEFAULT_MVP_CHECKPOINT if cached)
+    variant: str | None = None  #: mvp: which published file of a hub repository (large | giant | mvp-224 ...)
     views: str = "all"  #: "all", a count (farthest-point sampling over camera centres) or comma-separated names
     #: mvp: side S of the square network input (multiple of 4·patch); classical: long side of the working images
     #: (never upsampled). None: MVP_RESOLUTION / CLASSICAL_RESOLUTION; at least MIN_RESOLUTION.
@@ -153,9 +154,9 @@ def resolve_expert(config: SplatConfig) -> tuple[str, str | None]:
         return "classical", None
     source = config.checkpoint or DEFAULT_MVP_CHECKPOINT
     try:
-        checkpoint, why = find_mvp_checkpoint(source)
+        checkpoint, why = find_mvp_checkpoint(source, config.variant)
     except MissingWeightsError as exc:
-        if config.expert == "mvp" or config.checkpoint is not None:
+        if config.expert == "mvp" or config.checkpoint is not None or config.variant is not None:
             raise
         console.log(f"appearance expert: classical (no MVP checkpoint found: {exc})")
         return "classical", None
@@ -164,19 +165,21 @@ def resolve_expert(config: SplatConfig) -> tuple[str, str | None]:
     return "mvp", str(checkpoint)
 
 
-def find_mvp_checkpoint(source: str) -> tuple[Path, str]:
+def find_mvp_checkpoint(source: str, variant: str | None = None) -> tuple[Path, str]:
     """``(weight file, why)`` for ``--checkpoint``: a file as is; in a local folder the first of :data:`MVP_FILES`
     present, else what :func:`resolve_checkpoint` picks; a hub id (``owner/name[:FILENAME]``) in the local cache
     via :func:`twoxplat.experts.checkpoints.resolve_hub` (2Xplat-L first for HwasikJeong/2Xplat). Raises
-    MissingWeightsError."""
+    MissingWeightsError; UsageError for ``variant`` (the published file of that variant) with a local path."""
     from twoxplat.experts.hub import APPEARANCE
     from twoxplat.experts.mvp import WEIGHTS_HINT
 
     path = Path(source).expanduser()
+    if is_hub_spec(source):
+        return resolve_hub(str(source), APPEARANCE, hint=WEIGHTS_HINT, variant=variant)
+    if variant is not None:
+        raise UsageError(f"--variant {variant}: chooses a file of a hub repository, not of the path {source}")
     if path.is_file():
         return path, "the file given"
-    if is_hub_spec(source):
-        return resolve_hub(str(source), APPEARANCE, hint=WEIGHTS_HINT)
     for name in MVP_FILES if path.is_dir() else ():
         if (path / name).is_file():
             return path / name, f"the first present of {', '.join(MVP_FILES)} in the folder"
