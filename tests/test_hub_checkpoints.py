@@ -218,3 +218,20 @@ def test_run_passes_variant_to_both_experts(cache, tiny_2xplat, tmp_path):
     assert result.exit_code == EXIT_MISSING_WEIGHTS and "2xplat_dl3dv_lr.pt" in result.output, result.output
     result = runner.invoke(app, ["run", str(images), "-o", str(tmp_path / "ws"), "--variant", "small"])
     assert result.exit_code == EXIT_USAGE and "--variant small" in result.output, result.output
+
+
+def test_loaders_given_the_hub_id_read_the_2xplat_file(cache, tiny_2xplat):
+    """eval --protocol and finetune load through load_mvp / load_da3 / read_state_dict: a hub id with several files
+    reaches the 2Xplat checkpoint there too, instead of refusing the choice."""
+    from twoxplat.experts.checkpoints import read_state_dict
+    from twoxplat.experts.da3 import load_da3
+    from twoxplat.experts.mvp import load_mvp
+
+    _snapshot(cache, REPO, {"2xplat_large_dl3dv_lr.pt": tiny_2xplat, "mvp_dl3dv_lr.pt": b"\0",
+                            "da3_large.safetensors": b"\0", "da3_giant.safetensors": b"\0"})
+    expected = torch.load(tiny_2xplat, weights_only=True)["ema"]
+    assert read_state_dict(REPO, expert="appearance").keys() == expected.keys()
+    assert load_mvp(REPO).config == MVP_TINY
+    geometry, _ = load_da3(REPO)
+    tiny = DA3Net("da3-tiny-l", prune=True)
+    assert sum(p.numel() for p in geometry.parameters()) == sum(p.numel() for p in tiny.parameters())

@@ -217,10 +217,12 @@ def _read_file(path: Path) -> dict[str, Tensor]:
     return obj
 
 
-def read_state_dict(source: str | Path, *, download: bool = False, hint: str | None = None) -> dict[str, Tensor]:
-    """All tensors of a checkpoint (CPU), keys as stored. See :func:`resolve_checkpoint` for ``source``."""
+def read_state_dict(source: str | Path, *, download: bool = False, hint: str | None = None,
+                    expert: str | None = None) -> dict[str, Tensor]:
+    """All tensors of a checkpoint (CPU), keys as stored. See :func:`resolve_checkpoint` for ``source`` and
+    ``expert`` (which file of a known hub repository)."""
     state: dict[str, Tensor] = {}
-    for path in resolve_checkpoint(source, download=download, hint=hint):
+    for path in resolve_checkpoint(source, download=download, hint=hint, expert=expert):
         state.update(_read_file(path))
     return state
 

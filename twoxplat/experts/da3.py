@@ -762,7 +762,7 @@ def load_da3(source: str | Path, preset: str | None = None, *, prune: bool = Tru
     Returns:
         the model in eval mode and the :class:`LoadReport` (module keys are relative to ``model.model``).
     """
-    state = read_state_dict(source, download=download, hint=PUBLISHED)
+    state = read_state_dict(source, download=download, hint=PUBLISHED, expert="geometry")
     try:
         net_state = network_state(state)
         preset = preset or read_config(source).get("model_name") or infer_preset(net_state)

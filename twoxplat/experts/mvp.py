@@ -479,7 +479,7 @@ def load_mvp(source: str, config: MVPConfig | None = None, device: torch.device 
     appearance half of ``2xplat_*.pt``), a ``.safetensors`` state dict, a folder or a cached hub id
     (:func:`twoxplat.experts.checkpoints.read_state_dict`). ``config`` defaults to :func:`config_for_state`.
     """
-    state = read_state_dict(source, hint=WEIGHTS_HINT)
+    state = read_state_dict(source, hint=WEIGHTS_HINT, expert="appearance")
     model = MVP(config or config_for_state(state))
     load_mvp_state(model, state, source=str(source))
     return model.to(device).eval()

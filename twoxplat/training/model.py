@@ -200,7 +200,8 @@ def build_model(*, geometry: str | None = None, appearance: str | None = None, i
     Returns:
         the model (train mode) and ``{"geometry": source, "appearance": source}`` for the run record.
     """
-    init_state = read_state_dict(init, hint=mvp.WEIGHTS_HINT) if init else None
+    # a hub id's 2Xplat file is the first choice of both experts: asking as the appearance expert finds it
+    init_state = read_state_dict(init, hint=mvp.WEIGHTS_HINT, expert="appearance") if init else None
     sources = {"geometry": "random init", "appearance": "random init"}
     if geometry is None and init is None and not from_scratch:
         raise UsageError("no geometry-expert weights: pass --geometry CKPT or --init CKPT (or --from-scratch)")
@@ -217,7 +218,7 @@ def build_model(*, geometry: str | None = None, appearance: str | None = None, i
         sources["geometry"] = str(geometry)
     else:
         geo = da3.DepthAnything3(geometry_preset or "da3-large", prune=True)
-    app_state = read_state_dict(appearance, hint=mvp.WEIGHTS_HINT) if appearance else None
+    app_state = read_state_dict(appearance, hint=mvp.WEIGHTS_HINT, expert="appearance") if appearance else None
     if appearance_config is None:
         state = app_state or init_state
         appearance_config = mvp.config_for_state(state) if state else mvp.MVP_2XPLAT
