@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import numpy as np
 import OpenImageIO as oiio
@@ -30,6 +31,7 @@ from typer.testing import CliRunner
 from twoxplat import console
 from twoxplat.cameras import Cameras, invert_se3, rotation_angle, rotmat_to_quat_xyzw
 from twoxplat.cli.main import app
+from twoxplat.io.layout import output_name
 from twoxplat.experts.da3 import PRESETS, DA3Net, DepthAnything3, load_da3
 from twoxplat.io.images import list_images, load_views, plan_resize_crop, upper_bound_resize
 from twoxplat.pipeline import poses
@@ -246,7 +248,7 @@ def test_depth_writes_one_exr_per_image_in_the_model_units(full_checkpoint, nois
     expected = F.interpolate(raw, size=(h, w), mode="bilinear", align_corners=False)[:, 0].numpy()
     scale = _sidecar(workspace)["scale_applied"]
     for i, name in enumerate(names):
-        buf = oiio.ImageBuf(str(workspace / "depth" / f"{name}.exr"))
+        buf = oiio.ImageBuf(str(workspace / "depth" / output_name(name, ".exr")))  # named as render's maps
         depth = buf.get_pixels(oiio.FLOAT).reshape(h, w)
         assert np.isfinite(depth).all() and (depth > 0).all()
         np.testing.assert_allclose(depth, expected[i] * scale, rtol=1e-5)
@@ -395,3 +397,12 @@ def test_binary_model_keeps_names_with_whitespace(full_checkpoint, noise_images,
     assert sorted(_by_name(rec)) == ["my photo 0.png", "my photo 1.png"]
     assert _poses(images, "-o", tmp_path / "text", "--expert", "da3", "--checkpoint", full_checkpoint,
                   "--text").exit_code == 2
+
+
+def test_depth_refuses_two_images_of_one_stem_before_any_work(full_checkpoint, noise_images, tmp_path):
+    images = tmp_path / "images"
+    shutil.copytree(noise_images, images)
+    shutil.copy(images / "000.png", images / "001.png")  # 001.jpg and 001.png would both give depth/001.exr
+    result = _poses(images, "-o", tmp_path / "ws", "--expert", "da3", "--checkpoint", full_checkpoint, "--depth")
+    assert result.exit_code == 3 and "'001.jpg' and '001.png' would share the depth map '001.exr'" in result.output
+    assert not (tmp_path / "ws").exists()

@@ -11,6 +11,12 @@ from pathlib import PurePosixPath
 COLMAP_MODEL_STEMS = ("cameras", "images", "points3D", "rigs", "frames")
 
 
+def output_name(image_name: str, suffix: str = ".png") -> str:
+    """``sub/IMG_01.JPG`` -> ``sub/IMG_01.png``: a file made for an image (its render, its depth map) keeps the image's
+    relative path and stem, whichever stage makes it."""
+    return str(PurePosixPath(image_name).with_suffix(suffix))
+
+
 def model_file(relative: str) -> bool:
     """Whether ``relative`` (a path inside a model folder) is a file of a COLMAP sparse model."""
     path = PurePosixPath(relative)

@@ -9,7 +9,7 @@ Output contract (the same for every backend):
   farthest from it is at distance 1. SfM's own frame and scale are arbitrary, so nothing is lost.
 * ``sparse/0`` appears complete or not at all (existing outputs are refused unless ``overwrite``); a
   ``2xplat.json`` sidecar in the workspace records the expert, options, seed, frame convention, counts, timings.
-* da3 with ``depth``: ``WORKSPACE/depth/<name>.exr``, one float32 z-depth map per image at its stored size, in
+* da3 with ``depth``: ``WORKSPACE/depth/<stem>.exr``, one float32 z-depth map per image at its stored size, in
   the units of the written model (scaled with it).
 
 Backends: ``sfm`` (:mod:`twoxplat.sfm`, classical pycolmap SfM) and ``da3`` (:func:`run_da3`, the learned
@@ -44,7 +44,7 @@ from twoxplat.errors import BadInputError, MissingWeightsError, OutOfMemoryError
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import check_text_names
 from twoxplat.io.images import list_images, write_image
-from twoxplat.io.layout import DEPTH, MODEL, model_file
+from twoxplat.io.layout import DEPTH, MODEL, model_file, output_name
 from twoxplat.runtime import PRECISIONS, check_device_name, precision_name
 from twoxplat.sfm import CAMERA_MODES, MAPPERS, MATCHERS, SfMOptions, camera_centers, reconstruct
 
@@ -80,7 +80,7 @@ class PosesConfig:
     ref_view: str = "first"  #: first | middle: the image whose camera becomes the world frame
     triangulate: bool = False  #: multi-view points3D with tracks from the predicted cameras (sfm: always)
     ba: bool = False  #: bundle-adjust the predicted cameras on SIFT tracks (implies triangulate; sfm: always)
-    depth: bool = False  #: da3: write WORKSPACE/depth/<name>.exr (needs a checkpoint with the DualDPT head)
+    depth: bool = False  #: da3: write WORKSPACE/depth/<stem>.exr (needs a checkpoint with the DualDPT head)
     matcher: str = "auto"  #: sfm: auto | exhaustive | sequential
     mapper: str = "incremental"  #: sfm: incremental | global (global needs a focal prior)
     vocab_tree: Path | None = None  #: sfm: vocabulary tree enabling loop detection in sequential matching
@@ -561,11 +561,22 @@ def _depth_file(relative: str) -> bool:
     return relative.endswith(".exr")
 
 
+def _check_depth_names(image_dir: Path, names: list[str]) -> None:
+    """Depth maps are named by the image's stem: two images of one stem (``a.jpg``, ``a.png``) cannot both have one."""
+    files: dict[str, str] = {}
+    for name in names:
+        other = files.setdefault(output_name(name, ".exr"), name)
+        if other != name:
+            raise bad_input(image_dir, f"images {other!r} and {name!r} would share the depth map "
+                            f"{output_name(name, '.exr')!r} (--depth); rename one")
+
+
 def _write_depth(depth_dir: Path, depth: dict[str, np.ndarray], scale: float, overwrite: bool) -> None:
-    """``depth_dir/<name>.exr`` for every map, multiplied by ``scale`` (the model's), written as one folder."""
+    """``depth_dir/<stem>.exr`` for every map (named as ``render --depth`` names its maps), multiplied by ``scale``
+    (the model's), written as one folder."""
     with atomic_path(depth_dir, overwrite=overwrite, is_dir=True, owned=_depth_file, by=DEPTH) as tmp:
         for name, z in depth.items():
-            path = tmp / f"{name}.exr"
+            path = tmp / output_name(name, ".exr")
             path.parent.mkdir(parents=True, exist_ok=True)
             write_image(path, (z * scale).astype(np.float32))
 
@@ -594,6 +605,8 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         raise bad_input(image_dir, f"found {len(names)} image ({names[0]}); poses need at least 2 images")
     all_names = len(names)
     names = select_views(names, config.max_views)
+    if config.depth:
+        _check_depth_names(image_dir, names)
     if config.text:
         check_text_names(names)
     if len(names) < all_names:

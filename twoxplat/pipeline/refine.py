@@ -38,7 +38,7 @@ from twoxplat.io.layout import REFINED, model_file
 from twoxplat.io.ply import read_ply, write_ply
 from twoxplat.metrics.image import finite_or_none
 from twoxplat.optimise import POST_OPTIMISATION, optimise_gaussians
-from twoxplat.pipeline.render import output_name
+from twoxplat.io.layout import output_name
 from twoxplat.pose_alignment import (
     LOSSES,
     VARIANTS,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -11,7 +11,7 @@ import torch
 from twoxplat import console
 from twoxplat.errors import bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
-from twoxplat.io.layout import RENDERS
+from twoxplat.io.layout import RENDERS, output_name
 from twoxplat.io.colmap import find_model_dir, read_cameras
 from twoxplat.io.images import write_image
 from twoxplat.io.ply import read_ply
@@ -29,11 +29,6 @@ class RenderConfig:
     backend: str = "auto"  #: auto | cpu | gsplat
     device: str = "auto"
     overwrite: bool = False
-
-
-def output_name(image_name: str, suffix: str = ".png") -> str:
-    """``sub/IMG_01.JPG`` -> ``sub/IMG_01.png``: renders keep the image's relative path and stem."""
-    return str(PurePosixPath(image_name).with_suffix(suffix))
 
 
 def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = None) -> dict:
