@@ -406,3 +406,24 @@ def test_depth_refuses_two_images_of_one_stem_before_any_work(full_checkpoint, n
     result = _poses(images, "-o", tmp_path / "ws", "--expert", "da3", "--checkpoint", full_checkpoint, "--depth")
     assert result.exit_code == 3 and "'001.jpg' and '001.png' would share the depth map '001.exr'" in result.output
     assert not (tmp_path / "ws").exists()
+
+
+def test_a_degenerate_prediction_is_visible(capsys):
+    from twoxplat.cameras import Cameras
+    from twoxplat.errors import ReconstructionError
+    from twoxplat.pipeline.poses import _check_prediction
+
+    def cams(fx):
+        K = torch.tensor([[[f, 0, 32.0], [0, f, 24.0], [0, 0, 1]] for f in fx], dtype=torch.float64)
+        n = len(fx)
+        return Cameras(names=[f"{i}.png" for i in range(n)], w2c=torch.eye(4, dtype=torch.float64).repeat(n, 1, 1),
+                       K=K, width=torch.full((n,), 64), height=torch.full((n,), 48))
+
+    console.set_quiet(False)
+    _check_prediction(cams([50.0, 60.0]))  # 65° and 56° wide: fine
+    assert "warning" not in capsys.readouterr().err
+    _check_prediction(cams([50.0, 1.89e8]))  # the random-weights case of issue 10
+    err = capsys.readouterr().err
+    assert "implausible field of view for 1 of 2 images (e.g. '1.png'" in err and "1.89e+08 px" in err
+    with pytest.raises(ReconstructionError, match="non-finite cameras for 1 of 2 images"):
+        _check_prediction(cams([50.0, float("nan")]))

@@ -40,7 +40,9 @@ import OpenImageIO as oiio
 import pycolmap
 
 from twoxplat import __version__, console
-from twoxplat.errors import BadInputError, MissingWeightsError, OutOfMemoryError, UsageError, bad_input
+from twoxplat.errors import (
+    BadInputError, MissingWeightsError, OutOfMemoryError, ReconstructionError, UsageError, bad_input,
+)
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import check_text_names
 from twoxplat.io.images import list_images, write_image
@@ -444,6 +446,31 @@ def _forward_with_progress(geometry, images: "torch.Tensor", description: str) -
         return geometry(images)
 
 
+#: Fields of view outside this range (degrees) are not a camera anyone photographs with: a failed prediction.
+PLAUSIBLE_FOV_DEG = (5.0, 170.0)
+
+
+def _check_prediction(cameras) -> None:
+    """Make a failed prediction visible: non-finite cameras are a :class:`ReconstructionError` (exit 8), fields of
+    view outside :data:`PLAUSIBLE_FOV_DEG` a warning naming how many views and the worst one."""
+    import torch
+
+    finite = torch.isfinite(cameras.w2c).flatten(1).all(1) & torch.isfinite(cameras.K).flatten(1).all(1)
+    if not bool(finite.all()):
+        bad = [n for n, ok in zip(cameras.names, finite.tolist()) if not ok]
+        raise ReconstructionError(f"da3 predicted non-finite cameras for {len(bad)} of {len(cameras)} images "
+                                  f"(e.g. {bad[0]!r}); the checkpoint may not match its architecture")
+    fov = torch.stack([2 * torch.atan(cameras.width / (2 * cameras.K[:, 0, 0])),
+                       2 * torch.atan(cameras.height / (2 * cameras.K[:, 1, 1]))], 1).rad2deg()
+    lo, hi = PLAUSIBLE_FOV_DEG
+    odd = ((fov < lo) | (fov > hi)).any(1)
+    if bool(odd.any()):
+        i = int((fov - fov.clamp(lo, hi)).abs().amax(1).argmax())
+        console.warn(f"da3: implausible field of view for {int(odd.sum())} of {len(cameras)} images (e.g. "
+                     f"{cameras.names[i]!r}: {fov[i, 0]:.3g}° x {fov[i, 1]:.3g}°, focal "
+                     f"{float(cameras.K[i, 0, 0]):.4g} px); the prediction has probably failed")
+
+
 def run_da3(
     image_dir: Path, names: list[str], size: tuple[int, int], config: PosesConfig, checkpoint: str
 ) -> BackendOutput:
@@ -487,6 +514,7 @@ def run_da3(
                                   f"da3: forward pass on {device}, {precision_label(geometry.autocast_dtype)}")
     timings["forward"] = time.perf_counter() - start
     cameras, camera_mode, intrinsics = _predicted_cameras(pred, views.plans, names, size, config)
+    _check_prediction(cameras)
 
     error, points, depth_scale = None, "none", 1.0
     if config.triangulate or config.ba:
