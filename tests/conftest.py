@@ -15,6 +15,8 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 
 os.environ.setdefault("NUMBA_CACHE_DIR", str(REPO / ".cache" / "numba"))
+# Other caches of ours (weight-file digests) stay in the checkout too, not in the developer's home.
+os.environ.setdefault("XDG_CACHE_HOME", str(REPO / ".cache"))
 # OpenMP threads that spin while waiting starve each other when pytest-xdist workers share the cores.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 

@@ -235,3 +235,24 @@ def test_loaders_given_the_hub_id_read_the_2xplat_file(cache, tiny_2xplat):
     geometry, _ = load_da3(REPO)
     tiny = DA3Net("da3-tiny-l", prune=True)
     assert sum(p.numel() for p in geometry.parameters()) == sum(p.numel() for p in tiny.parameters())
+
+
+def test_the_weights_used_are_printed_and_recorded_with_their_sha256(cache, tiny_2xplat, tmp_path, capsys):
+    """Issue 10 §4: every stage that loads weights says which file (variant, licence, parameters, sha256) and
+    records it in its summary and provenance record (the .ply metadata; the poses record)."""
+    import hashlib
+
+    from twoxplat.io.ply import read_ply
+
+    _snapshot(cache, REPO, {"2xplat_large_dl3dv_lr.pt": tiny_2xplat})
+    digest = hashlib.sha256(tiny_2xplat.read_bytes()).hexdigest()
+    images = _images(tmp_path / "images")
+    ws = tmp_path / "ws"
+    result = runner.invoke(app, ["run", str(images), "-o", str(ws), "--json"])
+    assert result.exit_code == 0, result.output
+    assert f"da3 weights: {cache}" in result.output and f"mvp weights: {cache}" in result.output
+    assert f"sha256 {digest[:12]}" in result.output and "parameters" in result.output
+    record = read_ply(ws / "scene.ply").metadata["stats"]["weights"]
+    assert record["files"][0]["sha256"] == digest and record["files"][0]["variant"] == "large"
+    poses_record = json.loads((ws / "2xplat.json").read_text())
+    assert digest in json.dumps(poses_record)

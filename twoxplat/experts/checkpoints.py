@@ -169,6 +169,64 @@ def resolve_checkpoint(source: str | Path, *, download: bool = False, hint: str 
     )
 
 
+# ------------------------------------------------------------------------------------------ provenance
+def _digest_cache() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "twoxplat" / "sha256.json"
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The sha256 of a weight file, computed once per file version: cached by resolved path, size and mtime in
+    ``~/.cache/twoxplat/sha256.json`` (a cache that cannot be read or written is only slower)."""
+    path = Path(os.path.realpath(path))
+    st = path.stat()
+    key = f"{path}|{st.st_size}|{st.st_mtime_ns}"
+    cache_file = _digest_cache()
+    try:
+        cache = json.loads(cache_file.read_text())
+    except (OSError, ValueError):
+        cache = {}
+    if isinstance(cache, dict) and isinstance(cache.get(key), str):
+        return cache[key]
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 24), b""):
+            digest.update(block)
+    cache = {k: v for k, v in cache.items() if not k.startswith(f"{path}|")} if isinstance(cache, dict) else {}
+    cache[key] = digest.hexdigest()
+    try:
+        cache_file.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache_file.with_name(f".{cache_file.name}.{os.getpid()}")
+        tmp.write_text(json.dumps(cache, indent=0))
+        os.replace(tmp, cache_file)
+    except OSError:
+        pass
+    return cache[key]
+
+
+def weights_record(files: list[Path], module: nn.Module, expert: str) -> dict:
+    """What a stage records about the weights it loaded: the files with their sha256, variant and licence (from
+    :data:`twoxplat.experts.hub.REPOS` when the file is a published one), and the parameter count of ``module``.
+    Also logged, once, for the user."""
+    from twoxplat import console
+    from twoxplat.experts import hub
+
+    entries = []
+    for path in files:
+        known = next((f for r in hub.REPOS.values() for f in r.files if f.name == Path(path).name), None)
+        entries.append({"file": str(path), "sha256": file_sha256(path),
+                        "variant": known.variant if known else None,
+                        "licence": known.licence if known else None,
+                        "published": hub.describe(known) if known else None})
+    parameters = sum(p.numel() for p in module.parameters())
+    for e in entries:
+        what = e["published"] or "not a published file"
+        console.log(f"{expert} weights: {e['file']} ({what}; {parameters:,} parameters; sha256 {e['sha256'][:12]}…)")
+    return {"files": entries, "parameters": parameters}
+
+
 # --------------------------------------------------------------------------------------------- reading
 def probe_file(path: str | os.PathLike) -> None:
     """Raise :class:`BadInputError` when the weight file ``path`` cannot be a checkpoint, reading only its first

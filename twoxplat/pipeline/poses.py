@@ -486,6 +486,7 @@ def run_da3(
     """
     import torch.nn.functional as F
 
+    from twoxplat.experts.checkpoints import resolve_checkpoint, weights_record
     from twoxplat.io.colmap import build_reconstruction
     from twoxplat.io.images import load_views
     from twoxplat.runtime import resolve_device, resolve_precision
@@ -494,6 +495,7 @@ def run_da3(
     timings: dict[str, float] = {}
     start = time.perf_counter()
     geometry, preset, upstream = _load_geometry(checkpoint, config.depth)
+    weights = weights_record(resolve_checkpoint(checkpoint, expert="geometry"), geometry, "da3")
     geometry.ref_view_strategy = "saddle_balanced" if upstream else "middle"
     geometry.autocast_dtype = resolve_precision(config.precision, device)
     timings["load"] = time.perf_counter() - start
@@ -534,7 +536,8 @@ def run_da3(
         "device": str(device), "precision": precision_name(geometry.autocast_dtype),
         "network_reference_view": None if ref_view is None else names[int(ref_view[0])],
         "network_reference_strategy": geometry.ref_view_strategy, "camera_mode": camera_mode,
-        "intrinsics": intrinsics, "points3D": points, "mean_reprojection_error_px": error, "memory": memory,
+        "weights": weights, "intrinsics": intrinsics, "points3D": points, "mean_reprojection_error_px": error,
+        "memory": memory,
         "timings": timings,
     }
     return BackendOutput(rec, list(names), stats, unit_scale=True, depth=depth)

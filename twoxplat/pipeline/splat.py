@@ -25,7 +25,7 @@ import torch
 from twoxplat import console
 from twoxplat.cameras import Cameras, camera_centers, intrinsics_vector
 from twoxplat.errors import MissingWeightsError, OutOfMemoryError, ReconstructionError, UsageError, bad_input
-from twoxplat.experts.checkpoints import is_hub_spec, resolve_checkpoint, resolve_hub
+from twoxplat.experts.checkpoints import is_hub_spec, resolve_checkpoint, resolve_hub, weights_record
 from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import check_writable
 from twoxplat.io.colmap import read_model
@@ -365,6 +365,7 @@ def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: Sp
     _check_count(views * size * size, config.max_gaussians, f"{views} views at {size}x{size} px would give")
     device = resolve_device(config.device)
     model = load_mvp(checkpoint, device="cpu")
+    weights = weights_record(resolve_checkpoint(checkpoint, expert="appearance"), model, "mvp")
     mvp_config = model.config
     try:
         mvp_config.check_resolution(size, size)
@@ -402,7 +403,7 @@ def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: Sp
         "checkpoint": checkpoint, "patch_size": mvp_config.patch_size, "group_size": mvp_config.group_size,
         "repeated_last_view": pad, "precision": precision_name(autocast), "device": str(device),
         "dpt_chunk": memory.pop("dpt_chunk"), "memory": memory, "resolution": [size, size],
-        "crop": "resize to cover + centre square crop",
+        "crop": "resize to cover + centre square crop", "weights": weights,
     }
     return gaussians, stats
 
