@@ -62,3 +62,28 @@ def test_module_progress_counts_forward_passes_and_removes_its_hooks(capsys, mon
     assert not net[0]._forward_hooks and not net[2]._forward_hooks
     net(torch.ones(1, 2))  # no progress block open: nothing is reported
     assert capsys.readouterr().err == ""
+
+
+def test_nested_reports(capsys, monkeypatch):
+    """Piped: only the outer report speaks. On a terminal: the inner one is a row of the same live display (rich
+    allows one live display at a time)."""
+    import io
+
+    from rich.console import Console
+
+    console.set_quiet(False)
+    monkeypatch.setattr(console, "is_interactive", lambda: False)
+    with console.progress("scenes", 2, "scenes") as outer:
+        for _ in range(2):
+            assert list(console.track(range(3), "EPA", unit="steps")) == [0, 1, 2]
+            outer()
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("[2xplat] scenes: 2/2 scenes in ")
+    monkeypatch.undo()
+    monkeypatch.setattr(console, "err_console", Console(file=io.StringIO(), force_terminal=True, width=100))
+    with console.progress("scenes", 2, "scenes") as outer:
+        for _ in range(2):
+            with console.progress("EPA", 3, "steps") as inner:
+                inner(3)
+            outer()
+    assert "scenes" in console.err_console.file.getvalue()

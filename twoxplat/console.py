@@ -18,7 +18,7 @@ from rich.text import Text
 
 T = TypeVar("T")
 
-_state: dict = {"quiet": False, "closed": None}
+_state: dict = {"quiet": False, "closed": None, "depth": 0, "bars": None}
 err_console = Console(stderr=True, highlight=False)
 
 
@@ -107,11 +107,30 @@ def progress(description: str, total: int | None = None, unit: str = "items") ->
 
     On a terminal: a rich bar with the count, rate, elapsed time, ETA and status. Otherwise one log line when the
     work ends (plus a heartbeat line at most every :data:`HEARTBEAT_S` seconds while it runs), never one per item.
-    With ``--quiet``, nothing.
+    With ``--quiet``, nothing. A report opened inside another (e.g. EPA inside a benchmark's loop over scenes) is one
+    more row of the same display on a terminal, and says nothing when piped (the outer one sums up).
     """
-    if _state["quiet"]:
+    if _state["quiet"] or (_state["depth"] and not is_interactive()):
         yield Advance(description, total, unit, lambda a: None)
         return
+    outer = _state["bars"]
+    if outer is not None:
+        room = err_console.width - len(description) - 60
+        task = outer.add_task(description, total=total, status="")
+        try:
+            yield Advance(description, total, unit,
+                          lambda a: outer.update(task, completed=a.done, status=_fit(a.status, room)))
+        finally:
+            outer.remove_task(task)
+        return
+    _state["depth"] += 1
+    try:
+        yield from _outermost(description, total, unit)
+    finally:
+        _state["depth"] -= 1
+
+
+def _outermost(description: str, total: int | None, unit: str) -> Iterator[Advance]:
     if is_interactive():
         wide = err_console.width >= 120
         bar = 40 if err_console.width >= 140 else 16 if wide else 10
@@ -125,8 +144,12 @@ def progress(description: str, total: int | None = None, unit: str = "items") ->
         room = err_console.width - fixed
         with Progress(*columns, console=err_console, transient=False) as bars:
             task = bars.add_task(description, total=total, status="")
-            yield Advance(description, total, unit,
-                          lambda a: bars.update(task, completed=a.done, status=_fit(a.status, room)))
+            _state["bars"] = bars
+            try:
+                yield Advance(description, total, unit,
+                              lambda a: bars.update(task, completed=a.done, status=_fit(a.status, room)))
+            finally:
+                _state["bars"] = None
         _state["closed"] = description
         return
 

@@ -30,6 +30,7 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor
 
+from twoxplat import console
 from twoxplat.cameras import (
     Cameras,
     SceneNormalization,
@@ -210,29 +211,33 @@ def optimise_poses(
 
     start = time.perf_counter()
     losses: list[float] = []
-    if c.variant == "2xplat":
-        q, center = (p.clone().requires_grad_(True) for p in quat_center_from_w2c(w2c_init))
-        optimizer = torch.optim.Adam([q, center], lr=c.lr)
-        for _ in range(c.iterations):
-            loss, _ = loss_of(render(w2c_from_quat_center(q, center)))
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            losses.append(float(loss.detach()))
-        w2c = w2c_from_quat_center(q, center).detach()
-    else:
-        tau = torch.zeros(w2c_init.shape[0], 6, dtype=w2c_init.dtype, device=w2c_init.device, requires_grad=True)
-        optimizer = torch.optim.Adam([tau], lr=c.lr)
-        w2c = w2c_init.clone()
-        for _ in range(c.iterations):
-            loss, _ = loss_of(render(perturb_left(w2c, tau)))
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            with torch.no_grad():
-                w2c = perturb_left(w2c, tau)
-                tau.zero_()
-            losses.append(float(loss.detach()))
+    with console.progress(f"EPA ({c.variant})", c.iterations, "steps") as advance:
+        if c.variant == "2xplat":
+            q, center = (p.clone().requires_grad_(True) for p in quat_center_from_w2c(w2c_init))
+            optimizer = torch.optim.Adam([q, center], lr=c.lr)
+            for _ in range(c.iterations):
+                loss, _ = loss_of(render(w2c_from_quat_center(q, center)))
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                losses.append(float(loss.detach()))
+                advance(status=f"loss {losses[-1]:.4g}")
+            w2c = w2c_from_quat_center(q, center).detach()
+        else:
+            tau = torch.zeros(w2c_init.shape[0], 6, dtype=w2c_init.dtype, device=w2c_init.device,
+                              requires_grad=True)
+            optimizer = torch.optim.Adam([tau], lr=c.lr)
+            w2c = w2c_init.clone()
+            for _ in range(c.iterations):
+                loss, _ = loss_of(render(perturb_left(w2c, tau)))
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                with torch.no_grad():
+                    w2c = perturb_left(w2c, tau)
+                    tau.zero_()
+                losses.append(float(loss.detach()))
+                advance(status=f"loss {losses[-1]:.4g}")
     with torch.no_grad():
         renders = [r.detach() for r in render(w2c)]
         final, mse = loss_of(renders)
