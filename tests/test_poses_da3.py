@@ -328,11 +328,13 @@ def test_programmed_network_gives_the_rendered_cameras_and_tracks(programmed_che
     assert "triangulate" in _sidecar(workspace)["timings"]
 
 
-def test_bundle_adjustment_runs_on_the_tracks(programmed_checkpoint, scene, tmp_path):
+def test_bundle_adjustment_runs_on_the_tracks(programmed_checkpoint, scene, tmp_path, capfd):
     workspace = tmp_path / "ws"
     result = _poses(scene["images"], "-o", workspace, "--expert", "da3", "--checkpoint", programmed_checkpoint,
                     "--ba", "--text")
     assert result.exit_code == 0, result.output
+    native = capfd.readouterr().err  # what pycolmap/Ceres wrote to the process's stderr themselves
+    assert "bundle_adjustment" not in native and "Elapsed time" not in native, native
     assert "triangulating SIFT matches first" in result.output
     record = _sidecar(workspace)
     assert "bundle_adjust" in record["timings"] and record["mean_reprojection_error_px"] < 1.0

@@ -20,6 +20,8 @@ pycolmap's own log stays at ``log_level`` (in mapping, whose failure is reported
 from __future__ import annotations
 
 import contextlib
+import os
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field, replace
@@ -133,6 +135,24 @@ class SfMResult:
 
 
 # ------------------------------------------------------------------------------------------------ plumbing
+@contextlib.contextmanager
+def native_stderr() -> Iterator[list[str]]:
+    """Collect what native code writes to file descriptor 2 inside the block (Python's ``sys.stderr`` is not
+    affected); the list is filled when the block ends."""
+    lines: list[str] = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            lines += [line for line in sink.read().decode(errors="replace").splitlines() if line.strip()]
+
+
 @contextlib.contextmanager
 def pycolmap_log(level: str | int) -> Iterator[None]:
     """Show pycolmap's (glog) messages from ``level`` (a name or a glog level) up inside the block, then restore the
@@ -486,6 +506,11 @@ def bundle_adjust(
     ba.refine_principal_point = refine_principal_point
     ba.refine_extra_params = False
     ba.print_summary = False
-    with pycolmap_log(log_level):
+    # pycolmap's bundle adjustment logs (and Ceres warns) to the process's stderr whatever the glog flags say: keep
+    # those lines, and show them only at --debug's log level
+    with pycolmap_log(log_level), native_stderr() as lines:
         pycolmap.bundle_adjustment(rec, ba)
+    if log_level == "info":
+        for line in lines:
+            console.log(f"pycolmap: {line}")
     return float(rec.compute_mean_reprojection_error())
