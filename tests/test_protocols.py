@@ -173,6 +173,10 @@ def test_posed_only_without_geometry_and_missing_scenes(dl3dv_root, protocols_di
     assert result["missing_scenes"] == ["absent"] and result["scenes"] == 1
     with pytest.raises(BadInputError, match="none of the"):
         run_protocol("dl3dv-6v", tmp_path, idx, None, tiny_config(), models=models)
+    from twoxplat.errors import UsageError
+
+    with pytest.raises(UsageError, match="--precision fp16: expected auto, fp32 or bf16"):
+        run_protocol("dl3dv-6v", dl3dv_root, idx, None, tiny_config(precision="fp16"), models=models)
 
 
 def test_cli_protocol_wiring(dl3dv_root, protocols_dir, tmp_path):

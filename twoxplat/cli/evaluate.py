@@ -59,8 +59,8 @@ def register(app: typer.Typer) -> None:
             "work for both experts).",
             show_default="224", rich_help_panel="Benchmark protocols")] = None,
         precision: Annotated[str, typer.Option(
-            "--precision", help="MVP autocast on CUDA: bf16 (official inference) | fp32.",
-            rich_help_panel="Benchmark protocols")] = "bf16",
+            "--precision", help="MVP autocast: auto (bf16 on CUDA as the official inference, fp32 on the CPU) | fp32 "
+            "| bf16 (also on the CPU).", rich_help_panel="Benchmark protocols")] = "auto",
         backend: Annotated[str, typer.Option(
             "--backend", help="Rasterizer: auto | cpu | gsplat.", rich_help_panel="Benchmark protocols")] = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",

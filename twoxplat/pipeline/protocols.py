@@ -52,7 +52,7 @@ from twoxplat.io.images import load_image, resize_crop
 from twoxplat.metrics import image as image_metrics
 from twoxplat.metrics import pose as pose_metrics
 from twoxplat.pose_alignment import VARIANTS, EPAConfig, gaussian_renderer, optimise_poses, parameter_frame
-from twoxplat.runtime import resolve_device
+from twoxplat.runtime import resolve_device, resolve_precision
 
 SETTINGS = ("posed", "pose-free", "pose-free+epa")
 #: Row labels in the layout of the paper's tables (REFERENCE §1.3).
@@ -89,7 +89,7 @@ class ProtocolConfig:
     pose_free_intrinsics: str = "pred"  #: pred (pred_pose_pred_intr, the default) | gt (pred_pose_gt_intr)
     max_scenes: int | None = None  #: evaluate only the first N scenes of the index (file order)
     resolution: int | None = None  #: override the protocol's 224 (e.g. a multiple of 112 for tiny tests)
-    precision: str = "bf16"  #: MVP autocast dtype on CUDA (official inference: bf16); fp32 everywhere else
+    precision: str = "auto"  #: MVP autocast: auto (bf16 on CUDA, the official inference; fp32 on CPU) | fp32 | bf16
     lpips: bool = True
     lpips_weights: Path | None = None
     vgg_weights: Path | None = None
@@ -410,8 +410,7 @@ def run_protocol(
         raise UsageError(f"--settings: expected a comma-separated subset of {', '.join(SETTINGS)}")
     if config.epa not in VARIANTS:
         raise UsageError(f"--epa {config.epa!r}: expected one of {', '.join(VARIANTS)}")
-    if config.precision not in ("bf16", "fp32"):
-        raise UsageError(f"--precision {config.precision!r}: expected bf16 or fp32")
+    resolve_precision(config.precision, "cpu")  # only its check of the name; the device decides later
     if config.pose_free_intrinsics not in ("pred", "gt"):
         raise UsageError(f"pose-free intrinsics must be pred or gt, got {config.pose_free_intrinsics!r}")
     protocol = PROTOCOLS[name]
@@ -443,7 +442,7 @@ def run_protocol(
         except MissingWeightsError as exc:
             lpips_reason = str(exc)
             console.warn(f"LPIPS is not computed (and the yonosplat EPA uses MSE only): {lpips_reason}")
-    autocast = torch.bfloat16 if config.precision == "bf16" and device.type == "cuda" else None
+    autocast = resolve_precision(config.precision, device)
 
     rows = []
     start = time.perf_counter()
