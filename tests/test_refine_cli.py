@@ -180,3 +180,18 @@ def test_help_says_what_overwrite_replaces():
     text = re.sub(r"[│\s]+", " ", runner.invoke(app, ["refine", "--help"], env={"COLUMNS": "120"}).output)
     assert "replaced only when it holds nothing but those files (renders of the views it refines)" in text
     assert "any other file is refused (exit 4)" in text
+
+
+def test_precision_autocasts_the_perceptual_network(tmp_path):
+    """refine --precision bf16: the LPIPS network runs under bf16 autocast (on the CPU too), the loss stays
+    float32; a bad name is exit 2."""
+    from twoxplat.pipeline.refine import Autocast
+
+    seen = []
+    net = torch.nn.Linear(4, 1)
+    net.register_forward_hook(lambda m, i, o: seen.append(o.dtype))
+    out = Autocast(net, "cpu", torch.bfloat16)(torch.ones(2, 4))
+    assert seen == [torch.bfloat16] and out.dtype == torch.float32
+    result = runner.invoke(app, ["refine", "a.ply", "--poses", str(tmp_path), "--images", str(tmp_path),
+                                 "-o", str(tmp_path / "o"), "--precision", "fp16"])
+    assert result.exit_code == 2 and "--precision fp16: expected auto, fp32 or bf16" in result.output, result.output

@@ -72,6 +72,9 @@ def register(app: typer.Typer) -> None:
         vgg_weights: Vgg16Weights = None,
         renders: Annotated[bool, typer.Option("--renders/--no-renders", help="Write OUT/renders/*.png.")] = True,
         backend: Annotated[str, typer.Option(help="Rasterizer: auto | cpu | gsplat.")] = "auto",
+        precision: Annotated[str, typer.Option(
+            help="The LPIPS network of the mse+lpips loss: auto | fp32 | bf16 (autocast, on the CPU too).",
+            show_default="auto: bf16 on CUDA, fp32 on CPU")] = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
@@ -86,7 +89,7 @@ def register(app: typer.Typer) -> None:
                 iterations=iters, lr=lr, loss=loss, lpips_weight=lpips_weight, size=size or None, frame=frame,
                 budget_s=budget_s, with_poses=with_poses, pose_lr=pose_lr, background=background_option(background),
                 lpips_weights=lpips_weights, vgg_weights=vgg_weights, write_renders=renders, backend=backend,
-                device=device, overwrite=overwrite, seed=seed,
+                precision=precision, device=device, overwrite=overwrite, seed=seed,
             )
             return stage.main(ply, poses, images, output, config)
 

@@ -50,7 +50,7 @@ from twoxplat.pose_alignment import (
 )
 from twoxplat.render import pick_backend
 from twoxplat.render.scene import render_gaussians
-from twoxplat.runtime import resolve_device
+from twoxplat.runtime import resolve_device, resolve_precision
 
 MODES = ("epa", "gaussians")
 FRAMES = ("context", "world")
@@ -94,6 +94,7 @@ class RefineConfig:
     lpips_weights: Path | None = None
     vgg_weights: Path | None = None
     write_renders: bool = True
+    precision: str = "auto"  #: the LPIPS network of mse+lpips: auto (bf16 on CUDA, fp32 on CPU) | fp32 | bf16
     backend: str = "auto"
     device: str = "auto"
     overwrite: bool = False
@@ -150,10 +151,24 @@ def load_perceptual(loss: str, config: RefineConfig, device: torch.device):
     from twoxplat.metrics.lpips import load_lpips_vgg
 
     try:
-        return load_lpips_vgg(config.vgg_weights, config.lpips_weights, device), loss, None
+        model = load_lpips_vgg(config.vgg_weights, config.lpips_weights, device)
     except MissingWeightsError as exc:
         console.warn(f"loss mse+lpips falls back to mse: {exc}")
         return None, "mse", str(exc)
+    dtype = resolve_precision(config.precision, device)
+    return (model if dtype is None else Autocast(model, device.type, dtype)), loss, None
+
+
+class Autocast(torch.nn.Module):
+    """``module`` run under autocast to ``dtype``, its result back in float32 (the losses stay float32)."""
+
+    def __init__(self, module: torch.nn.Module, device_type: str, dtype: torch.dtype) -> None:
+        super().__init__()
+        self.module, self.device_type, self.dtype = module, device_type, dtype
+
+    def forward(self, *args, **kwargs):
+        with torch.autocast(self.device_type, dtype=self.dtype):
+            return self.module(*args, **kwargs).float()
 
 
 def _psnr(mse: float) -> float | None:
@@ -161,6 +176,7 @@ def _psnr(mse: float) -> float | None:
 
 
 def _validate(config: RefineConfig) -> None:
+    resolve_precision(config.precision, "cpu")  # only its check of the name; the device decides later
     if config.mode not in MODES:
         raise UsageError(f"--mode {config.mode!r}: expected one of {', '.join(MODES)}")
     if config.epa not in VARIANTS:
