@@ -175,6 +175,17 @@ def _digest_cache() -> Path:
     return Path(base) / "twoxplat" / "sha256.json"
 
 
+def sha256_file(path: str | os.PathLike) -> str:
+    """The sha256 of a file, read in 16 MiB blocks."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 24), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def file_sha256(path: str | os.PathLike) -> str:
     """The sha256 of a weight file, computed once per file version: cached by resolved path, size and mtime in
     ``~/.cache/twoxplat/sha256.json`` (a cache that cannot be read or written is only slower)."""
@@ -188,14 +199,8 @@ def file_sha256(path: str | os.PathLike) -> str:
         cache = {}
     if isinstance(cache, dict) and isinstance(cache.get(key), str):
         return cache[key]
-    import hashlib
-
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 24), b""):
-            digest.update(block)
     cache = {k: v for k, v in cache.items() if not k.startswith(f"{path}|")} if isinstance(cache, dict) else {}
-    cache[key] = digest.hexdigest()
+    cache[key] = sha256_file(path)
     try:
         cache_file.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache_file.with_name(f".{cache_file.name}.{os.getpid()}")

@@ -16,7 +16,6 @@ reconstruction. All options, weights, the device and every output are checked be
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import re
@@ -30,7 +29,7 @@ from rich.table import Table
 
 from twoxplat import console
 from twoxplat.errors import OutputExistsError, TwoxplatError, UsageError, bad_input
-from twoxplat.experts.checkpoints import probe_file, resolve_checkpoint
+from twoxplat.experts.checkpoints import probe_file, resolve_checkpoint, sha256_file
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import has_model, read_cameras
 from twoxplat.io.images import list_images
@@ -89,16 +88,8 @@ def fingerprint(*paths: Path, base: Path | None = None) -> list[list]:
                 st = f.stat()
                 out.append([os.path.realpath(f), st.st_size, st.st_mtime_ns])
             else:
-                out.append([f.relative_to(base).as_posix(), f.stat().st_size, _sha256(f)])
+                out.append([f.relative_to(base).as_posix(), f.stat().st_size, sha256_file(f)])
     return out
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _weights(checkpoint: str | None) -> list[list]:
