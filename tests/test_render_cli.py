@@ -104,3 +104,13 @@ def test_renders_go_into_the_workspace_given_as_poses(tmp_path):
     assert runner.invoke(app, ["render", ply, "--poses", str(ws), "-o", str(ws / "renders"), "-q"]).exit_code == 0
     inside = runner.invoke(app, ["render", ply, "--poses", str(ws), "-o", str(ws / "sparse" / "0" / "r"), "-q"])
     assert inside.exit_code == 2 and "lies inside the input" in inside.output
+
+
+def test_a_missing_ply_is_named_before_the_output_is_judged(tmp_path):
+    """Inputs first, in the order a user fixes them: a missing .ply, not a refused output folder."""
+    _scene(tmp_path)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.txt").write_text("mine")
+    result = runner.invoke(app, ["render", str(tmp_path / "nothing.ply"), "--poses", str(tmp_path / "ws"), "-o",
+                                 str(tmp_path / "mine"), "--overwrite"])
+    assert result.exit_code == 3 and "nothing.ply: PLY file not found" in result.output, result.output

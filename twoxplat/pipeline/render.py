@@ -38,6 +38,8 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
     (with ``overwrite``) only when it holds nothing but files 2xplat wrote there (its manifest).
     """
     config = config or RenderConfig()
+    if not Path(ply).is_file():  # the inputs first, in the order a user fixes them: then the output
+        raise bad_input(ply, "PLY file not found")
     # Only the manifest says which files are ours: renders are named like the photos (a.jpg -> a.png), so a folder
     # of PNG photos would otherwise look like old renders.
     # the model folder itself, not the workspace it may be given as (WS/renders beside WS/sparse/0 is fine)
