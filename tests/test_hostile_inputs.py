@@ -952,15 +952,15 @@ def test_stale_temporaries_of_dead_runs_are_removed_by_the_next_write(world, tmp
 
 _KILLED_SPLAT = textwrap.dedent("""
     import sys, time
-    import plyfile
+    import twoxplat.io.ply
 
-    def write_half_then_hang(self, stream):
-        with open(stream, "wb") as f:
+    def write_half_then_hang(path, *args):
+        with open(path, "wb") as f:
             f.write(b"ply\\nformat binary_little_endian 1.0\\n" + b"\\0" * 65536)
         print("WRITING", flush=True)
         time.sleep(600)
 
-    plyfile.PlyData.write = write_half_then_hang
+    twoxplat.io.ply._write_float_vertices = write_half_then_hang
     from twoxplat.cli.main import app
     sys.argv = ["2xplat", *sys.argv[1:]]
     app()
