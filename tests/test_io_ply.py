@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
 import torch
@@ -265,3 +267,160 @@ def test_an_understated_vertex_count_is_reported(tmp_path, capsys):
     assert f"{short}: " in err and "after the 3 vertices its header announces are not read" in err
     read_ply(path)
     assert "not read" not in capsys.readouterr().err  # an exact file: nothing to say
+
+
+# ===================================================== our own PLY reader and writer (plyfile is a test-only reader)
+def _fixed_gaussians(n, degree, opacity_sh):
+    """Values that do not depend on a random generator, so that a file's bytes can be pinned by a digest."""
+    v = torch.arange(n * 100, dtype=torch.float32).reshape(n, 100) / 8 - 3
+    return Gaussians(
+        means=v[:, :3], quats=v[:, 3:7] + 0.5, log_scales=v[:, 7:10] - 4, opacity_logits=v[:, 10],
+        sh=v[:, 11 : 11 + 3 * (degree + 1) ** 2].reshape(n, (degree + 1) ** 2, 3),
+        opacity_sh=v[:, 60:69] if opacity_sh else None,
+        metadata={"producer": "test", "views": ["a.png", "\u00e9.png"], "x": 0.1},
+    )  # fmt: skip
+
+
+#: sha256 of these files as written by the plyfile-based writer that 2xplat used before issue 16.
+@pytest.mark.parametrize(
+    "n, degree, opacity_sh, layout, digest",
+    [
+        (5, 1, True, "inria", "8ed014e284b77b002db6335c07d24a6358cca4d615434fcda93ce9331dbe9906"),
+        (3, 2, False, "compact", "44a8d2d09e1a7435ad3217d83de59656a4de832ccfb349fca149029a506b744c"),
+        (0, 0, False, "inria", "e56038c2d307c920d0f8c06af010cf60f8def23c67578f65d6d414d7a05ffcba"),
+    ],
+)
+def test_written_bytes_are_those_of_the_former_plyfile_writer(tmp_path, n, degree, opacity_sh, layout, digest):
+    path = write_ply(tmp_path / "g.ply", _fixed_gaussians(n, degree, opacity_sh), layout=layout)
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == digest
+
+
+@pytest.mark.parametrize("n", [0, 1, 7])
+@pytest.mark.parametrize("degree, opacity_sh, layout", [(0, False, "inria"), (1, True, "inria"), (2, False, "compact"),
+                                                        (3, True, "compact")])  # fmt: skip
+def test_plyfile_writes_the_same_bytes_for_the_same_content(tmp_path, n, degree, opacity_sh, layout):
+    ours = write_ply(tmp_path / "ours.ply", _gaussians(n=n, degree=degree, opacity_sh=opacity_sh), layout=layout)
+    ply = PlyData.read(str(ours))
+    theirs = tmp_path / "theirs.ply"
+    PlyData([PlyElement.describe(np.array(ply["vertex"].data), "vertex")], byte_order="<",
+            comments=ply.comments).write(str(theirs))  # fmt: skip
+    assert ply.comments[0] == f"2xplat sh_degree {degree}" and ply.comments[1].startswith("2xplat metadata {")
+    assert ours.read_bytes() == theirs.read_bytes()
+
+
+def _encodings(tmp_path, path):
+    """The Gaussians of ``path`` as plyfile writes them in other encodings and beside other elements."""
+    ply = PlyData.read(str(path))
+    v = np.array(ply["vertex"].data)
+    n = len(v)
+    faces = np.empty(3, dtype=[("vertex_indices", "O"), ("flag", "u1")])
+    faces["vertex_indices"] = [np.array([0, 1, 2], "i4"), np.array([1, 2, 3], "i4"), np.array([0, 1, 2, 3], "i4")]
+    faces["flag"] = [1, 2, 3]
+    face = PlyElement.describe(faces, "face", len_types={"vertex_indices": "u1"}, val_types={"vertex_indices": "i4"})
+    mixed = np.empty(n, dtype=[(k, "<f8") for k in v.dtype.names] + [("red", "u1"), ("label", "<i4"), ("w", "<u2")])
+    for k in v.dtype.names:
+        mixed[k] = v[k]
+    mixed["red"], mixed["label"], mixed["w"] = 200, -7, 60000
+    cases = {
+        "big_endian": ([PlyElement.describe(v, "vertex")], {"byte_order": ">"}),
+        "ascii": ([PlyElement.describe(v, "vertex")], {"text": True}),
+        "faces_after": ([PlyElement.describe(v, "vertex"), face], {"byte_order": "<"}),
+        "faces_before_big_endian": ([face, PlyElement.describe(v, "vertex")], {"byte_order": ">"}),
+        "faces_ascii": ([PlyElement.describe(v, "vertex"), face], {"text": True}),
+        "double_uchar_int_ushort": ([PlyElement.describe(mixed, "vertex")], {"byte_order": "<", "obj_info": ["x y"]}),
+    }
+    out = {}
+    for name, (elements, options) in cases.items():
+        out[name] = tmp_path / f"{name}.ply"
+        PlyData(elements, comments=ply.comments, **options).write(str(out[name]))
+    raw = path.read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    for newline in (b"\r\n", b"\r"):
+        out[f"header_lines_{newline!r}"] = tmp_path / f"nl{len(newline)}.ply"
+        out[f"header_lines_{newline!r}"].write_bytes(raw[:end].replace(b"\n", newline) + raw[end:])
+    out["ascii_crlf"] = tmp_path / "ascii_crlf.ply"
+    out["ascii_crlf"].write_bytes(out["ascii"].read_bytes().replace(b"\n", b"\r\n"))
+    return out
+
+
+@pytest.mark.parametrize("degree, opacity_sh", [(0, False), (1, True), (3, True)])
+def test_reads_what_plyfile_reads_in_every_encoding(tmp_path, degree, opacity_sh):
+    g = _gaussians(n=6, degree=degree, opacity_sh=opacity_sh)
+    path = write_ply(tmp_path / "g.ply", g, layout="compact")
+    for name, variant in _encodings(tmp_path, path).items():
+        back = read_ply(variant)
+        assert back.sh_degree == degree, name
+        _assert_same(g, back)
+
+
+def test_reads_every_scalar_type_as_float32(tmp_path):
+    codes = {"uchar": "u1", "char": "i1", "short": "<i2", "ushort": "<u2", "int": "<i4", "uint": "<u4",
+             "float": "<f4", "double": "<f8", "uint8": "u1", "int8": "i1", "int16": "<i2", "uint16": "<u2",
+             "int32": "<i4", "uint32": "<u4", "float32": "<f4", "float64": "<f8"}  # fmt: skip
+    names = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1",
+             "rot_2", "rot_3"]  # fmt: skip
+    expected = torch.tensor([[i + 1 for i in range(14)], [100 + i for i in range(14)]], dtype=torch.float32)
+    for shift in (0, 14):  # every PLY type name once at least
+        types = [list(codes)[(i + shift) % len(codes)] for i in range(14)]
+        data = np.empty(2, dtype=[(k, codes[t]) for k, t in zip(names, types)])
+        for i, k in enumerate(names):
+            data[k] = [i + 1, 100 + i]
+        header = ["ply", "format binary_little_endian 1.0", "element vertex 2",
+                  *(f"property {t} {k}" for k, t in zip(names, types)), "end_header"]  # fmt: skip
+        path = tmp_path / "types.ply"
+        path.write_bytes("\n".join(header).encode() + b"\n" + data.tobytes())
+        back = read_ply(path)
+        assert torch.equal(torch.cat([back.means, back.sh[:, 0], back.opacity_logits[:, None], back.log_scales,
+                                      back.quats], dim=1), expected), types  # fmt: skip
+
+
+def test_unreadable_ply_files_are_one_line_bad_input(tmp_path):
+    good = write_ply(tmp_path / "good.ply", _gaussians(n=4, degree=0, opacity_sh=False))
+    raw = good.read_bytes()
+    variants = _encodings(tmp_path, good)
+    ascii_raw, faces_raw = variants["ascii"].read_bytes(), variants["faces_after"].read_bytes()
+    lines = ascii_raw.split(b"\n")
+    broken = {
+        "empty": b"",
+        "not ply": b"plx\n" + raw[4:],
+        "no end_header": raw[: raw.index(b"end_header")],
+        "end_header with a space": raw.replace(b"end_header\n", b"end_header \n"),
+        "no format line": raw.replace(b"format binary_little_endian 1.0\n", b""),
+        "format 2.0": raw.replace(b"binary_little_endian 1.0", b"binary_little_endian 2.0"),
+        "unknown format": raw.replace(b"binary_little_endian", b"binary_middle_endian"),
+        "non-ASCII header": raw.replace(b"2xplat sh_degree", "2xpl\u00e4t sh_degree".encode()),
+        "negative count": raw.replace(b"element vertex 4", b"element vertex -4"),
+        "count not a number": raw.replace(b"element vertex 4", b"element vertex four"),
+        "count too large": raw.replace(b"element vertex 4", b"element vertex 5"),
+        "truncated rows": raw[:-1],
+        "unknown type": raw.replace(b"property float nx", b"property float128 nx"),
+        "property before element": raw.replace(b"element vertex 4\n", b"property float q\nelement vertex 4\n"),
+        "two properties of one name": raw.replace(b"property float nx", b"property float x"),
+        "two vertex elements": raw.replace(b"end_header", b"element vertex 0\nend_header"),
+        "truncated list element": faces_raw[:-2],
+        "ascii rows missing": b"\n".join(lines[:-2]) + b"\n",
+        "ascii value too many": b"\n".join(lines[:-2] + [lines[-2] + b" 1", b""]),
+        "ascii value missing": b"\n".join(lines[:-2] + [lines[-2].rsplit(b" ", 1)[0], b""]),
+        "ascii malformed number": b"\n".join(lines[:-2] + [lines[-2].rsplit(b" ", 1)[0] + b" 1.2.3", b""]),
+        "ascii non-ASCII data": ascii_raw[:-3] + "\u00e9\n".encode(),
+    }
+    mixed = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty uchar red\nproperty int i\nend_header\n"
+    broken["ascii uchar 256"] = mixed + b"256 1\n"
+    broken["ascii int 1.5"] = mixed + b"1 1.5\n"
+    for name, data in broken.items():
+        path = tmp_path / "broken.ply"
+        path.write_bytes(data)
+        with pytest.raises(BadInputError, match="not a readable PLY file") as exc:
+            read_ply(path)
+        assert str(exc.value).startswith(f"{path}: ") and "\n" not in str(exc.value), name
+
+
+def test_a_list_where_a_number_belongs_is_bad_input(tmp_path):
+    good = write_ply(tmp_path / "good.ply", _gaussians(n=2, degree=0, opacity_sh=False))
+    v = np.array(PlyData.read(str(good))["vertex"].data)
+    data = np.empty(2, dtype=[(k, "O" if k == "opacity" else "<f4") for k in v.dtype.names])
+    for k in v.dtype.names:
+        data[k] = [np.array([x], "<f4") for x in v[k]] if k == "opacity" else v[k]
+    PlyData([PlyElement.describe(data, "vertex")]).write(str(tmp_path / "list.ply"))
+    with pytest.raises(BadInputError, match="vertex property opacity is a list"):
+        read_ply(tmp_path / "list.ply")
