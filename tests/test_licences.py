@@ -78,19 +78,18 @@ def spdx_category(expression: str) -> str | None:
     def peek() -> str | None:
         return tokens[at] if at < len(tokens) else None
 
-    def either() -> str:
-        best = both()
-        while peek() == "OR":
+    def chain(word: str, pick, operand) -> str:  # operand (word operand)*, combined with pick (min or max)
+        category = operand()
+        while peek() == word:
             take()
-            best = min(best, both(), key=_RANK.get)
-        return best
+            category = pick(category, operand(), key=_RANK.get)
+        return category
+
+    def either() -> str:
+        return chain("OR", min, both)
 
     def both() -> str:
-        worst = one()
-        while peek() == "AND":
-            take()
-            worst = max(worst, one(), key=_RANK.get)
-        return worst
+        return chain("AND", max, one)
 
     def one() -> str:
         token = take()
