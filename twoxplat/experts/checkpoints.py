@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from twoxplat.cache import read_json, write_json
 from twoxplat.errors import MissingWeightsError, NotAvailableError, UsageError, bad_input
 from twoxplat.experts import hub
 from twoxplat.experts.hub import split_spec
@@ -170,9 +171,8 @@ def resolve_checkpoint(source: str | Path, *, download: bool = False, hint: str 
 
 
 # ------------------------------------------------------------------------------------------ provenance
-def _digest_cache() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "twoxplat" / "sha256.json"
+#: Cache file of the weight digests (:mod:`twoxplat.cache`).
+DIGEST_CACHE = "sha256.json"
 
 
 def sha256_file(path: str | os.PathLike) -> str:
@@ -192,22 +192,12 @@ def file_sha256(path: str | os.PathLike) -> str:
     path = Path(os.path.realpath(path))
     st = path.stat()
     key = f"{path}|{st.st_size}|{st.st_mtime_ns}"
-    cache_file = _digest_cache()
-    try:
-        cache = json.loads(cache_file.read_text())
-    except (OSError, ValueError):
-        cache = {}
-    if isinstance(cache, dict) and isinstance(cache.get(key), str):
+    cache = read_json(DIGEST_CACHE)
+    if isinstance(cache.get(key), str):
         return cache[key]
-    cache = {k: v for k, v in cache.items() if not k.startswith(f"{path}|")} if isinstance(cache, dict) else {}
+    cache = {k: v for k, v in cache.items() if not k.startswith(f"{path}|")}
     cache[key] = sha256_file(path)
-    try:
-        cache_file.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache_file.with_name(f".{cache_file.name}.{os.getpid()}")
-        tmp.write_text(json.dumps(cache, indent=0))
-        os.replace(tmp, cache_file)
-    except OSError:
-        pass
+    write_json(DIGEST_CACHE, cache)
     return cache[key]
 
 

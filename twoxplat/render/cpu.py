@@ -25,17 +25,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from twoxplat.cache import cache_dir
 from twoxplat.cameras import camera_centers
 from twoxplat.sh import C0 as _SH_C0
 from twoxplat.sh import C1 as _SH_C1
 from twoxplat.sh import C2 as _SH_C2
 from twoxplat.sh import C3 as _SH_C3
 from twoxplat.render.projection import ALPHA_THRESHOLD, MAX_ALPHA, MAX_EXTEND, TRANSMITTANCE_EPS, Projected
-
-
-def _default_cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "twoxplat" / "numba"
 
 
 def _wide_vector_features() -> str | None:
@@ -56,7 +52,7 @@ def _wide_vector_features() -> str | None:
 
 # numba reads NUMBA_CACHE_DIR and NUMBA_CPU_FEATURES when it is imported; the source tree may be read-only.
 if not os.environ.get("NUMBA_CACHE_DIR"):
-    os.environ["NUMBA_CACHE_DIR"] = str(_default_cache_dir())
+    os.environ["NUMBA_CACHE_DIR"] = str(cache_dir("numba"))
 if not os.environ.get("NUMBA_CPU_FEATURES") and (_features := _wide_vector_features()):
     os.environ["NUMBA_CPU_FEATURES"] = _features
 
