@@ -35,6 +35,7 @@ memory guard of ``2xplat poses`` compares with the available memory.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import resource
@@ -188,16 +189,22 @@ def _rss_kib() -> dict[str, int]:
     return fields
 
 
-def measure_learned(preset: str, views: int, repeats: int) -> dict:
-    """One row of the learned part, in this process (call it in a fresh one): timings and peak-RSS delta."""
+def measure_learned(preset: str, views: int, repeats: int, height: int = LEARNED_SIZE, width: int = LEARNED_SIZE
+                    ) -> dict:
+    """One row of the learned part, in this process (call it in a fresh one): timings, FLOPs, peak-RSS delta and
+    the stage's estimates of both (time: :func:`twoxplat.runtime.expected_seconds` before the first pass)."""
     import torch
 
-    from twoxplat.experts.da3 import estimate_peak_memory, parameter_count
+    from twoxplat.experts.da3 import estimate_flops, estimate_peak_memory, parameter_count
+    from twoxplat.runtime import expected_seconds, matmul_rate
 
     start = time.perf_counter()
     geometry = random_geometry(preset)
     build = time.perf_counter() - start
-    images = torch.rand(1, views, 3, LEARNED_SIZE, LEARNED_SIZE, generator=torch.Generator().manual_seed(1))
+    images = torch.rand(1, views, 3, height, width, generator=torch.Generator().manual_seed(1))
+    flops = estimate_flops(preset, views, height, width)
+    cpu_device = torch.device("cpu")
+    expected, basis = expected_seconds("da3", flops, cpu_device)
     try:
         Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
         method = "VmHWM - VmRSS (reset via /proc/self/clear_refs)"
@@ -213,9 +220,11 @@ def measure_learned(preset: str, views: int, repeats: int) -> dict:
             cpu.append(time.process_time() - start_cpu)
     peak = _rss_kib()["VmHWM"] if method.startswith("VmHWM") else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     params = parameter_count(preset)
-    estimate = estimate_peak_memory(preset, views, LEARNED_SIZE, LEARNED_SIZE) - 4 * params
+    estimate = estimate_peak_memory(preset, views, height, width) - 4 * params
     return {
-        "preset": preset, "views": views, "size": LEARNED_SIZE, "params": params, "threads": torch.get_num_threads(),
+        "preset": preset, "views": views, "height": height, "width": width, "params": params,
+        "threads": torch.get_num_threads(), "flops": flops, "matmul_flops_per_s": matmul_rate(cpu_device),
+        "expected_forward_s": expected, "expected_basis": basis,
         "build_s": build, "cold_forward_s": times[0],
         "warm_forward_s": statistics.median(times[1:]) if repeats else None,
         "warm_runs_s": times[1:], "cold_forward_cpu_s": cpu[0],
@@ -224,28 +233,30 @@ def measure_learned(preset: str, views: int, repeats: int) -> dict:
     }
 
 
-def bench_learned(presets: list[str], views: list[int], repeats: int) -> list[dict]:
+def bench_learned(presets: list[str], views: list[int], repeats: int, sizes: list[tuple[int, int]]) -> list[dict]:
     """Forward time and peak memory of the pruned DA3 geometry expert on the CPU, one fresh process per row."""
     rows = []
-    for preset in presets:
-        for n in views:
-            cmd = [sys.executable, __file__, "--measure-learned", preset, str(n), str(repeats)]
-            out = subprocess.run(cmd, check=True, cwd=REPO, capture_output=True, text=True).stdout
-            rows.append(json.loads(out.strip().splitlines()[-1]))
+    for preset, n, (height, width) in itertools.product(presets, views, sizes):
+        cmd = [sys.executable, __file__, "--measure-learned", preset, str(n), str(repeats), str(height), str(width)]
+        out = subprocess.run(cmd, check=True, cwd=REPO, capture_output=True, text=True).stdout
+        rows.append(json.loads(out.strip().splitlines()[-1]))
     return rows
 
 
 def print_learned_table(rows: list[dict]) -> None:
-    head = (f"{'preset':>10} {'views':>5} {'build s':>8} {'cold fwd wall/cpu s':>19} {'warm fwd wall/cpu s':>19} "
-            f"{'cpu s/view':>10} {'peak RSS delta':>14} {'estimate':>9} {'weights':>8}")
+    head = (f"{'preset':>10} {'views':>5} {'size':>8} {'build s':>8} {'cold fwd wall/cpu s':>19} "
+            f"{'warm fwd wall/cpu s':>19} {'expected s':>10} {'GFLOP':>7} {'GFLOP/s':>7} {'peak RSS delta':>14} "
+            f"{'estimate':>9} {'weights':>8}")
     print(head)
     print("-" * len(head))
     for r in rows:
         warm = "cold" if r["warm_forward_s"] is None else "warm"
         wall, cpu = r[f"{warm}_forward_s"], r[f"{warm}_forward_cpu_s"]
-        print(f"{r['preset']:>10} {r['views']:>5} {r['build_s']:>8.2f} "
+        size = f"{r['width']}x{r['height']}"
+        print(f"{r['preset']:>10} {r['views']:>5} {size:>8} {r['build_s']:>8.2f} "
               f"{r['cold_forward_s']:>10.2f}/{r['cold_forward_cpu_s']:<8.2f} {wall:>10.2f}/{cpu:<8.2f} "
-              f"{cpu / r['views']:>10.2f} {r['peak_rss_delta_bytes'] / 2**30:>10.2f} GiB "
+              f"{r['expected_forward_s']:>10.2f} {r['flops'] / 1e9:>7.1f} {r['flops'] / wall / 1e9:>7.1f} "
+              f"{r['peak_rss_delta_bytes'] / 2**30:>10.2f} GiB "
               f"{r['estimated_activation_bytes'] / 2**30:>5.2f} GiB {r['weights_bytes'] / 2**30:>4.2f} GiB")
 
 
@@ -274,11 +285,14 @@ def main() -> None:
     parser.add_argument("--presets", nargs="+", default=["da3-small", "da3-large"])
     parser.add_argument("--learned-views", type=int, nargs="+", default=[4, 12, 24])
     parser.add_argument("--learned-repeats", type=int, default=1, help="warm forwards after the cold one")
-    parser.add_argument("--measure-learned", nargs=3, metavar=("PRESET", "VIEWS", "REPEATS"), help=argparse.SUPPRESS)
+    parser.add_argument("--learned-sizes", nargs="+", default=[f"{LEARNED_SIZE}x{LEARNED_SIZE}"],
+                        help="network input sizes WxH of the learned part")
+    parser.add_argument("--measure-learned", nargs=5, metavar=("PRESET", "VIEWS", "REPEATS", "H", "W"),
+                        help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.measure_learned:  # one row of the learned part, in this fresh process
-        preset, views, repeats = args.measure_learned
-        print(json.dumps(measure_learned(preset, int(views), int(repeats))))
+        preset, *numbers = args.measure_learned
+        print(json.dumps(measure_learned(preset, *map(int, numbers))))
         return
     if args.part != "learned" and not (args.data / "fox" / "images").is_dir():
         raise SystemExit(f"{args.data / 'fox' / 'images'}: not found (pass --data)")
@@ -291,7 +305,8 @@ def main() -> None:
     }
     console.set_quiet(True)
     rows = bench_sfm(args.data, args.views, args.repeats) if args.part != "learned" else []
-    learned = bench_learned(args.presets, args.learned_views, args.learned_repeats) if args.part != "sfm" else []
+    sizes = [tuple(int(v) for v in size.split("x"))[::-1] for size in args.learned_sizes]  # WxH -> (H, W)
+    learned = bench_learned(args.presets, args.learned_views, args.learned_repeats, sizes) if args.part != "sfm" else []
     if rows:
         print_table(rows)
     if learned:

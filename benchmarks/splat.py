@@ -147,12 +147,15 @@ def rss_weights_bf16(config: MVPConfig) -> int:
     return count_parameters(config) * 2
 
 
-def mvp_worker(views: int, precision: str, size: int) -> dict:
-    """:func:`mvp_forward_time` in a fresh Python process, so that its peak RSS is its own."""
+def mvp_worker(views: int, precision: str, size: int, preset: str = "2xplat") -> dict:
+    """:func:`mvp_forward_time` in a fresh Python process, so that its peak RSS is its own; ``preset`` names one of
+    :data:`twoxplat.experts.mvp.MVP_PRESETS`."""
     code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import splat; "
-            "print(json.dumps(splat.mvp_forward_time(int(sys.argv[2]), sys.argv[3], int(sys.argv[4]))))")
-    done = subprocess.run([sys.executable, "-c", code, str(Path(__file__).parent), str(views), precision, str(size)],
-                          capture_output=True, text=True, check=False)
+            "from twoxplat.experts.mvp import MVP_PRESETS; "
+            "print(json.dumps(splat.mvp_forward_time(int(sys.argv[2]), sys.argv[3], int(sys.argv[4]), "
+            "MVP_PRESETS[sys.argv[5]])))")
+    done = subprocess.run([sys.executable, "-c", code, str(Path(__file__).parent), str(views), precision, str(size),
+                           preset], capture_output=True, text=True, check=False)
     if done.returncode:
         raise RuntimeError(f"MVP worker ({views} views, {precision}) failed:\n{done.stderr[-2000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])

@@ -20,6 +20,7 @@ from twoxplat.experts.da3 import (
     run_da3_and_normalize,
     select_reference_view,
 )
+from twoxplat.runtime import FORWARD_OVERHEAD_BYTES
 
 H, W = 28, 42  # 2 x 3 patches
 
@@ -203,7 +204,8 @@ def test_peak_memory_estimate(preset, with_head, views, size):
     images = torch.rand(1, views, 3, size, size)
     with torch.no_grad(), LiveTensorBytes(images, *net.parameters()) as tracker:
         del net(images)["features"]
-    measured = tracker.peak + images.nbytes + 4 * parameter_count(preset, with_head)
+    # The estimate also holds the per-pass allocations that are no tensors (thread pools, allocator arenas).
+    measured = tracker.peak + images.nbytes + 4 * parameter_count(preset, with_head) + FORWARD_OVERHEAD_BYTES
     estimate = estimate_peak_memory(preset, views, size, size, torch.float32, with_head=with_head)
     assert 0.8 <= estimate / measured <= 3.0
 

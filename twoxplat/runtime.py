@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import random
 import re
 import sys
-from typing import TYPE_CHECKING
+import time
+from typing import TYPE_CHECKING, Iterator
 
+from twoxplat.cache import read_json, write_json
 from twoxplat.errors import UsageError
 
 if TYPE_CHECKING:
@@ -83,3 +86,126 @@ def precision_name(autocast_dtype: "torch.dtype | None") -> str:
     """How a learned expert runs, for logs and records: ``fp32``, or ``bf16`` (autocast; the only other dtype
     that :func:`resolve_precision` gives)."""
     return "fp32" if autocast_dtype is None else "bf16"
+
+
+# ------------------------------------------------------------------------------------------------ memory
+#: What a learned stage's process holds besides weights and activations: the Python and torch runtime, imported
+#: libraries and allocator caches [measured: peak RSS of a process that only imports torch and builds a tiny net].
+RUNTIME_OVERHEAD_BYTES = 384 * 2**20
+#: What one CPU forward pass allocates beyond the tensors a memory model counts: thread pools, allocator arenas and
+#: oneDNN scratch [measured: peak-RSS delta of the tiny DA3 presets, 18-27 MiB].
+FORWARD_OVERHEAD_BYTES = 24 * 2**20
+
+
+# ------------------------------------------------------------------------------------------------ throughput
+#: Cache file of the measured rates (:mod:`twoxplat.cache`), keyed by :func:`machine_key`.
+THROUGHPUT_CACHE = "throughput.json"
+#: A network's FLOP rate as a share of the plain matmul rate, until a run of it on this machine has been timed
+#: [measured on 2 CPU cores: DA3-small/base forwards at 224² to 504x378 ran at 0.85-1.3x the matmul rate, and
+#: attention-heavy sizes at the low end; slightly pessimistic is the better error for a wait].
+DEFAULT_EFFICIENCY = 0.8
+
+
+def machine_key(device: "torch.device", autocast_dtype: "torch.dtype | None") -> str:
+    """What a measured rate holds for: the processor (CPU model and torch threads, or the GPU's name), the torch
+    version and the precision."""
+    import platform
+
+    import torch
+
+    if device.type == "cuda":
+        where = f"cuda {torch.cuda.get_device_name(device)}"
+    else:
+        model = platform.processor() or platform.machine()
+        try:
+            with open("/proc/cpuinfo") as f:
+                model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+        except OSError:
+            pass
+        where = f"cpu {model} x{torch.get_num_threads()}"
+    return f"{where} | torch {torch.__version__} | {precision_name(autocast_dtype)}"
+
+
+def matmul_rate(device: "torch.device", autocast_dtype: "torch.dtype | None" = None) -> float:
+    """FLOP/s of square matmuls on ``device`` in the precision the networks run in (fp32, or bf16 under autocast),
+    measured once per :func:`machine_key` (about half a second) and cached."""
+    import torch
+
+    key = f"matmul | {machine_key(device, autocast_dtype)}"
+    cache = read_json(THROUGHPUT_CACHE)
+    if isinstance(cache.get(key), (int, float)) and cache[key] > 0:
+        return float(cache[key])
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    precision = (torch.autocast(device.type, dtype=autocast_dtype) if autocast_dtype is not None
+                 else contextlib.nullcontext())
+    size, rate = 128, 0.0
+    with torch.inference_mode(), precision:
+        while True:  # grow the matrices until one product takes long enough to time (at most 4096²)
+            a = torch.rand(size, size, device=device)
+            (a @ a).sum().item()
+            sync()
+            start, count = time.perf_counter(), 0
+            while (elapsed := time.perf_counter() - start) < 0.1:
+                a @ a
+                count += 1
+                sync()
+            rate = 2 * size**3 * count / elapsed
+            if count < 8 or size >= 4096:
+                break
+            size *= 2
+    cache[key] = rate
+    write_json(THROUGHPUT_CACHE, cache)
+    return rate
+
+
+def expected_seconds(expert: str, flops: int, device: "torch.device",
+                     autocast_dtype: "torch.dtype | None" = None) -> tuple[float, str]:
+    """``(seconds, basis)``: how long ``flops`` of ``expert``'s forward should take here. The basis is the rate of
+    the last timed run of that expert on this machine (:func:`record_rate`), else :func:`matmul_rate` times
+    :data:`DEFAULT_EFFICIENCY`."""
+    measured = read_json(THROUGHPUT_CACHE).get(f"{expert} | {machine_key(device, autocast_dtype)}")
+    if isinstance(measured, (int, float)) and measured > 0:
+        return flops / measured, f"{measured / 1e9:.3g} GFLOP/s, the rate of its last run on this machine"
+    rate = matmul_rate(device, autocast_dtype) * DEFAULT_EFFICIENCY
+    return flops / rate, f"{rate / 1e9:.3g} GFLOP/s, from a matmul rate measured on this machine"
+
+
+#: Shorter passes are mostly fixed costs: their rate would mislead the next estimate, so it is not kept.
+MIN_TIMED_S = 1.0
+
+
+def record_rate(expert: str, flops: int, seconds: float, device: "torch.device",
+                autocast_dtype: "torch.dtype | None" = None) -> None:
+    """Remember the FLOP rate of a timed forward of ``expert`` (at least :data:`MIN_TIMED_S`), for the next
+    :func:`expected_seconds`."""
+    if seconds >= MIN_TIMED_S:
+        cache = read_json(THROUGHPUT_CACHE)
+        cache[f"{expert} | {machine_key(device, autocast_dtype)}"] = flops / seconds
+        write_json(THROUGHPUT_CACHE, cache)
+
+
+@contextlib.contextmanager
+def timed_forward(expert: str, flops: int, device: "torch.device", autocast_dtype: "torch.dtype | None" = None
+                  ) -> Iterator[None]:
+    """Log how long a network pass of ``flops`` should take before it starts, and learn the rate from it.
+
+    ``expert`` names the network and its size (e.g. ``"da3 da3-large"``): rates are kept per name.
+    """
+    from twoxplat import console
+
+    seconds, basis = expected_seconds(expert, flops, device, autocast_dtype)
+    console.log(f"{expert.split()[0]}: {flops / 1e12:.3g} TFLOP, expected to take about {format_duration(seconds)} "
+                f"({basis})")
+    start = time.perf_counter()
+    yield
+    record_rate(expert, flops, time.perf_counter() - start, device, autocast_dtype)
+
+
+def format_duration(seconds: float) -> str:
+    """``'45 s'``, ``'3 min 20 s'``, ``'1 h 05 min'``."""
+    s = round(seconds)
+    if s < 60:
+        return f"{max(seconds, 0):.2g} s" if seconds < 10 else f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"

@@ -295,13 +295,16 @@ def check_da3_memory(preset: str, views: int, height: int, width: int, device: "
     """Log the peak-memory estimate of one DA3 forward pass and refuse it when it cannot fit.
 
     The estimate is :func:`twoxplat.experts.da3.estimate_peak_memory` with fp32 weights and activations in
-    ``autocast_dtype`` (None: fp32). The weights are already loaded on the CPU, so there only the activations must
-    fit into ``MemAvailable``; on CUDA the weights move too. Raises :class:`OutOfMemoryError` (exit 6) naming the
-    estimate, the available memory and the remedies. Returns the numbers (bytes) for the sidecar.
+    ``autocast_dtype`` (None: fp32), plus :data:`twoxplat.runtime.RUNTIME_OVERHEAD_BYTES` for the process peak
+    that ``/usr/bin/time`` shows. The weights and the runtime are already resident on the CPU, so there only the
+    activations must fit into ``MemAvailable``; on CUDA the weights move too. Raises :class:`OutOfMemoryError`
+    (exit 6) naming the estimate, the available memory and the remedies. Returns the numbers (bytes) for the
+    sidecar.
     """
     import torch
 
     from twoxplat.experts.da3 import estimate_peak_memory, parameter_count
+    from twoxplat.runtime import RUNTIME_OVERHEAD_BYTES
 
     act_dtype = autocast_dtype or torch.float32
     params = parameter_count(preset, with_head)
@@ -309,18 +312,19 @@ def check_da3_memory(preset: str, views: int, height: int, width: int, device: "
     activations = (estimate_peak_memory(preset, views, height, width, act_dtype, with_head=with_head)
                    - params * act_dtype.itemsize)
     need = activations + (weights if device.type == "cuda" else 0)
+    total = weights + activations + RUNTIME_OVERHEAD_BYTES
     available = available_memory(device)
     precision = precision_label(autocast_dtype)
-    console.log(f"da3: estimated peak memory {_gib(weights + activations)} ({_gib(weights)} weights + "
-                f"{_gib(activations)} activations, {precision}) for {views} views at {width}x{height}; "
-                f"{_gib(available) if available is not None else 'unknown'} available on {device}")
+    console.log(f"da3: estimated peak memory {_gib(total)} ({_gib(weights)} weights + {_gib(activations)} "
+                f"activations + {_gib(RUNTIME_OVERHEAD_BYTES)} runtime, {precision}) for {views} views at "
+                f"{width}x{height}; {_gib(available) if available is not None else 'unknown'} available on {device}")
     if available is not None and need > available:
         raise OutOfMemoryError(
             f"da3: {views} views at {width}x{height} need about {_gib(need)} more on {device} ({preset}, "
-            f"{precision}; estimate {_gib(weights + activations)} in all) but only {_gib(available)} is available; "
+            f"{precision}; estimate {_gib(total)} in all) but only {_gib(available)} is available; "
             "use fewer views (--max-views) or a lower --resolution"
         )
-    return {"estimate_bytes": weights + activations, "weights_bytes": weights, "available_bytes": available}
+    return {"estimate_bytes": total, "weights_bytes": weights, "available_bytes": available}
 
 
 def _load_geometry(checkpoint: str, depth: bool):
@@ -487,9 +491,10 @@ def run_da3(
     import torch.nn.functional as F
 
     from twoxplat.experts.checkpoints import resolve_checkpoint, weights_record
+    from twoxplat.experts.da3 import estimate_flops
     from twoxplat.io.colmap import build_reconstruction
     from twoxplat.io.images import load_views
-    from twoxplat.runtime import resolve_device, resolve_precision
+    from twoxplat.runtime import resolve_device, resolve_precision, timed_forward
 
     device = resolve_device(config.device)
     timings: dict[str, float] = {}
@@ -512,8 +517,11 @@ def run_da3(
 
     start = time.perf_counter()
     geometry.to(device)
-    pred = _forward_with_progress(geometry, views.images[None].to(device),
-                                  f"da3: forward pass on {device}, {precision_label(geometry.autocast_dtype)}")
+    flops = estimate_flops(preset, len(names), H, W, with_head=config.depth,
+                           ref_view_strategy=geometry.ref_view_strategy)
+    with timed_forward(f"da3 {preset}", flops, device, geometry.autocast_dtype):
+        pred = _forward_with_progress(geometry, views.images[None].to(device),
+                                      f"da3: forward pass on {device}, {precision_label(geometry.autocast_dtype)}")
     timings["forward"] = time.perf_counter() - start
     cameras, camera_mode, intrinsics = _predicted_cameras(pred, views.plans, names, size, config)
     _check_prediction(cameras)
@@ -537,7 +545,7 @@ def run_da3(
         "network_reference_view": None if ref_view is None else names[int(ref_view[0])],
         "network_reference_strategy": geometry.ref_view_strategy, "camera_mode": camera_mode,
         "weights": weights, "intrinsics": intrinsics, "points3D": points, "mean_reprojection_error_px": error,
-        "memory": memory,
+        "memory": memory, "flops": flops,
         "timings": timings,
     }
     return BackendOutput(rec, list(names), stats, unit_scale=True, depth=depth)

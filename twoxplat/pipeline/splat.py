@@ -32,7 +32,7 @@ from twoxplat.io.colmap import read_model
 from twoxplat.io.images import list_images, load_views
 from twoxplat.io.ply import write_ply
 from twoxplat.pipeline.poses import _gib, available_memory, precision_label
-from twoxplat.runtime import precision_name, resolve_device, resolve_precision
+from twoxplat.runtime import precision_name, resolve_device, resolve_precision, timed_forward
 
 EXPERTS = ("auto", "mvp", "classical")
 #: Where the MVP / 2Xplat weights are published (looked up in the local hub cache only).
@@ -359,7 +359,7 @@ def check_mvp_memory(mvp_config, views: int, size: int, device: torch.device,
 def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: SplatConfig, timings: dict,
              start: float) -> tuple[Gaussians, dict]:
     """MVP Gaussians of the context views ``cams`` (world frame), their stats, and the stage timings."""
-    from twoxplat.experts.mvp import load_mvp, predict_world_gaussians
+    from twoxplat.experts.mvp import estimate_flops, load_mvp, predict_world_gaussians
 
     views = len(cams)
     _check_count(views * size * size, config.max_gaussians, f"{views} views at {size}x{size} px would give")
@@ -391,8 +391,11 @@ def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: Sp
     start = time.perf_counter()
     blocks = [*model.stage1, *model.stage2, *model.stage3]
     chunks = math.ceil(len(order) / (memory["dpt_chunk"] or len(order)))  # the DPT head runs once per view chunk
-    with console.module_progress([*blocks, model.dpt_head], f"mvp: forward pass on {device}, "
-                                 f"{precision_label(autocast)}", total=len(blocks) + chunks):
+    flops = estimate_flops(mvp_config, len(order), size, size)
+    network = f"mvp {'/'.join(map(str, mvp_config.dims))}/p{mvp_config.patch_size}"  # rates are kept per size
+    with timed_forward(network, flops, device, autocast), console.module_progress(
+            [*blocks, model.dpt_head], f"mvp: forward pass on {device}, {precision_label(autocast)}",
+            total=len(blocks) + chunks):
         gaussians = predict_world_gaussians(model, loaded.images[order], c2w, fxfycxcy,
                                             dpt_chunk=memory["dpt_chunk"], autocast_dtype=autocast)
     gaussians = gaussians.subset(torch.arange(views * size * size, device=gaussians.means.device)).to("cpu")
@@ -402,7 +405,7 @@ def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: Sp
     stats = {
         "checkpoint": checkpoint, "patch_size": mvp_config.patch_size, "group_size": mvp_config.group_size,
         "repeated_last_view": pad, "precision": precision_name(autocast), "device": str(device),
-        "dpt_chunk": memory.pop("dpt_chunk"), "memory": memory, "resolution": [size, size],
+        "dpt_chunk": memory.pop("dpt_chunk"), "memory": memory, "flops": flops, "resolution": [size, size],
         "crop": "resize to cover + centre square crop", "weights": weights,
     }
     return gaussians, stats
