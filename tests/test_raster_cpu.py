@@ -244,7 +244,7 @@ def test_first_compilation_is_announced_once(tmp_path, monkeypatch, capsys):
     import importlib.util
 
     from twoxplat import console
-    from twoxplat.render import cpu
+    from twoxplat.render.backends.cpu import jit as cpu
 
     source = tmp_path / f"kernels_{tmp_path.name}.py"  # a new file: no cache entry can exist for it
     source.write_text("from numba import njit\n\n@njit(cache=True)\ndef twice(x):\n    return 2 * x\n")

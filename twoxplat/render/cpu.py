@@ -18,51 +18,18 @@ gradients to ``means2d``, ``conics``, ``opacities``, ``features`` and ``backgrou
 from __future__ import annotations
 
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from twoxplat.cache import cache_dir
 from twoxplat.cameras import camera_centers
 from twoxplat.sh import C0 as _SH_C0
 from twoxplat.sh import C1 as _SH_C1
 from twoxplat.sh import C2 as _SH_C2
 from twoxplat.sh import C3 as _SH_C3
+from twoxplat.render.backends.cpu.jit import announce_compilation, njit, numba, prange
 from twoxplat.render.projection import ALPHA_THRESHOLD, MAX_ALPHA, MAX_EXTEND, TRANSMITTANCE_EPS, Projected
-
-
-def _wide_vector_features() -> str | None:
-    """The host's CPU features with LLVM's 256-bit preference lifted, on AVX-512 machines (else None).
-
-    The kernels' lane loops are exactly 16 float32 wide: one 512-bit register instead of two 256-bit ones. LLVM
-    prefers 256-bit vectors on Intel cores by default; lifting that makes the compositing kernels about 20 % cheaper
-    (measured on a Xeon with AVX-512, same results). Set NUMBA_CPU_FEATURES yourself to choose otherwise.
-    """
-    try:
-        import llvmlite.binding as llvm
-
-        features = llvm.get_host_cpu_features().flatten()
-    except Exception:  # noqa: BLE001 - llvmlite cannot query every host; keep numba's default
-        return None
-    return f"{features},-prefer-256-bit" if "+avx512f" in features.split(",") else None
-
-
-# numba reads NUMBA_CACHE_DIR and NUMBA_CPU_FEATURES when it is imported; the source tree may be read-only.
-if not os.environ.get("NUMBA_CACHE_DIR"):
-    os.environ["NUMBA_CACHE_DIR"] = str(cache_dir("numba"))
-if not os.environ.get("NUMBA_CPU_FEATURES") and (_features := _wide_vector_features()):
-    os.environ["NUMBA_CPU_FEATURES"] = _features
-
-import numba  # noqa: E402
-from numba import njit, prange  # noqa: E402
-
-if not numba.config.CACHE_DIR:  # numba was imported before the variables were set
-    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
-if numba.config.CPU_FEATURES is None and os.environ.get("NUMBA_CPU_FEATURES"):
-    numba.config.CPU_FEATURES = os.environ["NUMBA_CPU_FEATURES"]  # used from the next compilation on
 
 TILE = 16
 # No 'nnan'/'ninf' (they would let LLVM drop the σ < 0 / threshold tests on NaN) and no 'reassoc' (forward and
@@ -962,41 +929,6 @@ def sh_colors_cpu(coeffs: Tensor, means: Tensor, viewmats: Tensor, sh_degree: in
     if coeffs.shape[-2] < k:
         raise ValueError(f"sh_degree={sh_degree} needs {k} SH coefficients, got {coeffs.shape[-2]}")
     return _SHColors.apply(coeffs, means, camera_centers(viewmats), int(sh_degree))
-
-
-# ------------------------------------------------------------------------------------ first-run compile
-#: Measured cold compile of every kernel on a 2-core machine (seconds); said, not enforced.
-_COLD_COMPILE_S = 60
-_compile_state = {"announced": False}
-
-
-def kernel_cache_dir() -> Path:
-    """Where numba caches the compiled kernels (``$NUMBA_CACHE_DIR``, default ``~/.cache/twoxplat/numba``)."""
-    return Path(numba.config.CACHE_DIR)
-
-
-def uncached_kernels(*kernels) -> list[str]:
-    """Names of the numba ``kernels`` that their next call compiles: none of their versions is loaded in this
-    process and numba's cache holds no entry for them on this machine."""
-    names = []
-    for kernel in kernels:
-        cache_file = getattr(getattr(kernel, "_cache", None), "_cache_file", None)
-        # numba's index is empty when missing, or stale (it was written for another version of the source)
-        if not kernel.overloads and cache_file is not None and not cache_file._load_index():
-            names.append(kernel.__name__)
-    return names
-
-
-def announce_compilation(*kernels) -> None:
-    """Say once per process that the CPU kernels are being compiled when the ``kernels`` about to run are not
-    cached yet (the first run after installing takes about a minute more; later runs load them from
-    :func:`kernel_cache_dir`)."""
-    if _compile_state["announced"] or not uncached_kernels(*kernels):
-        return
-    _compile_state["announced"] = True
-    from twoxplat import console
-
-    console.log(f"compiling CPU kernels, once: ~{_COLD_COMPILE_S} s (cached in {kernel_cache_dir()})")
 
 
 # ------------------------------------------------------------------------------------------ torch wrapper

@@ -1,0 +1,1 @@
+"""Rasteriser backends (registry and interface follow)."""

@@ -1,0 +1,1 @@
+"""CPU backend: numba kernels (being moved here from :mod:`twoxplat.render.cpu`)."""
