@@ -29,9 +29,9 @@ import twoxplat  # noqa: F401,I001  (first: sets OMP_WAIT_POLICY before torch lo
 import torch
 
 from twoxplat.render import rasterization
-from twoxplat.render import cpu as cpu_backend
+from twoxplat.render.backends.cpu import autograd as cpu_backend  # rasterize_to_pixels, _bin_tiles
 from twoxplat.render.projection import compute_radii, project_gaussians
-from twoxplat.render.cpu import project_gaussians_cpu, sh_colors_cpu
+from twoxplat.render.backends.cpu import project_gaussians_cpu, sh_colors_cpu
 
 RESULTS = Path(__file__).resolve().parent / "results" / "raster.json"
 SIZE = 224

@@ -171,7 +171,7 @@ def test_float64_inputs_keep_dtype():
 def test_numba_sh_colors_match_torch(sh_degree):
     """The numba SH kernel (values and gradients to coeffs, means and viewmats) against twoxplat.sh autograd,
     with extra coefficients beyond the degree and colours clamped at 0."""
-    from twoxplat.render.cpu import sh_colors_cpu
+    from twoxplat.render.backends.cpu import sh_colors_cpu
     from twoxplat.render.projection import sh_colors
 
     g = torch.Generator().manual_seed(20 + sh_degree)
@@ -194,7 +194,7 @@ def test_numba_sh_colors_match_torch(sh_degree):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_depth_order_is_a_stable_sort_with_culled_last(dtype):
-    from twoxplat.render.cpu import _depth_order
+    from twoxplat.render.backends.cpu.sort import _depth_order
 
     g = torch.Generator().manual_seed(30)
     depths = (torch.rand(3, 500, generator=g, dtype=torch.float64) * 6 - 1).to(dtype)
@@ -209,7 +209,7 @@ def test_depth_order_is_a_stable_sort_with_culled_last(dtype):
 def test_numba_projection_matches_torch_with_radii(radius_clip):
     """The numba projection (values, float32 in and out) and its in-kernel radii against the torch projection and
     compute_radii, per-view opacities included; gradients of every input against torch autograd (float64)."""
-    from twoxplat.render.cpu import project_gaussians_cpu
+    from twoxplat.render.backends.cpu import project_gaussians_cpu
     from twoxplat.render.projection import compute_radii, project_gaussians
 
     scene = make_scene(n=200, views=3, per_view_opacity=True, seed=40)

@@ -2,7 +2,7 @@
 
 :func:`rasterization` follows gsplat 1.5 ``rasterization(..., packed=False, rasterize_mode="classic")``. The
 projection and SH colours run in elementwise torch autograd (:mod:`.projection`), so gradients reach viewmats and
-Ks as well; compositing runs in numba on the CPU (:mod:`.cpu`) or in gsplat's CUDA kernels (:mod:`.gsplat_backend`).
+Ks as well; compositing runs in numba on the CPU (:mod:`.backends.cpu`) or in gsplat's CUDA kernels (:mod:`.gsplat_backend`).
 :mod:`.reference` is a dense pure-torch oracle for tests. :func:`render_gaussians` (in :mod:`.scene`) renders a
 :class:`~twoxplat.gaussians.Gaussians` from :class:`~twoxplat.cameras.Cameras`.
 """
@@ -27,7 +27,7 @@ def _features(
         if colors.ndim != 3 or colors.shape[0] != N or colors.shape[-1] != 3:
             raise ValueError(f"with sh_degree, colors must be [N, K, 3], got {tuple(colors.shape)}")
         if backend == "cpu":  # numba with a hand-written backward, like the projection
-            from twoxplat.render.cpu import sh_colors_cpu
+            from twoxplat.render.backends.cpu import sh_colors_cpu
 
             return sh_colors_cpu(colors, means, viewmats, sh_degree)
         return sh_colors(colors, means, viewmats, sh_degree)
@@ -122,7 +122,7 @@ def rasterization(
         )
     else:
         if name == "cpu":  # numba with a hand-written backward (radii included); the torch version serves CUDA
-            from twoxplat.render.cpu import project_gaussians_cpu
+            from twoxplat.render.backends.cpu import project_gaussians_cpu
 
             proj = project_gaussians_cpu(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane,
                                          eps2d, opac, radius_clip)
@@ -149,7 +149,7 @@ def rasterization(
 
     expected = render_mode in ("ED", "RGB+ED")
     if name == "cpu":  # the kernels divide by alpha themselves (fewer passes over the images)
-        from twoxplat.render.cpu import rasterize_to_pixels
+        from twoxplat.render.backends.cpu import rasterize_to_pixels
 
         render, alphas = rasterize_to_pixels(means2d, conics, opac, feats, radii, depths, width, height, bg,
                                              expected_depth=expected)

@@ -38,7 +38,7 @@ def rasterize_to_pixels(
     height: int,
     backgrounds: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Same contract as :func:`twoxplat.render.cpu.rasterize_to_pixels`, on CUDA tensors (float32 inside)."""
+    """Same contract as :func:`twoxplat.render.backends.cpu.rasterize_to_pixels`, on CUDA tensors (float32 inside)."""
     isect_tiles, isect_offset_encode, gs_rasterize = _kernels()
     C, N = depths.shape
     tiles_x = (width + TILE_SIZE - 1) // TILE_SIZE
@@ -58,7 +58,7 @@ def rasterize_to_pixels(
 
 def _smoke_test(device: torch.device) -> None:
     """Render one Gaussian with gsplat and with the CPU backend; raise if they disagree."""
-    from twoxplat.render.cpu import rasterize_to_pixels as cpu_rasterize
+    from twoxplat.render.backends.cpu import rasterize_to_pixels as cpu_rasterize
 
     args = (
         torch.tensor([[[8.3, 7.6]]]), torch.tensor([[[0.12, 0.02, 0.09]]]), torch.tensor([[0.8]]),

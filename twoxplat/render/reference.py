@@ -1,6 +1,6 @@
 """Dense pure-PyTorch rasteriser: the test oracle (slow; never used by the pipeline).
 
-It is written independently of :mod:`twoxplat.render.projection` and :mod:`twoxplat.render.cpu`: the covariance is
+It is written independently of :mod:`twoxplat.render.projection` and :mod:`twoxplat.render.backends.cpu`: the covariance is
 built with matrix products (``R·S·Sᵀ·Rᵀ``, ``W·Σ·Wᵀ``, ``J·Σ_c·Jᵀ``) and compositing evaluates **every** pixel of a
 block against every Gaussian whose footprint touches the block, with transmittance from a cumulative product.
 Same semantics as gsplat 1.5 "classic" (see :func:`twoxplat.render.rasterization`). Works in float64 for finite
@@ -95,7 +95,7 @@ def reference_rasterize(
     means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tensor, radii: Tensor, depths: Tensor,
     width: int, height: int, backgrounds: Tensor | None = None, block: int = 16,
 ) -> tuple[Tensor, Tensor]:
-    """Dense compositing, block by block. Arguments as :func:`twoxplat.render.cpu.rasterize_to_pixels`.
+    """Dense compositing, block by block. Arguments as :func:`twoxplat.render.backends.cpu.rasterize_to_pixels`.
 
     Each ``block × block`` pixel block is composited with all Gaussians whose ``mean ± radius`` box touches it
     (every contributing Gaussian does), in stable depth order. ``block >= max(width, height)`` is fully dense.
