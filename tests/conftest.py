@@ -61,12 +61,15 @@ def protocols_dir() -> Path:
 
 
 @pytest.fixture(autouse=True)
-def _loud_console():
-    """CLI tests run with --quiet in-process; restore normal console output for the next test."""
-    yield
+def _cli_output():
+    """Each test sees the library's messages as a user of the command line does: ``[2xplat] ...`` lines on stderr
+    (``twoxplat.console.output``, as ``2xplat`` installs it for a command). Nothing outlives the test, and a CLI run
+    in-process (--quiet or not) restores this on return. A module defining a fixture of this name replaces it (for
+    tests of the library without a handler)."""
     from twoxplat import console
 
-    console.set_quiet(False)
+    with console.output():
+        yield
 
 
 @pytest.fixture(autouse=True)

@@ -9,7 +9,6 @@ from twoxplat import console
 
 def test_piped_progress_is_one_line_per_piece_of_work(capsys, monkeypatch):
     monkeypatch.setattr(console, "is_interactive", lambda: False)
-    console.set_quiet(False)
     assert list(console.track(range(17), "loading images", unit="images")) == list(range(17))
     with console.progress("optimising", 40, "steps") as advance:
         for i in range(40):
@@ -23,7 +22,6 @@ def test_piped_progress_is_one_line_per_piece_of_work(capsys, monkeypatch):
 def test_heartbeat_while_piped_and_no_double_timing_line(capsys, monkeypatch):
     monkeypatch.setattr(console, "is_interactive", lambda: False)
     monkeypatch.setattr(console, "HEARTBEAT_S", 0.0)
-    console.set_quiet(False)
     with console.stage("render"):
         with console.progress("render", 3, "views") as advance:
             advance()
@@ -40,13 +38,10 @@ def test_heartbeat_while_piped_and_no_double_timing_line(capsys, monkeypatch):
 
 
 def test_quiet_prints_nothing(capsys):
-    console.set_quiet(True)
-    try:
-        assert sum(console.track(range(5), "x")) == 10
-        with console.progress("y", 2) as advance:
-            advance(2, status="done")
-    finally:
-        console.set_quiet(False)
+    console.set_quiet(True)  # the level of the moment; tests/conftest.py restores it after the test
+    assert sum(console.track(range(5), "x")) == 10
+    with console.progress("y", 2) as advance:
+        advance(2, status="done")
     assert capsys.readouterr().err == ""
 
 
@@ -54,7 +49,6 @@ def test_module_progress_counts_forward_passes_and_removes_its_hooks(capsys, mon
     import torch
 
     monkeypatch.setattr(console, "is_interactive", lambda: False)
-    console.set_quiet(False)
     net = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.ReLU(), torch.nn.Linear(2, 1))
     with console.module_progress([net[0], net[2]], "net: forward pass"):
         net(torch.ones(1, 2))
@@ -71,7 +65,6 @@ def test_nested_reports(capsys, monkeypatch):
 
     from rich.console import Console
 
-    console.set_quiet(False)
     monkeypatch.setattr(console, "is_interactive", lambda: False)
     with console.progress("scenes", 2, "scenes") as outer:
         for _ in range(2):

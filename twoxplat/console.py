@@ -1,10 +1,22 @@
-"""Output for people: rich progress bars on a terminal, plain log lines otherwise.
+"""Output for people: messages through the standard :mod:`logging` module, rich progress bars on a terminal.
 
-Messages go to stderr so that ``--json`` output on stdout stays machine-readable.
+Messages are records of the ``twoxplat`` logger (:data:`logger`): :func:`log` at INFO, :func:`warn` at WARNING.
+The library itself installs no handler. The command line does, for the length of a command (:func:`output`): on a
+terminal one printing through rich, otherwise plain ``[2xplat] message`` and ``[2xplat] warning: message`` lines;
+both on stderr, so that ``--json`` output on stdout stays machine-readable. ``--quiet`` is the level WARNING.
+
+Using the library from Python (``twoxplat.pipeline.*.main(...)``) without the command line, the messages are
+ordinary log records: ``logging.basicConfig(level=logging.INFO)`` (or a handler of your own) shows them,
+``logging.getLogger("twoxplat").setLevel(logging.WARNING)`` silences all but the warnings (``ERROR``: those too),
+pytest's ``caplog`` captures them, and ``with twoxplat.console.output(): ...`` prints them as the command line
+does. With no handler configured at all, Python's last-resort handler prints the warnings (the bare message) and
+nothing else. Progress follows the same level: bars on a terminal and closing lines otherwise appear only while
+the ``twoxplat`` logger is enabled for INFO (the command line without ``--quiet``).
 """
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
 from contextlib import contextmanager
@@ -18,16 +30,23 @@ from rich.text import Text
 
 T = TypeVar("T")
 
-_state: dict = {"quiet": False, "closed": None, "depth": 0, "bars": None}
+#: Where every message of the package goes (child loggers ``twoxplat.*`` propagate to it).
+logger = logging.getLogger("twoxplat")
+
+#: The open progress display: the name of the last report closed (for :func:`stage`), nesting depth, rich bars.
+_state: dict = {"closed": None, "depth": 0, "bars": None}
 err_console = Console(stderr=True, highlight=False)
 
 
 def set_quiet(quiet: bool) -> None:
-    _state["quiet"] = quiet
+    """The ``twoxplat`` logger's level: WARNING (``quiet``) or INFO, until set again (:func:`output` sets it for
+    a block only)."""
+    logger.setLevel(logging.WARNING if quiet else logging.INFO)
 
 
 def is_quiet() -> bool:
-    return _state["quiet"]
+    """Whether informational messages (and with them progress) are off: the logger is not enabled for INFO."""
+    return not logger.isEnabledFor(logging.INFO)
 
 
 def is_interactive() -> bool:
@@ -35,21 +54,68 @@ def is_interactive() -> bool:
 
 
 def log(message: str) -> None:
-    """One informational line on stderr (suppressed by ``--quiet``)."""
-    if _state["quiet"]:
-        return
-    if is_interactive():
-        err_console.print(message)
-    else:
-        print(f"[2xplat] {message}", file=sys.stderr, flush=True)
+    """One informational line: INFO of the ``twoxplat`` logger (left out with ``--quiet``)."""
+    logger.info(message)
 
 
 def warn(message: str) -> None:
-    """A warning line on stderr (shown even with ``--quiet``)."""
-    if is_interactive():
-        err_console.print(f"[yellow]warning:[/yellow] {message}")
-    else:
-        print(f"[2xplat] warning: {message}", file=sys.stderr, flush=True)
+    """A warning line: WARNING of the ``twoxplat`` logger (shown even with ``--quiet``)."""
+    logger.warning(message)
+
+
+class PlainHandler(logging.Handler):
+    """``[2xplat] message`` lines on stderr (the one of the moment, e.g. pytest's), ``[2xplat] warning: message``
+    from WARNING up: what the command line prints when stderr is not a terminal."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            tag = f"{record.levelname.lower()}: " if record.levelno >= logging.WARNING else ""
+            stream = sys.stderr
+            stream.write(f"[2xplat] {tag}{self.format(record)}\n")
+            stream.flush()
+        except Exception:  # noqa: BLE001 - logging's convention: report, never raise
+            self.handleError(record)
+
+
+class TerminalHandler(logging.Handler):
+    """Messages printed through rich on :data:`err_console` (above any live progress bars), ``warning:`` in
+    yellow: what the command line prints on a terminal."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            message = self.format(record)
+            if record.levelno >= logging.ERROR:
+                err_console.print(f"[red]{record.levelname.lower()}:[/red] {message}")
+            elif record.levelno >= logging.WARNING:
+                err_console.print(f"[yellow]warning:[/yellow] {message}")
+            else:
+                err_console.print(message)
+        except Exception:  # noqa: BLE001 - logging's convention: report, never raise
+            self.handleError(record)
+
+
+@contextmanager
+def output(quiet: bool = False) -> Iterator[logging.Handler]:
+    """Print the messages on stderr as the command line does, inside the block: a :class:`TerminalHandler` on a
+    terminal, else a :class:`PlainHandler`, on the ``twoxplat`` logger at level INFO (WARNING if ``quiet``).
+
+    On exit the logger's level and handlers are as before, so nothing outlives the block (no quiet state left for
+    the next command or test). A block inside another replaces the outer one's handler meanwhile (no line twice).
+    """
+    handler = TerminalHandler() if is_interactive() else PlainHandler()
+    outer = [h for h in logger.handlers if isinstance(h, (PlainHandler, TerminalHandler))]
+    level = logger.level
+    for h in outer:
+        logger.removeHandler(h)
+    logger.addHandler(handler)
+    set_quiet(quiet)
+    try:
+        yield handler
+    finally:
+        logger.removeHandler(handler)
+        for h in outer:
+            logger.addHandler(h)
+        logger.setLevel(level)
 
 
 class _Rate(ProgressColumn):
@@ -107,10 +173,11 @@ def progress(description: str, total: int | None = None, unit: str = "items") ->
 
     On a terminal: a rich bar with the count, rate, elapsed time, ETA and status. Otherwise one log line when the
     work ends (plus a heartbeat line at most every :data:`HEARTBEAT_S` seconds while it runs), never one per item.
-    With ``--quiet``, nothing. A report opened inside another (e.g. EPA inside a benchmark's loop over scenes) is one
-    more row of the same display on a terminal, and says nothing when piped (the outer one sums up).
+    With ``--quiet`` (the ``twoxplat`` logger not enabled for INFO), nothing. A report opened inside another (e.g.
+    EPA inside a benchmark's loop over scenes) is one more row of the same display on a terminal, and says nothing
+    when piped (the outer one sums up).
     """
-    if _state["quiet"] or (_state["depth"] and not is_interactive()):
+    if is_quiet() or (_state["depth"] and not is_interactive()):
         yield Advance(description, total, unit, lambda a: None)
         return
     outer = _state["bars"]

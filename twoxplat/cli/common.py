@@ -131,12 +131,13 @@ def _terminate_like_ctrl_c() -> None:
 
 
 def execute(fn: Callable[..., Any], *, seed: int, debug: bool, quiet: bool, **kwargs: Any) -> Any:
-    """Seed, run ``fn(**kwargs)``, and map failures to a one-line message and a documented exit code."""
-    console.set_quiet(quiet)
+    """Seed, run ``fn(**kwargs)`` with its messages printed on stderr (:func:`twoxplat.console.output`; ``quiet``:
+    warnings only), and map failures to a one-line message and a documented exit code."""
     seed_everything(seed)
     _terminate_like_ctrl_c()
     try:
-        return fn(**kwargs)
+        with console.output(quiet=quiet):
+            return fn(**kwargs)
     except TwoxplatError as exc:
         if debug:
             traceback.print_exc()

@@ -7,6 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from twoxplat.cli import tables
 from twoxplat.cli.common import (
     MAX_RESOLUTION, Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Vgg16Weights, execute, print_json,
 )
@@ -93,7 +94,7 @@ def register(app: typer.Typer) -> None:
             )
             result = stage.main(renders, images, poses, reference, output, config)
             if not json_out:
-                stage.print_summary(result)
+                tables.print_eval(result)
             return result
 
         def _protocol() -> dict:
@@ -113,7 +114,7 @@ def register(app: typer.Typer) -> None:
             )
             result = protocols.run_protocol(protocol, data_root, index, output, config)
             if not json_out:
-                protocols.print_table(result)
+                tables.print_protocol(result)
             return result
 
         result = execute(go, seed=seed, debug=debug, quiet=quiet)

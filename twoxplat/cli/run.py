@@ -7,6 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from twoxplat.cli import tables
 from twoxplat.cli.common import (
     Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, print_json, zero_or_at_least,
 )
@@ -60,11 +61,13 @@ def register(app: typer.Typer) -> None:
         def go() -> dict:
             from twoxplat.pipeline import run as stage  # lazy: keeps --help fast
 
-            return stage.main(images, output, stage.RunConfig(
+            result = stage.main(images, output, stage.RunConfig(
                 geometry=geometry, geometry_checkpoint=geometry_checkpoint, appearance=appearance,
                 appearance_checkpoint=appearance_checkpoint, variant=variant, holdout=holdout, refine=refine, budget_s=budget_s,
                 iterations=iterations, resolution=resolution, precision=precision, seed=seed, device=device,
                 overwrite=overwrite))
+            tables.print_run(result)  # on stderr, also with --json
+            return result
 
         result = execute(go, seed=seed, debug=debug, quiet=quiet)
         if json_out:

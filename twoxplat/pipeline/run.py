@@ -25,8 +25,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from rich.table import Table
-
 from twoxplat import console
 from twoxplat.errors import OutputExistsError, TwoxplatError, UsageError, bad_input
 from twoxplat.experts.checkpoints import probe_file, resolve_checkpoint, sha256_file
@@ -412,23 +410,4 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
     else:  # the earlier scores are of another splat, or of views this run trains on
         stages.remove_earlier("eval")
     stages.write()
-    _print_summary(workspace, stages.rows, summary)
     return stages.record()
-
-
-def _print_summary(workspace: Path, rows: list[dict[str, Any]], summary: dict[str, Any]) -> None:
-    cells = [(r["stage"], r["status"], f"{r['seconds']:.1f}", str(workspace / r["output"])) for r in rows]
-    if console.is_interactive() and not console.is_quiet():
-        table = Table(title="2xplat run")
-        for column in ("stage", "status", "seconds", "output"):
-            table.add_column(column)
-        for row in cells:
-            table.add_row(*row)
-        console.err_console.print(table)
-    else:
-        for row in cells:
-            console.log(" | ".join(row))
-    if "metrics" in summary:
-        m = summary["metrics"]
-        console.log(f"held-out views ({len(summary['held_out'])}): "
-                    + ", ".join(f"{k} {v:.4f}" if v is not None else f"{k} n/a" for k, v in m.items()))
