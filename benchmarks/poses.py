@@ -24,7 +24,7 @@ all threads; CPU time moves less than wall time when other jobs share the cores)
 forward passes measured as the **peak-RSS delta**: ``/proc/self/status`` VmHWM after the passes minus VmRSS just
 before them, the high-water mark reset through ``/proc/self/clear_refs`` (falls back to ``ru_maxrss`` where that
 is not writable); the weights are resident before, so this is activations plus temporaries. Next to it: the
-stage's own estimate (:func:`twoxplat.experts.da3.estimate_peak_memory` without the weights), which is what the
+stage's own estimate (:func:`twoxplat.experts.geometry.da3.model.estimate_peak_memory` without the weights), which is what the
 memory guard of ``2xplat poses`` compares with the available memory.
 
     python benchmarks/poses.py                 # both parts: SfM 12 and 24 images, 3 repeats; learned as above
@@ -157,13 +157,13 @@ def bench_sfm(data: Path, views: list[int], repeats: int) -> list[dict]:
 
 
 def random_geometry(preset: str, seed: int = 0):
-    """A pruned :class:`~twoxplat.experts.da3.DepthAnything3` with seeded random weights, built on ``meta``.
+    """A pruned :class:`~twoxplat.experts.geometry.da3.model.DepthAnything3` with seeded random weights, built on ``meta``.
 
     Matrices and tokens ~ N(0, 0.02²), LayerNorm weights 1, LayerScale 0.1, biases 0: activations stay in a
     normal float range (no denormals that would distort CPU timings)."""
     import torch
 
-    from twoxplat.experts.da3 import DepthAnything3
+    from twoxplat.experts.geometry.da3.model import DepthAnything3
 
     with torch.device("meta"):
         geometry = DepthAnything3(preset, prune=True, ref_view_strategy="middle")
@@ -180,23 +180,14 @@ def random_geometry(preset: str, seed: int = 0):
     return geometry.eval()
 
 
-def _rss_kib() -> dict[str, int]:
-    fields = {}
-    for line in Path("/proc/self/status").read_text().splitlines():
-        key, _, value = line.partition(":")
-        if key in ("VmRSS", "VmHWM"):
-            fields[key] = int(value.split()[0])
-    return fields
-
-
 def measure_learned(preset: str, views: int, repeats: int, height: int = LEARNED_SIZE, width: int = LEARNED_SIZE
                     ) -> dict:
     """One row of the learned part, in this process (call it in a fresh one): timings, FLOPs, peak-RSS delta and
     the stage's estimates of both (time: :func:`twoxplat.runtime.expected_seconds` before the first pass)."""
     import torch
 
-    from twoxplat.experts.da3 import estimate_flops, estimate_peak_memory, parameter_count
-    from twoxplat.runtime import expected_seconds, matmul_rate
+    from twoxplat.experts.geometry.da3.cost import estimate_flops, estimate_peak_memory, parameter_count
+    from twoxplat.runtime import expected_seconds, matmul_rate, peak_rss, reset_peak_rss
 
     start = time.perf_counter()
     geometry = random_geometry(preset)
@@ -205,12 +196,9 @@ def measure_learned(preset: str, views: int, repeats: int, height: int = LEARNED
     flops = estimate_flops(preset, views, height, width)
     cpu_device = torch.device("cpu")
     expected, basis = expected_seconds("da3", flops, cpu_device)
-    try:
-        Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
-        method = "VmHWM - VmRSS (reset via /proc/self/clear_refs)"
-    except OSError:
-        method = "ru_maxrss - VmRSS (fresh process)"
-    before = _rss_kib()["VmRSS"]
+    reset = reset_peak_rss()
+    method = "VmHWM - VmRSS (reset via /proc/self/clear_refs)" if reset else "ru_maxrss - VmRSS (fresh process)"
+    before = peak_rss()  # just reset: the current RSS
     times, cpu = [], []
     with torch.inference_mode():
         for _ in range(1 + repeats):
@@ -218,7 +206,7 @@ def measure_learned(preset: str, views: int, repeats: int, height: int = LEARNED
             geometry(images)
             times.append(time.perf_counter() - start)
             cpu.append(time.process_time() - start_cpu)
-    peak = _rss_kib()["VmHWM"] if method.startswith("VmHWM") else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak = peak_rss()
     params = parameter_count(preset)
     estimate = estimate_peak_memory(preset, views, height, width) - 4 * params
     return {
@@ -228,7 +216,7 @@ def measure_learned(preset: str, views: int, repeats: int, height: int = LEARNED
         "build_s": build, "cold_forward_s": times[0],
         "warm_forward_s": statistics.median(times[1:]) if repeats else None,
         "warm_runs_s": times[1:], "cold_forward_cpu_s": cpu[0],
-        "warm_forward_cpu_s": statistics.median(cpu[1:]) if repeats else None, "peak_rss_delta_bytes": (peak - before) * 1024, "weights_bytes": 4 * params,
+        "warm_forward_cpu_s": statistics.median(cpu[1:]) if repeats else None, "peak_rss_delta_bytes": peak - before, "weights_bytes": 4 * params,
         "estimated_activation_bytes": estimate, "memory_method": method,
     }
 

@@ -13,12 +13,12 @@ Step counts make the PSNR reproducible; the seconds depend on the machine and on
 average before and after each run is stored with the results (a first run also compiles the CPU kernels).
 
 MVP part (``--part mvp``): forward time and peak memory of the full-size 2Xplat appearance expert
-(:data:`~twoxplat.experts.mvp.MVP_2XPLAT`, random weights built on the meta device and materialised) at
+(:data:`~twoxplat.experts.appearance.mvp.model.MVP_2XPLAT`, random weights built on the meta device and materialised) at
 ``--mvp-views`` views of 224×224 on the CPU, in fp32 and under bf16 autocast. Each (views, precision) runs in its own
 subprocess, so its peak RSS (``ru_maxrss``) is that run's alone; a warm-up pass at 64² comes first and is not timed.
 The floor is the network's FLOP count (``FlopCounterMode`` on one forward on fake tensors, so it costs nothing at
 any view count; matmuls, convs and attention) divided by the rate of a 2048² matmul measured in the same run. The
-memory estimate is :func:`~twoxplat.experts.mvp.estimate_peak_memory`, plus the bf16 weight copy under autocast.
+memory estimate is :func:`~twoxplat.experts.appearance.mvp.model.estimate_peak_memory`, plus the bf16 weight copy under autocast.
 Default (``--part all``): both parts.
 
     python benchmarks/splat.py --part mvp --mvp-views 6 12        # add 24 when there is time (minutes in fp32)
@@ -33,7 +33,6 @@ import json
 import math
 import os
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -46,10 +45,12 @@ import torch
 
 from twoxplat import console
 from twoxplat.cameras import look_at_c2w
-from twoxplat.experts.mvp import MVP, MVP_2XPLAT, MVPConfig, RMSNorm, count_parameters, estimate_peak_memory
+from twoxplat.experts.appearance.mvp.model import MVP, MVP_2XPLAT, MVPConfig, RMSNorm
+from twoxplat.experts.appearance.mvp.cost import count_parameters, estimate_peak_memory
 from twoxplat.io.colmap import read_model
 from twoxplat.io.ply import read_ply
 from twoxplat.pipeline import splat
+from twoxplat.runtime import peak_rss, reset_peak_rss
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "splat.json"
@@ -124,18 +125,19 @@ def mvp_forward_time(views: int, precision: str = "fp32", size: int = 224, confi
     included. A 64² warm-up pass (one-time kernel setup) comes first and is not timed.
     """
     model = random_mvp(config)
-    rss_model = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    rss_model = peak_rss()
     dtype = PRECISIONS[precision]
     with torch.no_grad():
         model(*ring_inputs(config.group_size, 64), autocast_dtype=dtype)
         inputs = ring_inputs(views, size)
+        reset_peak_rss()  # import-time transients (e.g. kernel compilation) are not the forward's
         load_before = os.getloadavg()[0]
         start = time.perf_counter()
         out = model(*inputs, autocast_dtype=dtype)
         seconds = time.perf_counter() - start
     return {
         "views": views, "size": size, "precision": precision, "seconds": seconds,
-        "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, "rss_after_build_bytes": rss_model,
+        "peak_rss_bytes": peak_rss(), "rss_after_build_bytes": rss_model,
         "estimate_bytes": estimate_peak_memory(config, views, size, size, dtype_bytes=2 if dtype else 4)
         + (rss_weights_bf16(config) if dtype else 0),
         "finite": bool(torch.isfinite(out.raw).all()), "load_before": load_before, "load_after": os.getloadavg()[0],
@@ -149,9 +151,9 @@ def rss_weights_bf16(config: MVPConfig) -> int:
 
 def mvp_worker(views: int, precision: str, size: int, preset: str = "2xplat") -> dict:
     """:func:`mvp_forward_time` in a fresh Python process, so that its peak RSS is its own; ``preset`` names one of
-    :data:`twoxplat.experts.mvp.MVP_PRESETS`."""
+    :data:`twoxplat.experts.appearance.mvp.model.MVP_PRESETS`."""
     code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import splat; "
-            "from twoxplat.experts.mvp import MVP_PRESETS; "
+            "from twoxplat.experts.appearance.mvp.model import MVP_PRESETS; "
             "print(json.dumps(splat.mvp_forward_time(int(sys.argv[2]), sys.argv[3], int(sys.argv[4]), "
             "MVP_PRESETS[sys.argv[5]])))")
     done = subprocess.run([sys.executable, "-c", code, str(Path(__file__).parent), str(views), precision, str(size),

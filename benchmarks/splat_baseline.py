@@ -13,7 +13,7 @@ screen-space gradient exceeds 2e-4 (NDC units, as 3DGS) are cloned (small) or sp
 scene extent), and Gaussians below opacity 0.005 are pruned.
 
 Both methods' budgets are wall seconds of optimisation (for the classical expert a cap on its fixed schedule of
-:data:`~twoxplat.optimise.CLASSICAL_STEPS` steps, so a budget longer than the schedule leaves it finished early); the
+:data:`~twoxplat.experts.refinement.optimise.CLASSICAL_STEPS` steps, so a budget longer than the schedule leaves it finished early); the
 classical expert's MVS and initialisation come on top and are listed separately (``pre_s``).
 
     python benchmarks/splat_baseline.py                        # budget 60 s on ../shared/data/fern
@@ -40,11 +40,11 @@ import torch
 
 from twoxplat import console
 from twoxplat.cameras import Cameras, quat_wxyz_to_rotmat
-from twoxplat.experts.classical import ClassicalConfig, classical_gaussians
+from twoxplat.experts.appearance.classical import ClassicalConfig, classical_gaussians
 from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.io.colmap import read_model
 from twoxplat.io.images import load_views
-from twoxplat.optimise import CLASSICAL, box_ssim, camera_extent
+from twoxplat.experts.refinement.optimise import CLASSICAL, box_ssim, camera_extent
 from twoxplat.pipeline.splat import heldout_psnr, working_size
 from twoxplat.render import rasterization
 

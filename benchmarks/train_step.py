@@ -104,7 +104,8 @@ def run_one(args: argparse.Namespace, checkpointing: bool) -> dict:
     """Build the model and time one step in this process."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from twoxplat.experts import da3, mvp
+    from twoxplat.experts.appearance.mvp import model as mvp
+    from twoxplat.experts.geometry.da3 import model as da3
     from twoxplat.training.losses import VGGPerceptualLoss
     from twoxplat.training.model import TwoExpertModel, tiny_model
     from twoxplat.training.trainer import (TrainConfig, ema_state, enable_activation_checkpointing, objective,

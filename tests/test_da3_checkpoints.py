@@ -16,7 +16,8 @@ from twoxplat.experts.checkpoints import (
     resolve_checkpoint,
     select_prefix,
 )
-from twoxplat.experts.da3 import DA3Net, DepthAnything3, load_da3
+from twoxplat.experts.geometry.da3.model import DA3Net, DepthAnything3
+from twoxplat.experts.geometry.da3.load import load_da3
 
 
 @pytest.fixture(scope="module")

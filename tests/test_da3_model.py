@@ -10,16 +10,15 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 
 from twoxplat.cameras import invert_se3
-from twoxplat.experts.da3 import (
+from twoxplat.experts.geometry.da3.model import (
     REF_VIEW_STRATEGIES,
     DA3Net,
     DepthAnything3,
-    estimate_peak_memory,
     normalize_extrinsics_like_api,
-    parameter_count,
-    run_da3_and_normalize,
     select_reference_view,
 )
+from twoxplat.experts.geometry.da3.cost import estimate_peak_memory, parameter_count
+from twoxplat.experts.geometry.da3.normalize import run_da3_and_normalize
 from twoxplat.runtime import FORWARD_OVERHEAD_BYTES
 
 H, W = 28, 42  # 2 x 3 patches

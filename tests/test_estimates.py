@@ -14,7 +14,10 @@ from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
 from twoxplat import runtime
-from twoxplat.experts import da3, mvp
+from twoxplat.experts.appearance.mvp import cost as mvp_cost
+from twoxplat.experts.appearance.mvp import model as mvp
+from twoxplat.experts.geometry.da3 import cost as da3_cost
+from twoxplat.experts.geometry.da3 import model as da3
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -32,7 +35,7 @@ def test_da3_flops_are_exactly_what_the_forward_does(preset, with_head, views, h
     torch.manual_seed(0)
     net = da3.DepthAnything3(preset, prune=not with_head, ref_view_strategy="saddle_balanced")
     images = torch.rand(1, views, 3, height, width)
-    expected = da3.estimate_flops(preset, views, height, width, with_head=with_head,
+    expected = da3_cost.estimate_flops(preset, views, height, width, with_head=with_head,
                                   ref_view_strategy="saddle_balanced")
     assert expected == _counted(lambda: net(images))
 
@@ -45,14 +48,14 @@ def test_mvp_flops_are_exactly_what_the_forward_does(views, height, width):
     c2w[0, :, 0, 3] = torch.arange(views) * 0.1
     f = torch.tensor([40.0, 40.0, width / 2, height / 2]).repeat(1, views, 1)
     images = torch.rand(1, views, 3, height, width)
-    assert mvp.estimate_flops(mvp.MVP_TINY, views, height, width) == _counted(lambda: model(images, c2w, f))
+    assert mvp_cost.estimate_flops(mvp.MVP_TINY, views, height, width) == _counted(lambda: model(images, c2w, f))
 
 
 def test_flops_grow_with_views_and_resolution():
-    base = da3.estimate_flops("da3-large", 4, 224, 224)
-    assert da3.estimate_flops("da3-large", 8, 224, 224) > 2 * base  # global attention is quadratic in views
-    assert da3.estimate_flops("da3-large", 4, 448, 448) > 4 * base
-    assert mvp.estimate_flops(mvp.MVP_2XPLAT, 12, 224, 224) > 2 * mvp.estimate_flops(mvp.MVP_2XPLAT, 6, 224, 224)
+    base = da3_cost.estimate_flops("da3-large", 4, 224, 224)
+    assert da3_cost.estimate_flops("da3-large", 8, 224, 224) > 2 * base  # global attention is quadratic in views
+    assert da3_cost.estimate_flops("da3-large", 4, 448, 448) > 4 * base
+    assert mvp_cost.estimate_flops(mvp.MVP_2XPLAT, 12, 224, 224) > 2 * mvp_cost.estimate_flops(mvp.MVP_2XPLAT, 6, 224, 224)
 
 
 # ------------------------------------------------------------------------------------------- time estimate
@@ -104,9 +107,6 @@ def test_an_unusable_cache_only_costs_a_measurement(tmp_path, monkeypatch):
 
 
 def test_timed_forward_logs_the_estimate_first_and_records_the_rate(cache, capsys, monkeypatch):
-    from twoxplat import console
-
-    monkeypatch.setattr(console, "_state", {**console._state, "quiet": False})
     cpu = torch.device("cpu")
     runtime.matmul_rate(cpu)  # measured (and cached) before the clock below is faked
     clock = iter([100.0, 104.0])

@@ -6,7 +6,8 @@ and scored), so this runs the real poses stage on the example exactly as ``examp
 
 from __future__ import annotations
 
-from twoxplat import console, sfm, synthetic
+from twoxplat import synthetic
+from twoxplat.experts.geometry.sfm import reconstruct as sfm
 from twoxplat.pipeline import evaluate, poses
 
 
@@ -29,7 +30,6 @@ def test_sfm_reports_one_line_per_step_when_piped_and_batching_leaves_the_model_
     """Issue 9 §7: features (over images), matching and mapping (registered images) each report progress; not on a
     terminal that is one closing line per step, never one per image. Extraction runs in batches for that, which
     must not change the model."""
-    monkeypatch.setitem(console._state, "quiet", False)  # earlier --quiet runs set it process-wide
     synthetic.make_example(tmp_path / "example", num_views=8)
     models = []
     for update_s in (0.0, 1e9):  # every image in its own pycolmap call / all after the first in one

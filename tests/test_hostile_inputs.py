@@ -874,8 +874,9 @@ def readonly(readonly_root, monkeypatch):
     return folder, how
 
 
-WORK = ("twoxplat.pipeline.splat._run_classical", "twoxplat.pipeline.splat._run_mvp", "twoxplat.render.rasterization",
-        "twoxplat.pipeline.poses.run_sfm", "twoxplat.pipeline.poses.run_da3", "twoxplat.pipeline.refine.run_epa",
+WORK = ("twoxplat.experts.appearance.classical.run.run", "twoxplat.experts.appearance.mvp.run.run",
+        "twoxplat.render.rasterization", "twoxplat.experts.geometry.sfm.run.run", "twoxplat.experts.geometry.da3.run.run",
+        "twoxplat.pipeline.refine.run_epa",
         "twoxplat.pipeline.evaluate.evaluate_images", "twoxplat.pipeline.convert._read",
         "twoxplat.training.data.find_scenes", "twoxplat.pipeline.run._Stages.__call__")
 

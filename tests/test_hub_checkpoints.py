@@ -22,8 +22,8 @@ from twoxplat.errors import (
 )
 from twoxplat.experts import hub
 from twoxplat.experts.checkpoints import resolve_checkpoint, resolve_hub
-from twoxplat.experts.da3 import DA3Net
-from twoxplat.experts.mvp import MVP, MVP_TINY
+from twoxplat.experts.geometry.da3.model import DA3Net
+from twoxplat.experts.appearance.mvp.model import MVP, MVP_TINY
 from twoxplat.io.ply import read_ply
 from twoxplat.pipeline import poses, splat
 from twoxplat.synthetic import make_example
@@ -224,8 +224,8 @@ def test_loaders_given_the_hub_id_read_the_2xplat_file(cache, tiny_2xplat):
     """eval --protocol and finetune load through load_mvp / load_da3 / read_state_dict: a hub id with several files
     reaches the 2Xplat checkpoint there too, instead of refusing the choice."""
     from twoxplat.experts.checkpoints import read_state_dict
-    from twoxplat.experts.da3 import load_da3
-    from twoxplat.experts.mvp import load_mvp
+    from twoxplat.experts.geometry.da3.load import load_da3
+    from twoxplat.experts.appearance.mvp.load import load_mvp
 
     _snapshot(cache, REPO, {"2xplat_large_dl3dv_lr.pt": tiny_2xplat, "mvp_dl3dv_lr.pt": b"\0",
                             "da3_large.safetensors": b"\0", "da3_giant.safetensors": b"\0"})

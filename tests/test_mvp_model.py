@@ -10,11 +10,11 @@ import torch
 
 from twoxplat.cameras import invert_se3, normalize_scene
 from twoxplat.errors import BadInputError
-from twoxplat.experts.gaussian_decode import opacity_logits_per_target
-from twoxplat.experts.mvp import (
-    MVP, MVP_2XPLAT, MVP_ORIGINAL, MVP_TINY, config_for_state, estimate_peak_memory, load_mvp,
-    predict_world_gaussians,
-)
+from twoxplat.experts.appearance.mvp.decode import opacity_logits_per_target
+from twoxplat.experts.appearance.mvp.model import MVP, MVP_2XPLAT, MVP_ORIGINAL, MVP_TINY
+from twoxplat.experts.appearance.mvp.load import config_for_state, load_mvp
+from twoxplat.experts.appearance.mvp.cost import estimate_peak_memory
+from twoxplat.experts.appearance.mvp.run import predict_world_gaussians
 from twoxplat.gaussians import Gaussians
 
 V, H, W = 2, 32, 48

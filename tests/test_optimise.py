@@ -11,8 +11,8 @@ import torch
 
 from twoxplat.cameras import Cameras, invert_se3, look_at_c2w
 from twoxplat.gaussians import SH_C0, Gaussians
-from twoxplat import optimise
-from twoxplat.optimise import CLASSICAL, POST_OPTIMISATION, camera_extent, optimise_gaussians
+from twoxplat.experts.refinement import optimise
+from twoxplat.experts.refinement.optimise import CLASSICAL, POST_OPTIMISATION, camera_extent, optimise_gaussians
 from twoxplat.render.scene import render_gaussians
 
 W, H, VIEWS = 32, 24, 4

@@ -32,7 +32,9 @@ from twoxplat import console
 from twoxplat.cameras import Cameras, invert_se3, rotation_angle, rotmat_to_quat_xyzw
 from twoxplat.cli.main import app
 from twoxplat.io.layout import output_name
-from twoxplat.experts.da3 import PRESETS, DA3Net, DepthAnything3, load_da3
+from twoxplat.experts.geometry.da3.model import PRESETS, DA3Net, DepthAnything3
+from twoxplat.experts.geometry.da3 import run as da3_run
+from twoxplat.experts.geometry.da3.load import load_da3
 from twoxplat.io.images import list_images, load_views, plan_resize_crop, upper_bound_resize
 from twoxplat.pipeline import poses
 from twoxplat.synthetic import make_cameras, make_scene, render
@@ -100,7 +102,7 @@ def scene(tmp_path_factory):
     cameras' poses relative to the first view."""
     cams = make_cameras(64, SCENE_LONG_SIDE).select([0, 1, 2, 3])
     W, H = int(cams.width[0]), int(cams.height[0])
-    side = poses.DA3_TWOXPLAT_RESOLUTION
+    side = da3_run.DA3_TWOXPLAT_RESOLUTION
     f_net = (side / 2) / math.tan(math.radians(FOV_DEG) / 2)
     K_net = torch.tensor([[f_net, 0, side / 2], [0, f_net, side / 2], [0, 0, 1]], dtype=torch.float64)
     K = plan_resize_crop(H, W, side).invert_K(K_net)
@@ -130,7 +132,7 @@ def programmed_checkpoint(tmp_path_factory, scene):
         for linear in dec.backbone[::2]:  # identity MLP: the heads see ReLU(camera token)
             linear.weight.copy_(torch.eye(linear.weight.shape[0]))
             linear.bias.zero_()
-        views = load_views(scene["images"], scene["names"], poses.DA3_TWOXPLAT_RESOLUTION)
+        views = load_views(scene["images"], scene["names"], da3_run.DA3_TWOXPLAT_RESOLUTION)
         tokens = geometry(views.images[None])["features"].cam_tokens[-1][0]
         weights = torch.linalg.lstsq(dec.backbone(tokens).double(), targets, driver="gelsd").solution.T
         for head, rows in ((dec.fc_t, slice(0, 3)), (dec.fc_qvec, slice(3, 7)), (dec.fc_fov[0], slice(7, 9))):
@@ -255,8 +257,8 @@ def test_depth_writes_one_exr_per_image_in_the_model_units(full_checkpoint, nois
 
 
 def test_memory_guard_refuses_with_exit_6(full_checkpoint, noise_images, tmp_path, monkeypatch):
-    assert poses.available_memory(torch.device("cpu")) > 0  # Linux: MemAvailable
-    monkeypatch.setattr(poses, "available_memory", lambda device: 1024)
+    assert da3_run.available_memory(torch.device("cpu")) > 0  # Linux: MemAvailable
+    monkeypatch.setattr(da3_run, "available_memory", lambda device: 1024)
     result = _poses(noise_images, "-o", tmp_path / "ws", "--expert", "da3", "--checkpoint", full_checkpoint,
                     "--resolution", 56)
     assert result.exit_code == 6, result.output
@@ -268,12 +270,12 @@ def test_memory_guard_refuses_with_exit_6(full_checkpoint, noise_images, tmp_pat
 
 def test_estimate_grows_with_views_and_resolution():
     cpu = torch.device("cpu")  # the real available memory: the tiny preset always fits
-    small = poses.check_da3_memory("da3-tiny-l", 4, 56, 56, cpu, with_head=False)
-    more_views = poses.check_da3_memory("da3-tiny-l", 8, 56, 56, cpu, with_head=False)
-    larger = poses.check_da3_memory("da3-tiny-l", 4, 112, 112, cpu, with_head=True)
+    small = da3_run.check_da3_memory("da3-tiny-l", 4, 56, 56, cpu, with_head=False)
+    more_views = da3_run.check_da3_memory("da3-tiny-l", 8, 56, 56, cpu, with_head=False)
+    larger = da3_run.check_da3_memory("da3-tiny-l", 4, 112, 112, cpu, with_head=True)
     assert small["weights_bytes"] == more_views["weights_bytes"] < larger["weights_bytes"]
     assert small["estimate_bytes"] < more_views["estimate_bytes"] < larger["estimate_bytes"]
-    bf16 = poses.check_da3_memory("da3-tiny-l", 4, 56, 56, cpu, with_head=False, autocast_dtype=torch.bfloat16)
+    bf16 = da3_run.check_da3_memory("da3-tiny-l", 4, 56, 56, cpu, with_head=False, autocast_dtype=torch.bfloat16)
     assert bf16["weights_bytes"] == small["weights_bytes"] and bf16["estimate_bytes"] < small["estimate_bytes"]
 
 
@@ -413,7 +415,7 @@ def test_depth_refuses_two_images_of_one_stem_before_any_work(full_checkpoint, n
 def test_a_degenerate_prediction_is_visible(capsys):
     from twoxplat.cameras import Cameras
     from twoxplat.errors import ReconstructionError
-    from twoxplat.pipeline.poses import _check_prediction
+    from twoxplat.experts.geometry.da3.run import _check_prediction
 
     def cams(fx):
         K = torch.tensor([[[f, 0, 32.0], [0, f, 24.0], [0, 0, 1]] for f in fx], dtype=torch.float64)

@@ -12,7 +12,7 @@ from PIL import Image
 
 from twoxplat.io.colmap import read_model
 from twoxplat.pipeline.poses import PosesConfig, main
-from twoxplat.sfm import SfMOptions, bundle_adjust, triangulate
+from twoxplat.experts.geometry.sfm.reconstruct import SfMOptions, bundle_adjust, triangulate
 
 FOX_VIEWS = ["0001.jpg", "0008.jpg", "0016.jpg", "0022.jpg", "0029.jpg", "0033.jpg"]
 

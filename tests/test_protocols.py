@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 from twoxplat.cameras import invert_se3, look_at_c2w
 from twoxplat.cli.main import app
 from twoxplat.errors import BadInputError
-from twoxplat.experts.da3 import DepthAnything3
-from twoxplat.experts.mvp import MVP, MVP_TINY
+from twoxplat.experts.geometry.da3.model import DepthAnything3
+from twoxplat.experts.appearance.mvp.model import MVP, MVP_TINY
 from twoxplat.io.images import resize_crop
 from twoxplat.pipeline import protocols
 from twoxplat.pipeline.protocols import PROTOCOLS, Dataset, ProtocolConfig, ProtocolModels, load_index, run_protocol

@@ -15,7 +15,7 @@ from twoxplat.gaussians import Gaussians
 from twoxplat.io.colmap import read_cameras, write_model
 from twoxplat.io.images import write_image
 from twoxplat.io.ply import read_ply, write_ply
-from twoxplat.pose_alignment import pose_change
+from twoxplat.experts.refinement.epa import pose_change
 from twoxplat.render.scene import render_gaussians
 
 runner = CliRunner()

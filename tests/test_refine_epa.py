@@ -1,4 +1,4 @@
-"""EPA core (twoxplat.pose_alignment): parametrisations, defaults, final renders, and recovery of a perturbed camera
+"""EPA core (twoxplat.experts.refinement.epa): parametrisations, defaults, final renders, and recovery of a perturbed camera
 on a scene whose Gaussians are known exactly (the target image is their render from the true camera)."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from twoxplat.cameras import (
     skew,
 )
 from twoxplat.gaussians import Gaussians
-from twoxplat.pose_alignment import (
+from twoxplat.experts.refinement.epa import (
     EPAConfig,
     align_cameras,
     gaussian_renderer,

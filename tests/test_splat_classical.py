@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from twoxplat import synthetic
-from twoxplat.experts.classical.mvs import (
+from twoxplat.experts.appearance.classical.mvs import (
     MVSConfig, coarse_depth_range, depth_error_against_points, fill_depth, plane_sweep_mvs, select_sources, to_gray,
 )
 from twoxplat.io.colmap import read_model
@@ -167,8 +167,8 @@ def test_no_optimise_writes_the_mvs_gaussians(synthetic_scene, tmp_path, options
 def test_the_default_is_the_fixed_schedule(monkeypatch, synthetic_scene, tmp_path):
     """SplatConfig's defaults: CLASSICAL_STEPS steps and no time cap (checked on the optimiser settings that
     reach the expert, without running the 1000 steps)."""
-    from twoxplat.experts import classical
-    from twoxplat.optimise import CLASSICAL_STEPS
+    from twoxplat.experts.appearance import classical
+    from twoxplat.experts.refinement.optimise import CLASSICAL_STEPS
 
     seen = {}
     real = classical.classical_gaussians

@@ -14,12 +14,12 @@ from typer.testing import CliRunner
 
 from twoxplat import synthetic
 from twoxplat.cli.main import app
-from twoxplat import optimise
+from twoxplat.experts.refinement import optimise
 from twoxplat.errors import (
     EXIT_BAD_INPUT, EXIT_MISSING_WEIGHTS, EXIT_OK, EXIT_OUTPUT_EXISTS, EXIT_USAGE, UsageError,
 )
 from twoxplat.io.ply import read_ply
-from twoxplat.optimise import CLASSICAL_STEPS
+from twoxplat.experts.refinement.optimise import CLASSICAL_STEPS
 from twoxplat.pipeline import splat as stage
 
 runner = CliRunner()

@@ -21,8 +21,12 @@ from twoxplat import synthetic
 from twoxplat.cameras import Cameras, intrinsics_vector, invert_se3, quat_wxyz_to_rotmat
 from twoxplat.cli.main import app
 from twoxplat.errors import EXIT_BAD_INPUT, EXIT_OK, EXIT_OUT_OF_MEMORY, EXIT_USAGE
-from twoxplat.experts import mvp
-from twoxplat.experts.mvp import MVP, MVP_TINY, estimate_peak_memory, load_mvp, predict_world_gaussians
+from twoxplat.experts.appearance.mvp import load as mvp
+from twoxplat.experts.appearance.mvp.model import MVP, MVP_TINY
+from twoxplat.experts.appearance.mvp.cost import estimate_peak_memory
+from twoxplat.experts.appearance.mvp import run as mvp_run
+from twoxplat.experts.appearance.mvp.load import load_mvp
+from twoxplat.experts.appearance.mvp.run import predict_world_gaussians
 from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.io.colmap import read_model, write_model
 from twoxplat.io.images import load_views
@@ -207,7 +211,7 @@ def test_max_gaussians_refuses_before_running(scene, checkpoints, tmp_path):
 
 
 def test_memory_guard_refuses_when_nothing_fits(scene, checkpoints, tmp_path, monkeypatch):
-    monkeypatch.setattr(splat, "available_memory", lambda device: 64 * 2**20)
+    monkeypatch.setattr(mvp_run, "available_memory", lambda device: 64 * 2**20)
     out = tmp_path / "oom.ply"
     result = _splat(scene, out, "--checkpoint", str(checkpoints["pt"]))
     assert result.exit_code == EXIT_OUT_OF_MEMORY
@@ -218,8 +222,8 @@ def test_memory_guard_refuses_when_nothing_fits(scene, checkpoints, tmp_path, mo
 def test_memory_guard_chunks_the_head_when_the_whole_pass_does_not_fit(monkeypatch):
     weights = sum(p.numel() for p in MVP(MVP_TINY).parameters()) * 4
     whole = estimate_peak_memory(MVP_TINY, 6, SIZE, SIZE) - weights
-    monkeypatch.setattr(splat, "available_memory", lambda device: whole - 1)
-    memory = splat.check_mvp_memory(MVP_TINY, 6, SIZE, torch.device("cpu"))
+    monkeypatch.setattr(mvp_run, "available_memory", lambda device: whole - 1)
+    memory = mvp_run.check_mvp_memory(MVP_TINY, 6, SIZE, torch.device("cpu"))
     assert memory["dpt_chunk"] == 4 and memory["available_bytes"] == whole - 1
 
 
@@ -244,8 +248,8 @@ def test_resolution_must_fit_the_patch_grid(scene, checkpoints, tmp_path):
 
 
 def test_group_padding():
-    assert [splat.group_padding(v, 2) for v in (2, 3, 4, 5)] == [0, 1, 0, 1]
-    assert [splat.group_padding(v, 4) for v in (4, 5, 6, 7)] == [0, 3, 2, 1]
+    assert [mvp_run.group_padding(v, 2) for v in (2, 3, 4, 5)] == [0, 1, 0, 1]
+    assert [mvp_run.group_padding(v, 4) for v in (4, 5, 6, 7)] == [0, 3, 2, 1]
 
 
 def test_auto_finds_the_mvp_file_in_the_hub_cache(checkpoints, tmp_path, monkeypatch):

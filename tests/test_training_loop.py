@@ -15,8 +15,9 @@ from typer.testing import CliRunner
 
 from twoxplat.cli.main import app
 from twoxplat.errors import EXIT_MISSING_WEIGHTS, EXIT_OUTPUT_EXISTS, OutputExistsError, UsageError
-from twoxplat.experts.da3 import load_da3
-from twoxplat.experts.mvp import MVP_TINY, load_mvp
+from twoxplat.experts.geometry.da3.load import load_da3
+from twoxplat.experts.appearance.mvp.model import MVP_TINY
+from twoxplat.experts.appearance.mvp.load import load_mvp
 from twoxplat.pipeline import finetune
 from twoxplat.synthetic import generate, write_example
 from twoxplat.training import data as D

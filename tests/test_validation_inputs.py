@@ -13,7 +13,7 @@ import pytest
 import torch
 from PIL import Image
 
-from twoxplat import sfm
+from twoxplat.experts.geometry.sfm import reconstruct as sfm
 from twoxplat.cameras import Cameras, quat_wxyz_to_rotmat
 from twoxplat.errors import BadInputError, UsageError
 from twoxplat.io import images as images_mod

@@ -97,6 +97,59 @@ RUNTIME_OVERHEAD_BYTES = 384 * 2**20
 FORWARD_OVERHEAD_BYTES = 24 * 2**20
 
 
+def available_memory(device: "torch.device") -> int | None:
+    """Bytes still free for this process on ``device``: ``torch.cuda.mem_get_info`` on CUDA, ``MemAvailable``
+    of ``/proc/meminfo`` on a Linux CPU; None when unknown (the memory guards are then skipped)."""
+    if device.type == "cuda":
+        import torch
+
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def reset_peak_rss() -> bool:
+    """Reset this process's peak resident memory (Linux ``VmHWM``) to its current RSS, so that :func:`peak_rss`
+    measures from now on (benchmarks and tests of the estimates); False where the kernel does not allow it."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_rss() -> int:
+    """Peak resident memory of this process in bytes: ``VmHWM`` since the last :func:`reset_peak_rss`, else (no
+    /proc) ``ru_maxrss`` over the process's life."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def format_bytes(num_bytes: float) -> str:
+    """``'1.84 GiB'`` from a GiB up, else ``'307.0 MiB'``."""
+    return f"{num_bytes / 2**30:.2f} GiB" if num_bytes >= 2**30 else f"{num_bytes / 2**20:.1f} MiB"
+
+
+def precision_label(autocast_dtype: "torch.dtype | None") -> str:
+    """``fp32`` or ``bf16 autocast``, for log lines."""
+    return precision_name(autocast_dtype) + ("" if autocast_dtype is None else " autocast")
+
+
 # ------------------------------------------------------------------------------------------------ throughput
 #: Cache file of the measured rates (:mod:`twoxplat.cache`), keyed by :func:`machine_key`.
 THROUGHPUT_CACHE = "throughput.json"

@@ -7,7 +7,8 @@ import json
 import pytest
 import torch
 
-from twoxplat.experts.da3 import DA3Net, DepthAnything3, parameter_count
+from twoxplat.experts.geometry.da3.model import DA3Net, DepthAnything3
+from twoxplat.experts.geometry.da3.cost import parameter_count
 
 # The three DualDPT aliases of the shared aux LayerNorm: in our state_dict, never in a file.
 ALIASES = {f"head.scratch.output_conv2_aux.{i}.2.{p}" for i in (1, 2, 3) for p in ("weight", "bias")}

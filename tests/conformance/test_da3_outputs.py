@@ -11,14 +11,13 @@ import torch
 from safetensors.torch import load_file
 
 from twoxplat.cameras import intrinsics_matrix, invert_se3
-from twoxplat.experts.da3 import (
+from twoxplat.experts.geometry.da3.model import (
     decode_pose_encoding,
     dpt_position_embedding,
-    load_da3,
     normalize_extrinsics_like_api,
-    normalize_predicted_cameras,
-    run_da3_and_normalize,
 )
+from twoxplat.experts.geometry.da3.load import load_da3
+from twoxplat.experts.geometry.da3.normalize import normalize_predicted_cameras, run_da3_and_normalize
 
 
 def close_model(actual, expected):

@@ -9,7 +9,8 @@ import torch
 
 from twoxplat.errors import BadInputError
 from twoxplat.experts.checkpoints import load_into, read_state_dict, select_prefix
-from twoxplat.experts.da3 import DepthAnything3, load_da3
+from twoxplat.experts.geometry.da3.model import DepthAnything3
+from twoxplat.experts.geometry.da3.load import load_da3
 
 ALIASES = sorted(f"head.scratch.output_conv2_aux.{i}.2.{p}" for i in (1, 2, 3) for p in ("weight", "bias"))
 

@@ -17,8 +17,8 @@ import torch
 from torch import nn
 
 from twoxplat.errors import UsageError
-from twoxplat.experts.da3 import DA3Net
-from twoxplat.experts.mvp import MVP, MVP_TINY, RMSNorm
+from twoxplat.experts.geometry.da3.model import DA3Net
+from twoxplat.experts.appearance.mvp.model import MVP, MVP_TINY, RMSNorm
 from twoxplat.runtime import resolve_precision
 
 BF16 = torch.autocast("cpu", dtype=torch.bfloat16)

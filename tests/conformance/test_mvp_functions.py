@@ -8,8 +8,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from twoxplat.experts.gaussian_decode import GaussianHeadConfig, decode_gaussians, unpatchify
-from twoxplat.experts.mvp import build_raymap
+from twoxplat.experts.appearance.mvp.decode import GaussianHeadConfig, decode_gaussians, unpatchify
+from twoxplat.experts.appearance.mvp.model import build_raymap
 from twoxplat.sh import eval_sh
 
 

@@ -7,7 +7,8 @@ import json
 import pytest
 import torch
 
-from twoxplat.experts.mvp import MVP, MVP_2XPLAT, MVP_ORIGINAL, count_parameters
+from twoxplat.experts.appearance.mvp.model import MVP, MVP_2XPLAT, MVP_ORIGINAL
+from twoxplat.experts.appearance.mvp.cost import count_parameters
 
 POSE_PREFIX = "pose_regressor."
 

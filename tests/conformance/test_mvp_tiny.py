@@ -12,7 +12,8 @@ import torch
 from safetensors.torch import load_file
 
 from twoxplat.cameras import intrinsics_matrix, invert_se3
-from twoxplat.experts.mvp import MVP, MVP_TINY, appearance_state_dict, build_raymap, load_mvp_state
+from twoxplat.experts.appearance.mvp.model import MVP, MVP_TINY, build_raymap
+from twoxplat.experts.appearance.mvp.load import appearance_state_dict, load_mvp_state
 
 
 def close(a, b, rtol=1e-4, atol=1e-4):
@@ -157,7 +158,8 @@ def test_e2e_appearance_part_from_predicted_cameras(tiny_dir, tiny_mvp):
 
 
 def test_e2e_full_pipeline_with_the_geometry_expert(tiny_dir, tiny_mvp):
-    from twoxplat.experts.da3 import load_da3, run_da3_and_normalize
+    from twoxplat.experts.geometry.da3.load import load_da3
+    from twoxplat.experts.geometry.da3.normalize import run_da3_and_normalize
 
     d = tiny_dir / "e2e_pred_cams_112"
     inputs, outputs = load_file(d / "inputs.safetensors"), load_file(d / "outputs.safetensors")

@@ -8,7 +8,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from twoxplat.experts.prope import PropeAttention, prope_qkv, rope_qk
+from twoxplat.experts.appearance.mvp.prope import PropeAttention, prope_qkv, rope_qk
 
 CASES = [
     "prope_regs2_hd16",

@@ -11,7 +11,7 @@ from twoxplat.cli.common import (
     MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, print_json,
 )
 
-#: The classical expert's step schedule (twoxplat.optimise.CLASSICAL_STEPS, which imports torch: kept in step by
+#: The classical expert's step schedule (twoxplat.experts.refinement.optimise.CLASSICAL_STEPS, which imports torch: kept in step by
 #: tests/test_splat_cli.py so that --help stays fast).
 CLASSICAL_STEPS = 1000
 

@@ -1,4 +1,8 @@
-"""The two experts: geometry (Depth Anything 3, :mod:`.da3`) and appearance (MVP, :mod:`.mvp`).
+"""The experts, by role (:mod:`.base` holds the registry and the protocols):
 
-Checkpoint reading shared by both lives in :mod:`.checkpoints`.
+* :mod:`.geometry` — images -> cameras: ``da3`` (Depth Anything 3, learned) and ``sfm`` (pycolmap, classical);
+* :mod:`.appearance` — posed images -> Gaussians: ``mvp`` (learned) and ``classical`` (MVS + optimisation);
+* :mod:`.refinement` — the optimisers that ``refine`` and the classical expert share (Gaussians; EPA for cameras).
+
+Weight files: :mod:`.checkpoints` (reading every published layout) and :mod:`.hub` (the supported repositories).
 """

@@ -516,3 +516,9 @@ def _oiio_error(message: str | None = None) -> str:
 def _one_line(exc: Exception) -> str:
     text = str(exc).strip()
     return text.splitlines()[0] if text else type(exc).__name__
+
+
+def working_size(height: int, width: int, resolution: int) -> tuple[int, int]:
+    """(h, w) with the long side ``resolution`` (aspect kept, never larger than the input)."""
+    s = min(1.0, resolution / max(height, width))
+    return max(1, round(height * s)), max(1, round(width * s))

@@ -181,7 +181,7 @@ def main(data: str | Path, output: str | Path, config: FinetuneConfig | None = N
     Raises UsageError, BadInputError, MissingWeightsError (weights or the VGG-19 file) or OutputExistsError before
     any training starts.
     """
-    from twoxplat.experts import mvp
+    from twoxplat.experts.appearance.mvp import model as mvp
     from twoxplat.training import data as training_data
     from twoxplat.training.losses import VGGPerceptualLoss
     from twoxplat.training.model import build_model

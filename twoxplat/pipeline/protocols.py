@@ -11,7 +11,7 @@ For every scene of a fixed context/target index file (the user passes its path; 
   predicted context cameras; MVP sees the context images with the predicted context cameras; targets are rendered
   from the predicted target cameras (predicted intrinsics unless ``pose_free_intrinsics="gt"``);
 * ``pose-free+epa`` ("†"): as pose-free, then evaluation-time pose alignment of the target cameras
-  (:mod:`twoxplat.pose_alignment`; 2Xplat variant by default) before the final renders, which come from the
+  (:mod:`twoxplat.experts.refinement.epa`; 2Xplat variant by default) before the final renders, which come from the
   final poses.
 
 Metrics: PSNR / SSIM / LPIPS-VGG per target image (averaged over all target images; every scene has the same
@@ -51,7 +51,7 @@ from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.images import load_image, resize_crop
 from twoxplat.metrics import image as image_metrics
 from twoxplat.metrics import pose as pose_metrics
-from twoxplat.pose_alignment import VARIANTS, EPAConfig, gaussian_renderer, optimise_poses, parameter_frame
+from twoxplat.experts.refinement.epa import VARIANTS, EPAConfig, gaussian_renderer, optimise_poses, parameter_frame
 from twoxplat.runtime import resolve_device, resolve_precision
 
 SETTINGS = ("posed", "pose-free", "pose-free+epa")
@@ -117,8 +117,8 @@ def load_models(config: ProtocolConfig, device: torch.device) -> ProtocolModels:
     A checkpoint without a DA3 network (e.g. ``mvp_dl3dv_lr.pt``) and no ``geometry_checkpoint`` leaves the
     geometry expert out: only the posed setting can run then (said in a warning).
     """
-    from twoxplat.experts.da3 import load_da3
-    from twoxplat.experts.mvp import load_mvp
+    from twoxplat.experts.geometry.da3.load import load_da3
+    from twoxplat.experts.appearance.mvp.load import load_mvp
 
     if not config.checkpoint:
         raise MissingWeightsError("--protocol needs --checkpoint (a 2Xplat checkpoint such as 2xplat_dl3dv_lr.pt, "
@@ -322,7 +322,7 @@ def evaluate_scene(
     if models.geometry is None or not ({"pose-free", "pose-free+epa"} & set(config.settings)):
         return row
 
-    from twoxplat.experts.da3 import run_da3_and_normalize
+    from twoxplat.experts.geometry.da3.normalize import run_da3_and_normalize
 
     start = time.perf_counter()
     device = next(models.geometry.parameters()).device
@@ -480,41 +480,9 @@ def run_protocol(
     return result
 
 
-def table_rows(result: dict[str, Any]) -> tuple[list[tuple[str, ...]], list[tuple[str, ...]]]:
-    """Rows in the paper's layout: ``(setting, PSNR, SSIM, LPIPS)`` and ``(pose AUC protocol, @5, @10, @20)``."""
-    def fmt(v: float | None) -> str:
-        return "n/a" if v is None else f"{v:.3f}"
-
-    s = result["summary"]
-    images = [(LABELS[k], fmt(s[k]["psnr"]), fmt(s[k]["ssim"]), fmt(s[k]["lpips"])) for k in result["settings"] if k in s]
-    poses = []
-    if "pose_auc" in s:
-        for key, label in (("v1_yonosplat", "V1 YoNoSplat (paper)"), ("v2_vggt", "V2 VGGT")):
-            poses.append((label, *(fmt(s["pose_auc"][key][f"auc@{t}"]) for t in (5, 10, 20))))
-    return images, poses
-
-
 def print_table(result: dict[str, Any]) -> None:
-    """The tables on stdout (rich on a terminal, aligned plain text otherwise)."""
-    from rich.console import Console
-    from rich.table import Table
+    """The old name, kept for its callers: the command line prints the tables, see
+    :func:`twoxplat.cli.tables.print_protocol`."""
+    from twoxplat.cli.tables import print_protocol
 
-    p = result["protocol"]
-    title = f"2xplat eval --protocol {p['name']} ({result['scenes']} scenes, {p['resolution']}px)"
-    blocks = zip(table_rows(result), (("setting", "PSNR", "SSIM", "LPIPS"), ("pose AUC", "@5", "@10", "@20")))
-    out = Console(highlight=False)
-    for i, (rows, header) in enumerate(blocks):
-        if not rows:
-            continue
-        if out.is_terminal:
-            table = Table(title=title if i == 0 else None)
-            for j, col in enumerate(header):
-                table.add_column(col, justify="left" if j == 0 else "right")
-            for row in rows:
-                table.add_row(*row)
-            out.print(table)
-            continue
-        if i == 0:
-            print(title)
-        for row in (header, *rows):
-            print(f"{row[0]:<24} " + " ".join(f"{v:>8}" for v in row[1:]))
+    print_protocol(result)

@@ -1,6 +1,6 @@
 """Refine stage: a .ply + its COLMAP model + images -> aligned cameras (EPA) or post-optimised Gaussians.
 
-``mode="epa"`` aligns the target cameras to their images with the Gaussians frozen (:mod:`twoxplat.pose_alignment`,
+``mode="epa"`` aligns the target cameras to their images with the Gaussians frozen (:mod:`twoxplat.experts.refinement.epa`,
 both official parametrisations). ``mode="gaussians"`` is the "post-optimisation" of pose-free methods: the
 Gaussians (and with ``with_poses`` every camera, jointly) are optimised against the views for a number of steps or
 a time budget.
@@ -37,9 +37,9 @@ from twoxplat.io.images import load_image, load_views, write_image
 from twoxplat.io.layout import REFINED, model_file
 from twoxplat.io.ply import read_ply, write_ply
 from twoxplat.metrics.image import finite_or_none
-from twoxplat.optimise import POST_OPTIMISATION, optimise_gaussians
+from twoxplat.experts.refinement.optimise import POST_OPTIMISATION, optimise_gaussians
 from twoxplat.io.layout import output_name
-from twoxplat.pose_alignment import (
+from twoxplat.experts.refinement.epa import (
     LOSSES,
     VARIANTS,
     EPAConfig,

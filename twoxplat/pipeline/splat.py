@@ -1,15 +1,11 @@
 """Splat stage: images + COLMAP model -> pixel-aligned 3D Gaussians in the model's world frame (INRIA .ply).
 
 Two appearance experts: ``mvp`` (the learned MVP network, needs a checkpoint) and ``classical`` (plane-sweep MVS +
-a short optimisation, no weights; :mod:`twoxplat.experts.classical`). ``auto`` picks mvp when a checkpoint is
+a short optimisation, no weights; :mod:`twoxplat.experts.appearance.classical`). ``auto`` picks mvp when a checkpoint is
 found and classical otherwise, and says which in one line.
 
-MVP path: the context views get the shared resize-to-cover + centre square crop (:func:`load_views`, S×S with
-S = ``--resolution``, 224 for the published checkpoints), the cameras are normalised to the 2Xplat average frame
-before the network and the Gaussians mapped back by the exact inverse similarity
-(:func:`twoxplat.experts.mvp.predict_world_gaussians`), so the .ply overlays the input COLMAP model. Gaussians exist
-only for the cropped part of each image. MVP needs a view count divisible by its group size: the last view is
-repeated to fill its group and the repeats' Gaussians are discarded, so N = V·S² before pruning.
+Each expert's adapter (:mod:`twoxplat.experts.appearance.mvp.run`, :mod:`twoxplat.experts.appearance.classical.run`)
+documents how it prepares the images and its default ``--resolution``.
 """
 
 from __future__ import annotations
@@ -17,38 +13,27 @@ from __future__ import annotations
 import math
 import re
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 
 from twoxplat import console
-from twoxplat.cameras import Cameras, camera_centers, intrinsics_vector
-from twoxplat.errors import MissingWeightsError, OutOfMemoryError, ReconstructionError, UsageError, bad_input
-from twoxplat.experts.checkpoints import is_hub_spec, resolve_checkpoint, resolve_hub, weights_record
+from twoxplat.cameras import Cameras, camera_centers
+from twoxplat.errors import MissingWeightsError, ReconstructionError, UsageError, bad_input
 from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import check_writable
 from twoxplat.io.colmap import read_model
-from twoxplat.io.images import list_images, load_views
+from twoxplat.experts import base
+from twoxplat.experts.appearance.mvp.run import DEFAULT_MVP_CHECKPOINT, find_checkpoint
+from twoxplat.io.images import list_images, load_views, working_size
 from twoxplat.io.ply import write_ply
-from twoxplat.pipeline.poses import _gib, available_memory, precision_label
-from twoxplat.runtime import precision_name, resolve_device, resolve_precision, timed_forward
+from twoxplat.runtime import resolve_precision
 
-EXPERTS = ("auto", "mvp", "classical")
-#: Where the MVP / 2Xplat weights are published (looked up in the local hub cache only).
-DEFAULT_MVP_CHECKPOINT = "HwasikJeong/2Xplat"
-#: The MVP weight files of the published repos, in order of preference, when ``--checkpoint`` names a local folder
-#: holding several checkpoints (a hub id goes by the table in :mod:`twoxplat.experts.hub`, in the same order).
-MVP_FILES = ("2xplat_large_dl3dv_lr.pt", "2xplat_dl3dv_lr.pt", "mvp_dl3dv_lr.pt", "mvp.pt")
-#: Default ``--resolution``: the square crop side of the published 224² MVP checkpoints; the classical long side.
-MVP_RESOLUTION, CLASSICAL_RESOLUTION = 224, 256
-#: DPT-head chunk sizes (views at a time) tried, in order, when a whole forward pass does not fit in memory.
-DPT_CHUNKS = (None, 8, 4, 2, 1)
+EXPERTS = ("auto", *base.names("appearance"))
 #: The smallest ``--resolution``: one 4·patch tile of the small MVP configurations; 8 px a side of MVS grid at
 #: the classical expert's default ``--mvs-scale``.
 MIN_RESOLUTION = 16
-#: The smallest side of the classical expert's MVS grid (``--mvs-scale`` × the working size) that it can match on.
-MIN_MVS_PX = 4
 #: Stats that differ between identical runs (timings, free memory): in the returned summary, not in the .ply.
 RUNTIME_STATS = ("seconds", "mvs_seconds", "init_seconds", "memory")
 
@@ -67,7 +52,7 @@ class SplatConfig:
     max_gaussians: int = 5_000_000  #: refuse to predict / write more Gaussians than this (before pruning), >= 1
     optimise: bool = True  #: classical: run the photometric optimisation
     #: classical: optimisation steps, >= 0 (0: none). None: the expert's fixed schedule,
-    #: :data:`twoxplat.optimise.CLASSICAL_STEPS`; the same seed then gives the same .ply bytes.
+    #: :data:`twoxplat.experts.refinement.optimise.CLASSICAL_STEPS`; the same seed then gives the same .ply bytes.
     iterations: int | None = None
     budget_s: float | None = None  #: classical: optional wall-clock cap of the optimisation, seconds (> 0)
     mvs_scale: float = 0.5  #: classical: MVS resolution relative to the working resolution, in (0, 1]
@@ -154,7 +139,7 @@ def resolve_expert(config: SplatConfig) -> tuple[str, str | None]:
         return "classical", None
     source = config.checkpoint or DEFAULT_MVP_CHECKPOINT
     try:
-        checkpoint, why = find_mvp_checkpoint(source, config.variant)
+        checkpoint, why = find_checkpoint(source, config.variant)
     except MissingWeightsError as exc:
         if config.expert == "mvp" or config.checkpoint is not None or config.variant is not None:
             raise
@@ -163,33 +148,6 @@ def resolve_expert(config: SplatConfig) -> tuple[str, str | None]:
     if config.expert == "auto" or not Path(source).expanduser().exists():
         console.log(f"appearance expert: mvp ({checkpoint}; {why})")
     return "mvp", str(checkpoint)
-
-
-def find_mvp_checkpoint(source: str, variant: str | None = None) -> tuple[Path, str]:
-    """``(weight file, why)`` for ``--checkpoint``: a file as is; in a local folder the first of :data:`MVP_FILES`
-    present, else what :func:`resolve_checkpoint` picks; a hub id (``owner/name[:FILENAME]``) in the local cache
-    via :func:`twoxplat.experts.checkpoints.resolve_hub` (2Xplat-L first for HwasikJeong/2Xplat). Raises
-    MissingWeightsError; UsageError for ``variant`` (the published file of that variant) with a local path."""
-    from twoxplat.experts.hub import APPEARANCE
-    from twoxplat.experts.mvp import WEIGHTS_HINT
-
-    path = Path(source).expanduser()
-    if is_hub_spec(source):
-        return resolve_hub(str(source), APPEARANCE, hint=WEIGHTS_HINT, variant=variant)
-    if variant is not None:
-        raise UsageError(f"--variant {variant}: chooses a file of a hub repository, not of the path {source}")
-    if path.is_file():
-        return path, "the file given"
-    for name in MVP_FILES if path.is_dir() else ():
-        if (path / name).is_file():
-            return path / name, f"the first present of {', '.join(MVP_FILES)} in the folder"
-    return resolve_checkpoint(source, hint=WEIGHTS_HINT)[0], "the folder's weight file"
-
-
-def working_size(height: int, width: int, resolution: int) -> tuple[int, int]:
-    """(h, w) with the long side ``resolution`` (aspect kept, never larger than the input)."""
-    s = min(1.0, resolution / max(height, width))
-    return max(1, round(height * s)), max(1, round(width * s))
 
 
 def prune_transparent(gaussians: Gaussians, min_opacity: float) -> Gaussians:
@@ -256,24 +214,11 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     check_images_match(images, model.cameras, context, poses)
     expert, checkpoint = resolve_expert(config)
     cams = model.cameras.select_names(context)
-    if expert == "mvp":
-        resolution = config.resolution or MVP_RESOLUTION
-        gaussians, stats = _run_mvp(images, cams, checkpoint, resolution, config, timings, start)
-    else:
-        resolution = config.resolution or CLASSICAL_RESOLUTION
-        h, w = working_size(int(cams.height.max()), int(cams.width.max()), resolution)
-        _check_mvs_grid(h, w, config.mvs_scale)
-        views = load_views(images, cams, (h, w), square_crop=False)
-        h, w = views.images.shape[-2:]
-        work = Cameras(cams.names, cams.w2c, views.K, torch.full((len(cams),), w), torch.full((len(cams),), h))
-        timings["load"] = time.perf_counter() - start
-        console.log(f"{len(context)} context views at {w}x{h} px ({expert} expert)")
-        gaussians, stats = _run_classical(views.images, work, model.points, config)
-        timings.update({"mvs": stats["mvs_seconds"], "init": stats["init_seconds"]})
-        if "optimise" in stats:
-            timings["optimise"] = stats["optimise"]["seconds"]
-        stats["resolution"] = [int(w), int(h)]
-        _check_count(len(gaussians), config.max_gaussians, "the classical expert produced")
+    adapter = base.get("appearance", expert).load()
+    resolution = config.resolution or adapter.DEFAULT_RESOLUTION
+    result = adapter.run(images, cams, model.points, config, checkpoint, resolution)
+    gaussians, stats = result.gaussians, result.stats
+    timings.update(result.timings)
     before = len(gaussians)
     gaussians = prune_transparent(gaussians, config.prune_opacity)
     pruned = before - len(gaussians) + stats.get("optimise", {}).get("pruned", 0)
@@ -296,137 +241,6 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
         "output": str(output), "expert": expert, "gaussians": len(gaussians), "pruned": pruned,
         "context_views": context, "resolution": stats["resolution"], "seconds": timings, "stats": _jsonable(stats),
     }
-
-
-def _check_mvs_grid(height: int, width: int, mvs_scale: float) -> None:
-    """The MVS grid (``mvs_scale`` × the working size, floored) must hold :data:`MIN_MVS_PX` pixels a side."""
-    h, w = math.floor(height * mvs_scale), math.floor(width * mvs_scale)
-    if min(h, w) < MIN_MVS_PX:
-        raise UsageError(f"--mvs-scale {mvs_scale:g} of {width}x{height} px working images gives a {w}x{h} px MVS "
-                         f"grid; it needs at least {MIN_MVS_PX} px a side (raise --mvs-scale or --resolution)")
-
-
-def _check_count(count: int, max_gaussians: int, what: str) -> None:
-    if count > max_gaussians:
-        raise UsageError(f"{what} {count:,} Gaussians, more than --max-gaussians {max_gaussians:,}; use fewer "
-                         "--views or a lower --resolution, or raise --max-gaussians")
-
-
-def group_padding(views: int, group_size: int) -> int:
-    """How many copies of the last view fill its MVP group (``views + pad`` divisible by ``group_size``)."""
-    return -views % group_size
-
-
-def check_mvp_memory(mvp_config, views: int, size: int, device: torch.device,
-                     autocast: torch.dtype | None = None) -> dict:
-    """Log the peak-memory estimate of one MVP forward pass and pick the DPT-head chunking that fits.
-
-    :func:`twoxplat.experts.mvp.estimate_peak_memory` with fp32 activations, or bf16 ones under ``autocast``
-    (:func:`twoxplat.runtime.resolve_precision`), which also caches a bf16 copy of the weights (half their fp32
-    size; measured on the CPU: peak RSS 2.35 GiB under autocast vs 2.02 GiB fp32 for 6 views at 224²). The
-    weights are already loaded on the CPU, so there only the activations must fit into the available memory; on
-    CUDA the weights move too. The whole pass is tried first, then the head on fewer views at a time
-    (:data:`DPT_CHUNKS`). Raises :class:`OutOfMemoryError` (exit 6) when even one view at a time does not fit.
-    Returns ``dpt_chunk`` (None: no chunking) and the numbers (bytes) for the metadata.
-    """
-    from twoxplat.experts.mvp import count_parameters, estimate_peak_memory
-
-    bf16 = autocast is not None
-    weights = count_parameters(mvp_config) * 4
-    available = available_memory(device)
-    precision = precision_label(autocast)
-    for chunk in DPT_CHUNKS:
-        if chunk is not None and chunk >= views:
-            continue
-        estimate = estimate_peak_memory(mvp_config, views, size, size, dtype_bytes=2 if bf16 else 4, dpt_chunk=chunk)
-        estimate += weights // 2 if bf16 else 0
-        need = estimate if device.type == "cuda" else estimate - weights
-        if available is None or need <= available:
-            break
-    chunked = f", DPT head {chunk} view(s) at a time" if chunk else ""
-    console.log(f"mvp: estimated peak memory {_gib(estimate)} ({_gib(weights)} weights, {precision}{chunked}) for "
-                f"{views} views at {size}x{size}; {_gib(available) if available is not None else 'unknown'} "
-                f"available on {device}")
-    if available is not None and need > available:
-        raise OutOfMemoryError(
-            f"mvp: {views} views at {size}x{size} need about {_gib(need)} more on {device} ({precision}, even with "
-            f"the DPT head one view at a time) but only {_gib(available)} is available; use fewer --views or a "
-            "lower --resolution"
-        )
-    return {"dpt_chunk": chunk, "estimate_bytes": estimate, "weights_bytes": weights, "available_bytes": available}
-
-
-def _run_mvp(images: Path, cams: Cameras, checkpoint: str, size: int, config: SplatConfig, timings: dict,
-             start: float) -> tuple[Gaussians, dict]:
-    """MVP Gaussians of the context views ``cams`` (world frame), their stats, and the stage timings."""
-    from twoxplat.experts.mvp import estimate_flops, load_mvp, predict_world_gaussians
-
-    views = len(cams)
-    _check_count(views * size * size, config.max_gaussians, f"{views} views at {size}x{size} px would give")
-    device = resolve_device(config.device)
-    model = load_mvp(checkpoint, device="cpu")
-    weights = weights_record(resolve_checkpoint(checkpoint, expert="appearance"), model, "mvp")
-    mvp_config = model.config
-    try:
-        mvp_config.check_resolution(size, size)
-    except ValueError as err:
-        raise UsageError(f"--resolution {size}: {err}") from None
-    pad = group_padding(views, mvp_config.group_size)
-    if pad:
-        console.log(f"mvp: {views} views is not a multiple of the group size {mvp_config.group_size}; view "
-                    f"{cams.names[-1]!r} is repeated {pad}x to fill its group and the copies' Gaussians are dropped")
-    autocast = resolve_precision(config.precision, device)
-    memory = check_mvp_memory(mvp_config, views + pad, size, device, autocast)
-    model = model.to(device)
-    timings["load_model"] = time.perf_counter() - start
-
-    start = time.perf_counter()
-    loaded = load_views(images, cams, size, square_crop=True)
-    order = list(range(views)) + [views - 1] * pad
-    c2w = cams.c2w[order]
-    fxfycxcy = intrinsics_vector(loaded.K[order])
-    timings["load_images"] = time.perf_counter() - start
-    console.log(f"{views} context views, {size}x{size} centre crops (mvp expert, {device})")
-
-    start = time.perf_counter()
-    blocks = [*model.stage1, *model.stage2, *model.stage3]
-    chunks = math.ceil(len(order) / (memory["dpt_chunk"] or len(order)))  # the DPT head runs once per view chunk
-    flops = estimate_flops(mvp_config, len(order), size, size)
-    network = f"mvp {'/'.join(map(str, mvp_config.dims))}/p{mvp_config.patch_size}"  # rates are kept per size
-    with timed_forward(network, flops, device, autocast), console.module_progress(
-            [*blocks, model.dpt_head], f"mvp: forward pass on {device}, {precision_label(autocast)}",
-            total=len(blocks) + chunks):
-        gaussians = predict_world_gaussians(model, loaded.images[order], c2w, fxfycxcy,
-                                            dpt_chunk=memory["dpt_chunk"], autocast_dtype=autocast)
-    gaussians = gaussians.subset(torch.arange(views * size * size, device=gaussians.means.device)).to("cpu")
-    if not config.vdo:
-        gaussians = replace(gaussians, opacity_sh=None)
-    timings["mvp"] = time.perf_counter() - start
-    stats = {
-        "checkpoint": checkpoint, "patch_size": mvp_config.patch_size, "group_size": mvp_config.group_size,
-        "repeated_last_view": pad, "precision": precision_name(autocast), "device": str(device),
-        "dpt_chunk": memory.pop("dpt_chunk"), "memory": memory, "flops": flops, "resolution": [size, size],
-        "crop": "resize to cover + centre square crop", "weights": weights,
-    }
-    return gaussians, stats
-
-
-def _run_classical(images: torch.Tensor, cameras: Cameras, points, config: SplatConfig):
-    from twoxplat.experts.classical import ClassicalConfig, classical_gaussians
-    from twoxplat.optimise import CLASSICAL
-
-    steps = CLASSICAL.iterations if config.iterations is None else config.iterations
-    classical = ClassicalConfig(
-        mvs_scale=config.mvs_scale, optimise=config.optimise and steps > 0,
-        optimiser=replace(
-            CLASSICAL, budget_s=config.budget_s, iterations=steps, prune_opacity=config.prune_opacity,
-            background=tuple(config.background),
-            device=str(resolve_device(config.device)),
-        ),
-    )
-    pts = torch.from_numpy(points) if points is not None and len(points) else None
-    generator = torch.Generator().manual_seed(config.seed)
-    return classical_gaussians(images, cameras, pts, classical, generator)
 
 
 def _options(config: SplatConfig, resolution: int, checkpoint: str | None) -> dict:

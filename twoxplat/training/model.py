@@ -21,9 +21,12 @@ from torch.utils.checkpoint import checkpoint
 
 from twoxplat.cameras import SceneNormalization, invert_se3, intrinsics_matrix, normalize_scene, scene_normalization
 from twoxplat.errors import UsageError, bad_input
-from twoxplat.experts import da3, mvp
+from twoxplat.experts.appearance.mvp import load as mvp_load
+from twoxplat.experts.appearance.mvp import model as mvp
+from twoxplat.experts.geometry.da3 import load as da3_load
+from twoxplat.experts.geometry.da3 import model as da3
 from twoxplat.experts.checkpoints import LoadReport, load_into, read_state_dict
-from twoxplat.experts.gaussian_decode import DecodedGaussians
+from twoxplat.experts.appearance.mvp.decode import DecodedGaussians
 
 CAMERA_MODES = ("pred_pose_pred_intr", "pred_pose_gt_intr", "gt_pose_gt_intr")
 #: Rendering constants of the official code (REFERENCE §4.5): white background, near 0.01, far 1e6.
@@ -130,7 +133,7 @@ class TwoExpertModel(mvp.MVP):
     """MVP (modules at the root, official key layout) plus the DA3 geometry expert as ``pose_regressor``.
 
     Args:
-        geometry: the pruned :class:`~twoxplat.experts.da3.DepthAnything3` wrapper (reference strategy ``middle``).
+        geometry: the pruned :class:`~twoxplat.experts.geometry.da3.model.DepthAnything3` wrapper (reference strategy ``middle``).
         config: the MVP architecture.
         camera_mode: one of :data:`CAMERA_MODES` (``pred_pose_pred_intr``: predicted cameras drive MVP and the
             renderer, the official default).
@@ -201,7 +204,7 @@ def build_model(*, geometry: str | None = None, appearance: str | None = None, i
         the model (train mode) and ``{"geometry": source, "appearance": source}`` for the run record.
     """
     # a hub id's 2Xplat file is the first choice of both experts: asking as the appearance expert finds it
-    init_state = read_state_dict(init, hint=mvp.WEIGHTS_HINT, expert="appearance") if init else None
+    init_state = read_state_dict(init, hint=mvp_load.WEIGHTS_HINT, expert="appearance") if init else None
     sources = {"geometry": "random init", "appearance": "random init"}
     if geometry is None and init is None and not from_scratch:
         raise UsageError("no geometry-expert weights: pass --geometry CKPT or --init CKPT (or --from-scratch)")
@@ -210,21 +213,21 @@ def build_model(*, geometry: str | None = None, appearance: str | None = None, i
 
     if init_state is not None and geometry_preset is None:
         try:
-            geometry_preset = da3.infer_preset(da3.network_state(init_state))
+            geometry_preset = da3_load.infer_preset(da3_load.network_state(init_state))
         except ValueError as err:
             raise bad_input(init, f"not a 2Xplat checkpoint with a geometry expert ({err})") from None
     if geometry is not None:
-        geo, _ = da3.load_da3(geometry, geometry_preset)
+        geo, _ = da3_load.load_da3(geometry, geometry_preset)
         sources["geometry"] = str(geometry)
     else:
         geo = da3.DepthAnything3(geometry_preset or "da3-large", prune=True)
-    app_state = read_state_dict(appearance, hint=mvp.WEIGHTS_HINT, expert="appearance") if appearance else None
+    app_state = read_state_dict(appearance, hint=mvp_load.WEIGHTS_HINT, expert="appearance") if appearance else None
     if appearance_config is None:
         state = app_state or init_state
-        appearance_config = mvp.config_for_state(state) if state else mvp.MVP_2XPLAT
+        appearance_config = mvp_load.config_for_state(state) if state else mvp.MVP_2XPLAT
     model = TwoExpertModel(geo.train(), appearance_config, camera_mode=camera_mode, render_backend=render_backend)
     if app_state is not None:
-        mvp.load_mvp_state(model, app_state, source=str(appearance))
+        mvp_load.load_mvp_state(model, app_state, source=str(appearance))
         sources["appearance"] = str(appearance)
     if init_state is not None:
         load_joint_state(model, init_state, source=str(init))
@@ -246,7 +249,7 @@ def tiny_model(seed: int = 0) -> TwoExpertModel:
 def load_joint_state(model: TwoExpertModel, state: dict[str, Tensor], source: str | None = None) -> LoadReport:
     """Strictly load a whole 2Xplat state dict (``pose_regressor.model.*`` + MVP keys); the pruned DA3 head and
     camera encoder, the giant GS head and ``loss_computer.*`` training extras are ignored."""
-    ignore = mvp.TRAINING_EXTRAS + tuple(f"pose_regressor.model.{p}" for p in da3.PRUNED_KEYS + da3.GS_HEAD_KEYS)
+    ignore = mvp_load.TRAINING_EXTRAS + tuple(f"pose_regressor.model.{p}" for p in da3_load.PRUNED_KEYS + da3_load.GS_HEAD_KEYS)
     return load_into(model, state, ignore=ignore, source=source)
 
 

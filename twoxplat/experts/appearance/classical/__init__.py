@@ -3,9 +3,9 @@
 1. Plane-sweep MVS (:mod:`.mvs`) over the context views at ``mvs_scale`` × the working resolution: a depth map
    per view with confidence and cross-view consistency filtering; holes are filled by push-pull interpolation.
 2. Pixel-aligned Gaussians (:mod:`.init`): confident pixels first, then filled pixels where nothing covers them.
-3. Unless disabled, a short photometric optimisation (:func:`twoxplat.optimise.optimise_gaussians`, settings
-   :data:`twoxplat.optimise.CLASSICAL`) against the context images at the working resolution: a fixed schedule of
-   :data:`twoxplat.optimise.CLASSICAL_STEPS` steps, optionally capped by a wall-clock budget.
+3. Unless disabled, a short photometric optimisation (:func:`twoxplat.experts.refinement.optimise.optimise_gaussians`, settings
+   :data:`twoxplat.experts.refinement.optimise.CLASSICAL`) against the context images at the working resolution: a fixed schedule of
+   :data:`twoxplat.experts.refinement.optimise.CLASSICAL_STEPS` steps, optionally capped by a wall-clock budget.
 
 Everything runs in the world frame of the input cameras, so the Gaussians need no transform on export.
 """
@@ -20,10 +20,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from twoxplat.cameras import Cameras, camera_centers, scale_intrinsics
-from twoxplat.experts.classical.init import gaussians_from_depths
-from twoxplat.experts.classical.mvs import MVSConfig, fill_depth, plane_sweep_mvs, textured, to_gray
+from twoxplat.experts.appearance.classical.init import gaussians_from_depths
+from twoxplat.experts.appearance.classical.mvs import MVSConfig, fill_depth, plane_sweep_mvs, textured, to_gray
 from twoxplat.gaussians import Gaussians
-from twoxplat.optimise import CLASSICAL, OptimiseConfig, optimise_gaussians
+from twoxplat.experts.refinement.optimise import CLASSICAL, OptimiseConfig, optimise_gaussians
 
 
 @dataclass
@@ -55,7 +55,7 @@ def classical_gaussians(
 
     ``points`` ``[P, 3]`` (optional sparse world points) bound the MVS depth range. Returns the Gaussians (SH degree
     0, the cameras' world frame) and stats: ``mvs_seconds``, ``init_seconds``, ``optimise`` (see
-    :func:`~twoxplat.optimise.optimise_gaussians`, without the loss curve), ``matched_fraction``, ``initial_gaussians``.
+    :func:`~twoxplat.experts.refinement.optimise.optimise_gaussians`, without the loss curve), ``matched_fraction``, ``initial_gaussians``.
     """
     config = config or ClassicalConfig()
     H, W = images.shape[-2:]

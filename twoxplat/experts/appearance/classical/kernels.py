@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 # Imported through the renderer's CPU backend, which points numba's cache at a writable folder before numba loads.
-from twoxplat.render.cpu import njit, prange
+from twoxplat.render.backends.cpu.jit import njit, prange
 
 _F32 = np.float32
 

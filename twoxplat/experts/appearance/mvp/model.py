@@ -10,7 +10,7 @@ Given posed input views, MVP predicts one 3D Gaussian per input pixel:
    conv halves the patch grid and doubles the width, and the registers go through a Linear;
 3. a DPT head fuses the register-free tokens of the three stages into ``(H/p)(W/p)`` features per view;
 4. LayerNorm + Linear to ``p²·31`` raw channels, unpatchified to one Gaussian per pixel and decoded
-   (:mod:`twoxplat.experts.gaussian_decode`).
+   (:mod:`twoxplat.experts.appearance.mvp.decode`).
 
 Module names reproduce the official state_dict keys exactly (conformance manifests ``mvp_dl3dv_lr.json``,
 ``mvp.json``). All cameras are the *normalised* scene cameras (REFERENCE §2.6); :func:`predict_world_gaussians`
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import partial
 from typing import Callable
 
@@ -30,12 +30,9 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from twoxplat.cameras import intrinsics_matrix, invert_se3, pixel_rays, scene_normalization
-from twoxplat.experts.checkpoints import LoadReport, load_into, read_state_dict
-from twoxplat.experts.gaussian_decode import DecodedGaussians, GaussianHeadConfig, decode_gaussians, unpatchify
-from twoxplat.experts.prope import PropeAttention, attend
-from twoxplat.gaussians import Gaussians, transform_gaussians
-from twoxplat.runtime import RUNTIME_OVERHEAD_BYTES
+from twoxplat.cameras import intrinsics_matrix, invert_se3, pixel_rays
+from twoxplat.experts.appearance.mvp.decode import DecodedGaussians, GaussianHeadConfig, decode_gaussians, unpatchify
+from twoxplat.experts.appearance.mvp.prope import PropeAttention, attend
 
 RAYMAP_CHANNELS = 12
 
@@ -426,167 +423,3 @@ class MVP(nn.Module):
             else:
                 x = block(x.reshape(sequences, -1, dim), joint).reshape(views, length, dim)
         return x
-
-
-# ------------------------------------------------------------------------------------------------ loading
-#: Keys of the geometry expert inside a 2Xplat checkpoint (``TwoExpertModel.pose_regressor``).
-POSE_REGRESSOR_PREFIX = "pose_regressor."
-#: Training-EMA extras that an unstripped ``ema`` may hold (the VGG perceptual loss); ignored on load.
-TRAINING_EXTRAS = ("loss_computer.*",)
-WEIGHTS_HINT = (
-    "mvp_dl3dv_lr.pt / 2xplat_dl3dv_lr.pt / 2xplat_large_dl3dv_lr.pt are published on Hugging Face "
-    "HwasikJeong/2Xplat, the original mvp.pt on Gynjn/MVP"
-)
-
-
-def appearance_state_dict(state: dict[str, Tensor]) -> dict[str, Tensor]:
-    """The MVP part of an MVP or 2Xplat state dict: every key not under ``pose_regressor.`` (keys unchanged)."""
-    return {k: v for k, v in state.items() if not k.startswith(POSE_REGRESSOR_PREFIX)}
-
-
-def load_mvp_state(model: MVP, state: dict[str, Tensor], source: str | None = None) -> LoadReport:
-    """Strictly load an MVP / 2Xplat state dict into ``model``.
-
-    ``pose_regressor.*`` (the geometry expert) is left out and ``loss_computer.*`` ignored; any other missing,
-    unexpected or wrong-shape key raises :class:`~twoxplat.errors.BadInputError` listing them.
-    """
-    return load_into(model, appearance_state_dict(state), ignore=TRAINING_EXTRAS, source=source)
-
-
-def config_for_state(state: dict[str, Tensor]) -> MVPConfig:
-    """The preset whose parameter shapes equal those of ``state`` (``pose_regressor.*`` and extras aside).
-
-    The group size is not visible in the weights: patch 4 means the 2Xplat expert (group 2), patch 8 the
-    original MVP (group 4). Without an exact match, the preset with the same patch size (else 2Xplat's) is
-    returned and loading reports the differences.
-    """
-    shapes = {k: tuple(v.shape) for k, v in appearance_state_dict(state).items() if not k.startswith("loss_computer.")}
-    tokenizer = shapes.get("image_tokenizer.1.weight", (0, 0))
-    same_patch = [c for c in MVP_PRESETS.values() if tokenizer[1] == RAYMAP_CHANNELS * c.patch_size**2]
-    for config in same_patch:
-        if tokenizer[0] != config.dims[0]:
-            continue
-        with torch.device("meta"):
-            expected = {k: tuple(v.shape) for k, v in MVP(config).state_dict().items()}
-        if expected == shapes:
-            return config
-    return same_patch[0] if same_patch else MVP_2XPLAT
-
-
-def load_mvp(source: str, config: MVPConfig | None = None, device: torch.device | str = "cpu") -> MVP:
-    """An MVP network in eval mode with the weights of ``source``.
-
-    ``source`` is a ``.pt`` training checkpoint (its ``"ema"`` entry; ``mvp_dl3dv_lr.pt``, ``mvp.pt``, or the
-    appearance half of ``2xplat_*.pt``), a ``.safetensors`` state dict, a folder or a cached hub id
-    (:func:`twoxplat.experts.checkpoints.read_state_dict`). ``config`` defaults to :func:`config_for_state`.
-    """
-    state = read_state_dict(source, hint=WEIGHTS_HINT, expert="appearance")
-    model = MVP(config or config_for_state(state))
-    load_mvp_state(model, state, source=str(source))
-    return model.to(device).eval()
-
-
-# ------------------------------------------------------------------------------------------- world frame
-@torch.no_grad()
-def predict_world_gaussians(
-    model: MVP,
-    images: Tensor,
-    c2w: Tensor,
-    fxfycxcy: Tensor,
-    scene_scale: float = 1.0,
-    dpt_chunk: int | None = None,
-    autocast_dtype: torch.dtype | None = None,
-) -> Gaussians:
-    """Run MVP on one scene given in world coordinates and return its Gaussians in that world frame.
-
-    The cameras are normalised with the 2Xplat average-frame normalisation (REFERENCE §2.6, computed in float64),
-    MVP runs in that frame, and the Gaussians are mapped back with :func:`twoxplat.gaussians.transform_gaussians`.
-
-    Args:
-        images: ``[V, 3, H, W]`` RGB in ``[0, 1]``.
-        c2w: ``[V, 4, 4]`` world camera-to-world, OpenCV axes.
-        fxfycxcy: ``[V, 4]`` intrinsics in pixels of the ``H × W`` images.
-        dpt_chunk, autocast_dtype: see :meth:`MVP.forward`.
-    Returns:
-        ``V·H·W`` float32 Gaussians in (view, row, col) order, on the model's device.
-    """
-    device = next(model.parameters()).device
-    norm = scene_normalization(c2w.double().cpu(), scene_scale)
-    c2w_norm = norm.apply(c2w.double().cpu()).float().to(device)
-    out = model(
-        images[None].float().to(device), c2w_norm[None], fxfycxcy[None].float().to(device),
-        dpt_chunk=dpt_chunk, autocast_dtype=autocast_dtype,
-    )
-    frame = norm.frame.float().to(device)
-    gaussians = transform_gaussians(out.gaussians.to_gaussians(0), frame[:3, :3], frame[:3, 3], float(1 / norm.scale))
-    return replace(gaussians, metadata={**gaussians.metadata, "producer": "mvp", "views": int(images.shape[0])})
-
-
-# ------------------------------------------------------------------------------------------------- memory
-def count_parameters(config: MVPConfig) -> int:
-    """Number of parameters of an MVP network (built on the meta device, so nothing is allocated)."""
-    with torch.device("meta"):
-        model = MVP(config)
-    return sum(p.numel() for p in model.parameters())
-
-
-def estimate_flops(config: MVPConfig, views: int, height: int, width: int) -> int:
-    """FLOPs of one inference forward pass of one scene, counted as :class:`torch.utils.flop_counter.FlopCounterMode`
-    counts them (2 per multiply-add of matmuls, convolutions and attention, PRoPE's 4x4 projections included).
-
-    Closed form for the transformer (its PRoPE runs under autocast, which the meta device refuses); the DPT
-    head, which does most of the work, is counted on the meta device, where it allocates nothing.
-    """
-    from torch.utils.flop_counter import FlopCounterMode
-
-    c = config
-    c.check_input(views, height, width)
-    V, g, r, p = views, c.group_size, c.num_registers, c.patch_size
-    grids = c.grids(height, width)
-    cells = [gh * gw for gh, gw in grids]
-    flops = 18 * V * (height * width + 1)  # rays (K^-1 and R per pixel), w2c (R^T t)
-    flops += 2 * V * cells[0] * RAYMAP_CHANNELS * p * p * c.dims[0]  # tokenizer
-    for stage, (d, depth, n) in enumerate(zip(c.dims, c.depths, cells)):
-        L = r + n  # tokens of one view
-        joint = (1, g, V)[stage]  # views that the odd blocks of this stage attend across
-        for i in range(depth):
-            flops += 2 * V * L * (4 + 2 * c.mlp_ratio) * d * d
-            if stage and i % 2:
-                # PRoPE: 4x4 projections of q, k, v and the output; the projection matrices of each camera
-                flops += 4 * (V // joint) * (joint * L) ** 2 * d + 16 * V * L * d + 274 * V
-            else:
-                flops += 4 * V * L * L * d
-        if stage < 2:  # merge into the next stage: depthwise 2x2 conv on the patches, linear on the registers
-            flops += 8 * V * cells[stage + 1] * 2 * d + 2 * V * r * d * 2 * d
-    with torch.device("meta"):
-        head = DPTHead(c.dims, c.dpt_features)
-        tokens = [torch.empty(1, n, d) for n, d in zip(cells, c.dims)]
-    with FlopCounterMode(display=False) as counter:
-        head(tokens, grids, (height, width))
-    flops += V * counter.get_total_flops()
-    flops += 2 * V * cells[0] * c.dpt_features * p * p * c.gaussians.channels  # Gaussian decoder
-    return int(flops)
-
-
-def estimate_peak_memory(
-    config: MVPConfig, views: int, height: int, width: int, batch: int = 1, dtype_bytes: int = 4,
-    dpt_chunk: int | None = None,
-) -> int:
-    """Rough peak memory in bytes of an inference forward pass (no autograd), float32 weights included.
-
-    ``dtype_bytes`` is the activation size (2 under bf16 autocast). The model: the weights, the widest
-    transformer stage (about 12 live token-sized tensors, the MLP hidden counting 4), about 10 live
-    stage-1-grid feature maps of the DPT head per view of a chunk, about 100 floats per output pixel (ray map,
-    raw channels, rays, decoded fields) and :data:`twoxplat.runtime.RUNTIME_OVERHEAD_BYTES`. Estimate vs peak RSS
-    of the 2Xplat expert on the CPU [measured]: 2 views 1.35 vs 1.29 GiB at 112² and 1.61 vs 1.56 GiB at 224²; 4 views at 224²
-    1.96 vs 1.70 GiB, and 1.61 vs 1.52 GiB with ``dpt_chunk=1``.
-    """
-    config.check_input(views, height, width)
-    n = batch * views
-    r = config.num_registers
-    stage = max((gh * gw + r) * d for (gh, gw), d in zip(config.grids(height, width), config.dims))
-    (h1, w1), _, _ = config.grids(height, width)
-    head_views = min(dpt_chunk or n, n)
-    activations = 12 * n * stage + 10 * head_views * h1 * w1 * config.dpt_features
-    outputs = 100 * n * height * width
-    return count_parameters(config) * 4 + (activations + outputs) * dtype_bytes + RUNTIME_OVERHEAD_BYTES

@@ -17,10 +17,8 @@ Cameras use OpenCV axes; the DA3 pose encoding is ``[t(3), quat xyzw(4), fov_h, 
 from __future__ import annotations
 
 import contextlib
-import functools
 import math
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -29,13 +27,9 @@ from torch import Tensor, nn
 from twoxplat.cameras import (
     intrinsics_matrix,
     invert_se3,
-    normalize_scene,
     quat_xyzw_to_rotmat,
     rotmat_to_quat_xyzw,
 )
-from twoxplat.errors import NotAvailableError, bad_input
-from twoxplat.experts.checkpoints import LoadReport, load_into, read_config, read_state_dict, select_prefix
-from twoxplat.runtime import FORWARD_OVERHEAD_BYTES
 
 PATCH_SIZE = 14
 POS_EMBED_GRID = 37  # the pretrained 518x518 grid: pos_embed has 37*37 + 1 tokens
@@ -666,188 +660,3 @@ class DepthAnything3(nn.Module):
         (``c2w`` ``[B, S, 4, 4]`` camera-to-world OpenCV, ``fxfycxcy`` ``[B, S, 4]`` pixels, cx = W/2, ...)."""
         return self.model(self.normalize(images), ref_view_strategy=self.ref_view_strategy,
                           autocast_dtype=self.autocast_dtype)
-
-
-def normalize_predicted_cameras(c2w: Tensor, fxfycxcy: Tensor, num_inputs: int,
-                                intrinsics_scale: tuple[float, float] = (1.0, 1.0)) -> dict:
-    """Split predicted cameras into inputs and targets and normalise them with the inputs' frame and scale.
-
-    Args:
-        c2w: ``[B, V+T, 4, 4]`` camera-to-world; fxfycxcy: ``[B, V+T, 4]`` pixels at the DA3 resolution.
-        num_inputs: V; views ``[0, V)`` are inputs, the rest targets (which never shape the normalisation).
-        intrinsics_scale: (sx, sy) applied to (fx, cx) and (fy, cy).
-    Returns:
-        ``input_c2w [B, V, 4, 4]``, ``target_c2w [B, T, 4, 4]`` (None when T = 0), ``input_fxfycxcy``,
-        ``target_fxfycxcy`` (None when T = 0) and the :class:`~twoxplat.cameras.SceneNormalization`.
-    """
-    sx, sy = intrinsics_scale
-    fxfycxcy = fxfycxcy * torch.tensor([sx, sy, sx, sy], dtype=fxfycxcy.dtype, device=fxfycxcy.device)
-    V = num_inputs
-    has_targets = c2w.shape[1] > V
-    input_c2w, target_c2w, norm = normalize_scene(c2w[:, :V], c2w[:, V:] if has_targets else None)
-    return {
-        "input_c2w": input_c2w, "target_c2w": target_c2w,
-        "input_fxfycxcy": fxfycxcy[:, :V], "target_fxfycxcy": fxfycxcy[:, V:] if has_targets else None,
-        "normalization": norm,
-    }
-
-
-def run_da3_and_normalize(geometry: DepthAnything3, input_images: Tensor, target_images: Tensor | None = None,
-                          model_size: tuple[int, int] | None = None) -> dict:
-    """2Xplat's ``_run_da3_and_normalize``: DA3 on concat(inputs, targets), then
-    :func:`normalize_predicted_cameras`.
-
-    Args:
-        input_images: ``[B, V, 3, H, W]`` in [0, 1]; target_images: ``[B, T, 3, H, W]`` or None.
-        model_size: (height, width) of the appearance expert's images; the intrinsics are rescaled by
-            ``model_size / DA3 size``. The official code reads both sizes from the same tensor (quirk 10), so
-            the default (None) keeps the factor at exactly 1.
-    Returns:
-        the :func:`normalize_predicted_cameras` dict plus the raw ``prediction``.
-    """
-    images = input_images if target_images is None else torch.cat([input_images, target_images], dim=1)
-    pred = geometry(images)
-    H, W = images.shape[-2:]
-    mh, mw = model_size or (H, W)
-    out = normalize_predicted_cameras(pred["c2w"], pred["fxfycxcy"], input_images.shape[1], (mw / W, mh / H))
-    out["prediction"] = pred
-    return out
-
-
-# ------------------------------------------------------------------------------------------ checkpoints
-#: Where each known layout keeps the DA3 network, tried in order: a 2Xplat checkpoint (TwoExpertModel),
-#: an HF ``model.safetensors`` / the 2Xplat ``da3_*.safetensors``, a bare DA3Net state dict.
-NETWORK_PREFIXES = ("pose_regressor.model.", "model.", "")
-PRUNED_KEYS = ("head.*", "cam_enc.*")
-GS_HEAD_KEYS = ("gs_head.*", "gs_adapter.*")  # giant's GS head: not implemented, always ignored
-PUBLISHED = "DA3 weights: HF depth-anything/DA3-LARGE-1.1 or DA3-GIANT-1.1 (model.safetensors + config.json)"
-
-
-def network_state(state: dict[str, Tensor]) -> dict[str, Tensor]:
-    """The DA3Net part of a checkpoint state dict (keys ``backbone.*``, ``cam_dec.*``, ...)."""
-    for prefix in NETWORK_PREFIXES:
-        if prefix + "backbone.pretrained.pos_embed" in state:
-            return select_prefix(state, prefix)
-    raise ValueError("no DA3 network in this checkpoint (no '*backbone.pretrained.pos_embed' key)")
-
-
-def infer_preset(state: dict[str, Tensor]) -> str:
-    """The preset whose architecture matches a DA3Net state dict (width, depth, FFN, first q/k-norm block,
-    and the head widths when the head is present)."""
-    C = state["backbone.pretrained.pos_embed"].shape[-1]
-    depth = len({k.split(".")[3] for k in state if k.startswith("backbone.pretrained.blocks.")})
-    ffn = "swiglu" if "backbone.pretrained.blocks.0.mlp.w12.weight" in state else "mlp"
-    qk = [i for i in range(depth) if f"backbone.pretrained.blocks.{i}.attn.q_norm.weight" in state]
-    found = [
-        name for name, cfg in PRESETS.items()
-        if (cfg.embed_dim, cfg.depth, cfg.ffn) == (C, depth, ffn) and qk[:1] == [cfg.alt_start]
-        and ("head.scratch.layer1_rn.weight" not in state
-             or tuple(state[f"head.projects.{j}.weight"].shape[0] for j in range(4)) == cfg.head_out_channels)
-    ]
-    if len(found) != 1:
-        raise ValueError(f"the weights (width {C}, {depth} blocks, {ffn}) match {len(found)} DA3 presets")
-    return found[0]
-
-
-def load_da3(source: str | Path, preset: str | None = None, *, prune: bool = True, download: bool = False,
-             ref_view_strategy: str = "middle", autocast_dtype: torch.dtype | None = None,
-             ) -> tuple[DepthAnything3, LoadReport]:
-    """Build a :class:`DepthAnything3` from a checkpoint and load it strictly.
-
-    Args:
-        source: HF folder or ``model.safetensors`` (keys ``model.*``, ``config.json`` names the preset),
-            a 2Xplat ``.pt`` (keys ``pose_regressor.model.*`` under ``ema``), a bare DA3Net state dict, or a
-            hub id in the local cache (see :func:`twoxplat.experts.checkpoints.resolve_checkpoint`).
-        preset: overrides ``config.json`` / the preset inferred from the weights.
-        prune: keep only backbone + cam_dec (2Xplat); the file's ``head.*``/``cam_enc.*`` are then ignored.
-    Returns:
-        the model in eval mode and the :class:`LoadReport` (module keys are relative to ``model.model``).
-    """
-    state = read_state_dict(source, download=download, hint=PUBLISHED, expert="geometry")
-    try:
-        net_state = network_state(state)
-        preset = preset or read_config(source).get("model_name") or infer_preset(net_state)
-    except ValueError as err:
-        raise bad_input(source, str(err)) from err
-    if preset not in PRESETS:
-        raise NotAvailableError(f"{source}: DA3 model {preset!r} is not supported (any-view presets: "
-                                f"{', '.join(PRESETS)})")
-    with torch.device("meta"):  # no random init, no second copy of the weights: adopt the file's tensors
-        geometry = DepthAnything3(preset, prune=prune, ref_view_strategy=ref_view_strategy,
-                                  autocast_dtype=autocast_dtype)
-    net_state = {k: v.float() if v.is_floating_point() else v for k, v in net_state.items()}
-    ignore = GS_HEAD_KEYS + (PRUNED_KEYS if prune else ())
-    report = load_into(geometry.model, net_state, ignore=ignore, source=source, assign=True)
-    return geometry.eval(), report
-
-
-# ------------------------------------------------------------------------------------------------ memory
-@functools.lru_cache(maxsize=None)
-def parameter_count(preset: str, with_head: bool = False) -> int:
-    """Unique parameters of a preset (shared tensors once), counted on the meta device (no memory)."""
-    with torch.device("meta"):
-        net = DA3Net(preset, prune=not with_head)
-    return sum(p.numel() for p in net.parameters())
-
-
-def estimate_flops(preset: str, views: int, height: int, width: int, *, with_head: bool = False,
-                   ref_view_strategy: str = "middle") -> int:
-    """FLOPs of one inference forward pass of one scene, counted as :class:`torch.utils.flop_counter.FlopCounterMode`
-    counts them (2 per multiply-add of matmuls, convolutions and attention; elementwise work is free).
-
-    Closed form for the backbone and camera decoder (its RoPE needs real positions, so it cannot run on the meta
-    device); the DualDPT head, when ``with_head``, is counted on the meta device, where it allocates nothing.
-    """
-    cfg = get_config(preset)
-    C, S = cfg.embed_dim, views
-    hw = (height // PATCH_SIZE) * (width // PATCH_SIZE)
-    N = 1 + hw  # tokens of one view
-    hidden = int(C * cfg.mlp_ratio)
-    ffn = 3 * C * ((int(hidden * 2 / 3) + 7) // 8 * 8) if cfg.ffn == "swiglu" else 2 * C * hidden
-    linear = 2 * S * N * (4 * C * C + ffn)
-    attention = [4 * (S * N) ** 2 * C if i in cfg.global_blocks else 4 * S * N * N * C for i in range(cfg.depth)]
-    flops = 2 * S * hw * 3 * PATCH_SIZE**2 * C + cfg.depth * linear + sum(attention)
-    flops += 2 * S * (2 * (2 * C) ** 2 + 2 * C * 9) + 18 * S  # camera decoder, then R^T t of each inverse pose
-    if S >= MIN_VIEWS_FOR_REFERENCE and ref_view_strategy.startswith("saddle"):
-        flops += 2 * S * S * C  # CLS-token similarities that choose the reference view
-    if with_head:
-        from torch.utils.flop_counter import FlopCounterMode
-
-        with torch.device("meta"):
-            head = DualDPT(2 * C, cfg.head_features, cfg.head_out_channels)
-            tokens = [torch.empty(1, S, hw, 2 * C) for _ in cfg.out_layers]
-        with FlopCounterMode(display=False) as counter:
-            head(tokens, height, width)
-        flops += counter.get_total_flops()
-    return int(flops)
-
-
-def estimate_peak_memory(preset: str, views: int, height: int, width: int, dtype: torch.dtype = torch.float32,
-                         *, with_head: bool = False) -> int:
-    """Rough peak bytes of one inference forward pass of one scene: weights plus the largest live activations plus
-    :data:`twoxplat.runtime.FORWARD_OVERHEAD_BYTES` (not the process's runtime: add
-    :data:`~twoxplat.runtime.RUNTIME_OVERHEAD_BYTES` for the process peak).
-
-    Assumes a fused attention kernel (PyTorch's CPU flash kernel and CUDA flash / memory-efficient SDPA), so
-    no ``[L, L]`` score matrix is materialised. ``dtype`` is the weight and activation dtype. Without
-    ``with_head`` this is the pruned geometry expert (backbone + cam_dec) that ``poses`` runs. Activations
-    (estimate minus weights) against the peak-RSS delta of the fp32 forward on the CPU [measured,
-    ``benchmarks/poses.py --part learned``]: da3-small 4 views 224² 0.08 vs 0.07 GiB, 12 views 504x378 0.66 vs
-    0.57; da3-base 4 views 224² 0.12 vs 0.14, 12 views 224² 0.33 vs 0.36, 12 views 504x378 1.20 vs 0.88: within
-    a factor 1.4 either way (tested within 1.5 on a tiny and a medium size).
-    """
-    cfg = get_config(preset)
-    item = torch.empty((), dtype=dtype).element_size()
-    C, S = cfg.embed_dim, views
-    hw = (height // PATCH_SIZE) * (width // PATCH_SIZE)
-    T = S * (1 + hw)  # tokens of the scene
-    ffn = 4 * ((int(4 * C * 2 / 3) + 7) // 8 * 8) if cfg.ffn == "swiglu" else 8 * C  # fc outputs alive at once
-    block = T * max(12 * C, 2 * C + ffn)  # qkv, normed/rotated q and k, attention output; or the FFN
-    kept = 2 * T * C + len(cfg.out_layers) * S * hw * 2 * C + 2 * T * 2 * C  # x, local_x, features, one cat
-    images = 3 * S * 3 * height * width  # input, normalised copy, patch-embed input view
-    act = images + kept + block
-    if with_head:
-        F_ = cfg.head_features
-        fine = 64 * hw  # (8h x 8w) fusion grid
-        act = images + kept + S * (height * width * (F_ + 3 * 32 + 2) + fine * (4 * F_ + 2 * 32 + 7))
-    return parameter_count(preset, with_head) * item + int(1.25 * act * item) + FORWARD_OVERHEAD_BYTES

@@ -34,7 +34,7 @@ from torch import Tensor
 from twoxplat import console
 from twoxplat.cameras import Cameras, camera_centers, scale_intrinsics
 from twoxplat.gaussians import SH_C0, Gaussians
-from twoxplat.pose_alignment import image_loss, perturb_left
+from twoxplat.experts.refinement.epa import image_loss, perturb_left
 from twoxplat.render.scene import render_gaussians
 
 LOSSES = ("l1+ssim", "mse", "mse+lpips")

@@ -23,8 +23,8 @@ from torch import Tensor
 
 from twoxplat import console
 from twoxplat.cameras import camera_centers, invert_se3
-from twoxplat.experts.classical.kernels import box_mean, pick_planes, sweep_costs
-from twoxplat.render.cpu import announce_compilation
+from twoxplat.experts.appearance.classical.kernels import box_mean, pick_planes, sweep_costs
+from twoxplat.render.backends.cpu.jit import announce_compilation
 
 #: ITU-R BT.601 luma weights for the matching images.
 LUMA = (0.299, 0.587, 0.114)

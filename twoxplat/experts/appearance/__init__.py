@@ -1,0 +1,2 @@
+"""Appearance experts: posed images -> Gaussians (``splat``). Each has ``run.py``, its adapter
+(:mod:`twoxplat.experts.base`)."""

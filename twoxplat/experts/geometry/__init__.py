@@ -1,0 +1,1 @@
+"""Geometry experts: images -> cameras (``poses``). Each has ``run.py``, its adapter (:mod:`twoxplat.experts.base`)."""

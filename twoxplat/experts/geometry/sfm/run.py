@@ -1,0 +1,45 @@
+"""The SfM geometry expert's adapter: pycolmap structure from motion for the ``poses`` stage."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from twoxplat import console
+from twoxplat.experts.base import GeometryResult
+from twoxplat.experts.geometry.sfm.reconstruct import SfMOptions, reconstruct
+
+if TYPE_CHECKING:
+    from twoxplat.pipeline.poses import PosesConfig
+
+
+def run(image_dir: Path, names: list[str], size: tuple[int, int], config: "PosesConfig", checkpoint: str | None = None
+        ) -> GeometryResult:
+    """The classical geometry expert: pycolmap SfM of ``names``, largest model (``checkpoint``: unused)."""
+    if config.triangulate or config.ba:
+        console.log("sfm: points3D come from SfM tracks and are bundle-adjusted during mapping "
+                    "(--triangulate / --ba add nothing)")
+    options = SfMOptions(
+        camera_mode="single" if config.camera_mode == "auto" else config.camera_mode,
+        intrinsics=config.intrinsics, focal_prior=config.focal_prior, matcher=config.matcher,
+        vocab_tree=config.vocab_tree, mapper=config.mapper, max_image_size=config.resolution, seed=config.seed,
+        num_threads=config.threads, log_level=config.backend_log,
+    )
+    ignored = [f"--device {config.device}"] if config.device.startswith("cuda") else []
+    if config.precision != "auto":
+        ignored.append(f"--precision {config.precision}")
+    console.log(f"sfm: {len(names)} images of {size[0]}x{size[1]}, {options.mapper} mapping, SIFT on the CPU"
+                + (f" ({' and '.join(ignored)}: not used, pycolmap is a CPU build with its own precision)"
+                   if ignored else ""))
+    result = reconstruct(image_dir, names, options)  # each step reports its own progress and time
+    stats = {
+        "matcher": result.matcher, "mapper": result.mapper, "verified_pairs": result.num_pairs,
+        "models": result.num_models, "camera_mode": options.camera_mode,
+        "intrinsics": "given (fixed)" if config.intrinsics else "estimated (principal point at the centre)",
+        "mean_reprojection_error_px": result.mean_reprojection_error,
+        "mean_track_length": float(result.reconstruction.compute_mean_track_length()),
+        "timings": result.timings,
+    }
+    if result.num_models > 1:
+        console.warn(f"sfm: {result.num_models} separate models; kept the largest ({len(result.registered)} images)")
+    return GeometryResult(result.reconstruction, result.registered, stats, unit_scale=True)
