@@ -29,9 +29,9 @@ import twoxplat  # noqa: F401,I001  (first: sets OMP_WAIT_POLICY before torch lo
 import torch
 
 from twoxplat.render import rasterization
-from twoxplat.render.backends.cpu import autograd as cpu_backend  # rasterize_to_pixels, _bin_tiles
+from twoxplat.render.backends.cpu import project_gaussians_cpu, rasterize_to_pixels, sh_colors_cpu
+from twoxplat.render.backends.cpu.bins import bin_tiles
 from twoxplat.render.projection import compute_radii, project_gaussians
-from twoxplat.render.backends.cpu import project_gaussians_cpu, sh_colors_cpu
 
 RESULTS = Path(__file__).resolve().parent / "results" / "raster.json"
 SIZE = 224
@@ -102,8 +102,8 @@ def breakdown(scene: dict, repeats: int) -> dict:
         rgb = sh_colors_cpu(x["colors"], x["means"], x["viewmats"], 1)
         feats = torch.cat([rgb, proj.depths[..., None]], dim=-1)
         t = tick("projection+SH forward", t)
-        colors, alphas = cpu_backend.rasterize_to_pixels(proj.means2d, proj.conics, opac, feats, proj.radii,
-                                                         proj.depths, SIZE, SIZE)
+        colors, alphas = rasterize_to_pixels(proj.means2d, proj.conics, opac, feats, proj.radii, proj.depths, SIZE,
+                                             SIZE)
         t = tick("binning+raster forward (numba)", t)
         loss = colors.square().mean() + alphas.mean()
         grads = torch.autograd.grad(loss, [proj.means2d, proj.conics, feats], retain_graph=True)
@@ -119,8 +119,8 @@ def scene_stats(scene: dict) -> dict:
         proj = project_gaussians(s["means"], s["quats"], s["scales"], s["viewmats"], s["Ks"], SIZE, SIZE)
         radii = compute_radii(proj, s["opacities"][None], SIZE, SIZE)
         # intersection counts do not depend on the depth order
-        _, offsets, _ = cpu_backend._bin_tiles(proj.means2d.float().numpy(), proj.conics.float().numpy(),
-                                               s["opacities"][None].float().numpy(), radii.numpy(), SIZE, SIZE)
+        _, offsets, _ = bin_tiles(proj.means2d.float().numpy(), proj.conics.float().numpy(),
+                                  s["opacities"][None].float().numpy(), radii.numpy(), SIZE, SIZE)
     return {"visible": int((radii > 0).all(-1).sum()), "tile_intersections": int(offsets[-1])}
 
 

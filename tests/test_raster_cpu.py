@@ -194,7 +194,7 @@ def test_numba_sh_colors_match_torch(sh_degree):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_depth_order_is_a_stable_sort_with_culled_last(dtype):
-    from twoxplat.render.backends.cpu.sort import _depth_order
+    from twoxplat.render.backends.cpu.sort import depth_order
 
     g = torch.Generator().manual_seed(30)
     depths = (torch.rand(3, 500, generator=g, dtype=torch.float64) * 6 - 1).to(dtype)
@@ -202,7 +202,7 @@ def test_depth_order_is_a_stable_sort_with_culled_last(dtype):
     depths[0, :3] = torch.tensor([0.0, -0.0, 0.0], dtype=dtype)
     visible = torch.rand(3, 500, generator=g) > 0.3
     expected = torch.sort(depths.masked_fill(~visible, float("inf")), dim=1, stable=True).indices
-    assert torch.equal(torch.from_numpy(_depth_order(depths.numpy(), visible.numpy())).long(), expected)
+    assert torch.equal(torch.from_numpy(depth_order(depths.numpy(), visible.numpy())).long(), expected)
 
 
 @pytest.mark.parametrize("radius_clip", [0.0, 1.5])
@@ -252,7 +252,7 @@ def test_first_compilation_is_announced_once(tmp_path, monkeypatch, capsys):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     console.set_quiet(False)
-    monkeypatch.setattr(cpu, "_compile_state", {"announced": False})
+    monkeypatch.setattr(cpu, "compile_state", {"announced": False})
     assert cpu.uncached_kernels(module.twice) == ["twice"]
     cpu.announce_compilation(module.twice)
     cpu.announce_compilation(module.twice)
@@ -262,6 +262,6 @@ def test_first_compilation_is_announced_once(tmp_path, monkeypatch, capsys):
     assert cpu.uncached_kernels(module.twice) == []  # compiled in this process (and cached on disk)
     spec.loader.exec_module(module)  # a fresh dispatcher, as in the next process: loads from the cache
     assert cpu.uncached_kernels(module.twice) == []
-    monkeypatch.setattr(cpu, "_compile_state", {"announced": False})
+    monkeypatch.setattr(cpu, "compile_state", {"announced": False})
     cpu.announce_compilation(module.twice)
     assert "compiling" not in capsys.readouterr().err

@@ -6,16 +6,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from twoxplat.render.backends.cpu.backward import _backward, _expected_depth_vjp
-from twoxplat.render.backends.cpu.bins import _bin_tiles, _schedule
-from twoxplat.render.backends.cpu.common import _CHUNKS
-from twoxplat.render.backends.cpu.forward import _expected_depth, _forward
+from twoxplat.render.backends.cpu.backward import rasterize_bwd, expected_depth_vjp
+from twoxplat.render.backends.cpu.bins import bin_tiles, schedule_tiles
+from twoxplat.render.backends.cpu.common import CHUNKS
+from twoxplat.render.backends.cpu.forward import expected_depth_inplace, rasterize_fwd
 from twoxplat.render.backends.cpu.jit import announce_compilation, numba
-from twoxplat.render.backends.cpu.lanes import _NL
-from twoxplat.render.backends.cpu.pack import _pack, _unpack_grads
-from twoxplat.render.backends.cpu.project import _project_bwd, _project_fwd
-from twoxplat.render.backends.cpu.sh import _sh_bwd, _sh_fwd
-from twoxplat.render.backends.cpu.sort import _depth_order
+from twoxplat.render.backends.cpu.lanes import NL
+from twoxplat.render.backends.cpu.pack import pack_records, unpack_grads
+from twoxplat.render.backends.cpu.project import project_bwd, project_fwd
+from twoxplat.render.backends.cpu.sh import sh_bwd, sh_fwd
+from twoxplat.render.backends.cpu.sort import depth_order
 from twoxplat.cameras import camera_centers
 from twoxplat.render.projection import Projected
 
@@ -45,9 +45,9 @@ class _Project(torch.autograd.Function):
         outputs = (torch.zeros(C, N, 2, **f), torch.zeros(C, N, 3, **f), torch.zeros(C, N, **f),
                    torch.zeros(C, N, 3, **f), torch.zeros(C, N, dtype=torch.bool), torch.zeros(C, N, 2, dtype=torch.int32))
         if N > 0:
-            announce_compilation(_project_fwd)
-            _project_fwd(*arrays, width, height, near, far, eps2d, _np(opacities), radius_clip,
-                         *(t.numpy() for t in outputs))
+            announce_compilation(project_fwd)
+            project_fwd(*arrays, width, height, near, far, eps2d, _np(opacities), radius_clip,
+                        *(t.numpy() for t in outputs))
         ctx.arrays = arrays
         ctx.consts = (width, height, eps2d)
         ctx.valid = outputs[4].numpy()
@@ -61,16 +61,16 @@ class _Project(torch.autograd.Function):
         width, height, eps2d = ctx.consts
         C, N = viewmats.shape[0], means.shape[0]
         grads = [torch.empty(N, k, dtype=dt) for k, dt in zip((3, 4, 3), ctx.dtypes)]
-        v_view = np.zeros((_CHUNKS, C, 3, 4))
-        v_K = np.zeros((_CHUNKS, C, 4))
+        v_view = np.zeros((CHUNKS, C, 3, 4))
+        v_K = np.zeros((CHUNKS, C, 4))
         zeros = np.zeros((C, N, 3))
         if N > 0:
-            announce_compilation(_project_bwd)
-            _project_bwd(means, quats, scales, viewmats, Ks, width, height, eps2d, ctx.valid,
-                         zeros[..., :2] if v_means2d is None else _np(v_means2d),
-                         zeros if v_conics is None else _np(v_conics),
-                         zeros[..., 0] if v_depths is None else _np(v_depths),
-                         *(g.numpy() for g in grads), v_view, v_K)
+            announce_compilation(project_bwd)
+            project_bwd(means, quats, scales, viewmats, Ks, width, height, eps2d, ctx.valid,
+                        zeros[..., :2] if v_means2d is None else _np(v_means2d),
+                        zeros if v_conics is None else _np(v_conics),
+                        zeros[..., 0] if v_depths is None else _np(v_depths),
+                        *(g.numpy() for g in grads), v_view, v_K)
         g_view = torch.zeros(C, 4, 4, dtype=torch.float64)
         g_view[:, :3, :] = torch.from_numpy(v_view.sum(0))
         vk = v_K.sum(0)
@@ -107,8 +107,8 @@ class _SHColors(torch.autograd.Function):
         C, N = campos.shape[0], means.shape[0]
         rgb = torch.empty(C, N, 3, dtype=coeffs.dtype)
         if N > 0 and C > 0:
-            announce_compilation(_sh_fwd)
-            _sh_fwd(*arrays, degree, rgb.numpy())
+            announce_compilation(sh_fwd)
+            sh_fwd(*arrays, degree, rgb.numpy())
         ctx.arrays = arrays
         ctx.degree = degree
         ctx.dtypes = (coeffs.dtype, means.dtype, campos.dtype)
@@ -120,10 +120,10 @@ class _SHColors(torch.autograd.Function):
         C, N = campos.shape[0], means.shape[0]
         v_coeffs = torch.zeros(coeffs.shape, dtype=ctx.dtypes[0])
         v_means = torch.empty(means.shape, dtype=ctx.dtypes[1])
-        v_campos = np.zeros((_CHUNKS, C, 3))
+        v_campos = np.zeros((CHUNKS, C, 3))
         if N > 0 and C > 0:
-            announce_compilation(_sh_bwd)
-            _sh_bwd(coeffs, means, campos, ctx.degree, _np(v_rgb), v_coeffs.numpy(), v_means.numpy(), v_campos)
+            announce_compilation(sh_bwd)
+            sh_bwd(coeffs, means, campos, ctx.degree, _np(v_rgb), v_coeffs.numpy(), v_means.numpy(), v_campos)
         return v_coeffs, v_means, torch.from_numpy(v_campos.sum(0)).to(ctx.dtypes[2]), None
 
 
@@ -145,27 +145,27 @@ class _Rasterize(torch.autograd.Function):
         D = features.shape[-1]
         radii_np = _np(radii.to(torch.int32))
         # Relabel every view's Gaussians by depth rank (culled ones last): tile lists then walk memory forwards.
-        announce_compilation(_depth_order, _pack, _bin_tiles, _schedule, _forward)
-        order = _depth_order(_np(depths), (radii_np[..., 0] > 0) & (radii_np[..., 1] > 0))
-        rec, radii_r = _pack(order, _np32(means2d), _np32(conics), _np32(opacities), radii_np, _np32(features))
-        bbox, offsets, ids = _bin_tiles(
+        announce_compilation(depth_order, pack_records, bin_tiles, schedule_tiles, rasterize_fwd)
+        order = depth_order(_np(depths), (radii_np[..., 0] > 0) & (radii_np[..., 1] > 0))
+        rec, radii_r = pack_records(order, _np32(means2d), _np32(conics), _np32(opacities), radii_np, _np32(features))
+        bbox, offsets, ids = bin_tiles(
             rec[:, 0:2].reshape(C, N, 2), rec[:, 2:5].reshape(C, N, 3), rec[:, 5].reshape(C, N), radii_r,
             width, height,
         )
         rec[:, 6:10] = bbox  # pixel indices: exact in float32
-        slot_offsets = _schedule(offsets, numba.get_num_threads())
+        slot_offsets = schedule_tiles(offsets, numba.get_num_threads())
 
         bg = _np32(backgrounds)
         colors = torch.empty(C, height, width, D)
         alphas = torch.empty(C, height, width, 1)
         t_final = np.empty((C, height, width), np.float32)
         last = np.empty((C, height, width), np.int32)
-        _forward(rec, D, offsets, ids, slot_offsets, width, height, bg, colors.numpy(), alphas.numpy(),
-                 t_final, last, _NL)
+        rasterize_fwd(rec, D, offsets, ids, slot_offsets, width, height, bg, colors.numpy(), alphas.numpy(),
+                      t_final, last, NL)
         raw = None
         if expected:
             raw = np.empty((C, height, width), np.float32)
-            _expected_depth(colors.numpy(), alphas.numpy(), raw)
+            expected_depth_inplace(colors.numpy(), alphas.numpy(), raw)
         ctx.kernel_inputs = (rec, offsets, ids, slot_offsets, t_final, last, bg, order, raw)
         ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, features.dtype, backgrounds.dtype)
         return colors.to(features.dtype), alphas.to(features.dtype)
@@ -181,12 +181,12 @@ class _Rasterize(torch.autograd.Function):
         v_bg = np.zeros((slots, C, D))
         v_colors, v_alphas = _np32(v_colors), _np32(v_alphas)
         if raw is not None:
-            v_colors, v_alphas = _expected_depth_vjp(v_colors, v_alphas, raw, t_final)
-        announce_compilation(_backward, _unpack_grads)
-        _backward(rec, D, offsets, ids, slot_offsets, width, height, t_final, last, bg, v_colors, v_alphas, grads,
-                  v_bg)
+            v_colors, v_alphas = expected_depth_vjp(v_colors, v_alphas, raw, t_final)
+        announce_compilation(rasterize_bwd, unpack_grads)
+        rasterize_bwd(rec, D, offsets, ids, slot_offsets, width, height, t_final, last, bg, v_colors, v_alphas, grads,
+                      v_bg)
         out = (torch.empty(C, N, 2), torch.empty(C, N, 3), torch.empty(C, N), torch.empty(C, N, D))
-        _unpack_grads(grads, order, *(t.numpy() for t in out))  # fixed slot order: deterministic
+        unpack_grads(grads, order, *(t.numpy() for t in out))  # fixed slot order: deterministic
         v_bg = torch.from_numpy(v_bg.sum(0))
         return (*(g.to(dt) for g, dt in zip((*out, v_bg), ctx.dtypes)), None, None, None, None, None)
 

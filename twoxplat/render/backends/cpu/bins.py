@@ -6,15 +6,17 @@ import math
 
 import numpy as np
 
-from twoxplat.render.backends.cpu.common import _CHUNKS, TILE, _chunk
+from twoxplat.render.backends.cpu.common import CHUNKS, TILE, chunk_range
 from twoxplat.render.backends.cpu.jit import njit, prange
 
 
 @njit(parallel=True, cache=True)
-def _bin_tiles(means2d, conics, opacities, radii, width, height):
-    """Footprint boxes ``[C·N, 4]`` (x0, x1, y0, y1; pixel indices, exclusive ends), tile offsets
-    ``[C·T + 1]`` and the flattened ids ``c·N + n`` of every (tile, Gaussian) intersection. The Gaussians of each
-    view must already be sorted front to back; every tile list keeps that order (a counting sort, chunk by chunk).
+def bin_tiles(means2d, conics, opacities, radii, width, height):
+    """Bins ``means2d [C, N, 2]``, ``conics [C, N, 3]``, ``opacities [C, N]`` and ``radii [C, N, 2]`` into the T
+    16×16 tiles of each view. Returns footprint boxes ``[C·N, 4]`` int32 (x0, x1, y0, y1; pixel indices,
+    exclusive ends), tile offsets ``[C·T + 1]`` int64 and the flattened ids ``c·N + n`` int32 of every (tile,
+    Gaussian) intersection. The Gaussians of each view must already be sorted front to back; every tile list keeps
+    that order (a counting sort, chunk by chunk).
 
     The box is the exact extent of ``{σ ≤ ln(255·o)}`` (where α ≥ 1/255), ``√(2·ln(255·o)·Σ_ii)`` plus a rounding
     margin, clipped to gsplat's integer radius: up to a pixel tighter per side than the radius alone."""
@@ -22,9 +24,9 @@ def _bin_tiles(means2d, conics, opacities, radii, width, height):
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = tiles_x * ((height + TILE - 1) // TILE)
     bbox = np.zeros((C * N, 4), np.int32)
-    counts = np.zeros((_CHUNKS, C * n_tiles), np.int64)
-    for ch in prange(_CHUNKS):
-        g0, g1 = _chunk(ch, C * N)
+    counts = np.zeros((CHUNKS, C * n_tiles), np.int64)
+    for ch in prange(CHUNKS):
+        g0, g1 = chunk_range(ch, C * N)
         for g in range(g0, g1):
             c, n = g // N, g % N
             rx = radii[c, n, 0]
@@ -57,14 +59,14 @@ def _bin_tiles(means2d, conics, opacities, radii, width, height):
     offsets = np.zeros(C * n_tiles + 1, np.int64)
     for t in range(C * n_tiles):  # each chunk's first slot in each tile list: its own cursor
         run = offsets[t]
-        for ch in range(_CHUNKS):
+        for ch in range(CHUNKS):
             n = counts[ch, t]
             counts[ch, t] = run
             run += n
         offsets[t + 1] = run
     ids = np.empty(offsets[-1], np.int32)
-    for ch in prange(_CHUNKS):
-        g0, g1 = _chunk(ch, C * N)
+    for ch in prange(CHUNKS):
+        g0, g1 = chunk_range(ch, C * N)
         for g in range(g0, g1):
             x0, x1, y0, y1 = bbox[g, 0], bbox[g, 1], bbox[g, 2], bbox[g, 3]
             if x0 >= x1:
@@ -78,10 +80,11 @@ def _bin_tiles(means2d, conics, opacities, radii, width, height):
 
 
 @njit(cache=True)
-def _schedule(offsets, n_slots):
-    """First tile ``[n_slots + 1]`` of each of ``n_slots`` contiguous bands of tiles (raster order, views one after
-    another) of about equal cost: intersections plus one per tile for writing its pixels. Contiguous bands keep
-    neighbouring tiles, which share Gaussians, on the same core's cache."""
+def schedule_tiles(offsets, n_slots):
+    """First tile ``[n_slots + 1]`` of each of ``n_slots`` contiguous bands of the tiles of :func:`bin_tiles`'s
+    ``offsets [C·T + 1]`` (raster order, views one after another) of about equal cost: intersections plus one per
+    tile for writing its pixels. Contiguous bands keep neighbouring tiles, which share Gaussians, on the same
+    core's cache."""
     cost = offsets[1:] - offsets[:-1] + 1
     cum = np.cumsum(cost)
     total = cum[-1] if cum.shape[0] > 0 else 0

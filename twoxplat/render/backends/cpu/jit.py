@@ -16,7 +16,7 @@ from pathlib import Path
 
 from twoxplat.cache import cache_dir
 
-__all__ = ["njit", "prange", "numba", "kernel_cache_dir", "uncached_kernels", "announce_compilation"]
+__all__ = ["njit", "prange", "numba", "kernel_cache_dir", "uncached_kernels", "announce_compilation", "compile_state"]
 
 
 def _wide_vector_features() -> str | None:
@@ -53,7 +53,8 @@ if numba.config.CPU_FEATURES is None and os.environ.get("NUMBA_CPU_FEATURES"):
 # ------------------------------------------------------------------------------------ first-run compile
 #: Measured cold compile of every kernel on a 2-core machine (seconds); said, not enforced.
 _COLD_COMPILE_S = 60
-_compile_state = {"announced": False}
+#: Whether this process gave the compile notice (a test resets it).
+compile_state = {"announced": False}
 
 
 def kernel_cache_dir() -> Path:
@@ -77,9 +78,9 @@ def announce_compilation(*kernels) -> None:
     """Say once per process that the CPU kernels are being compiled when the ``kernels`` about to run are not
     cached yet (the first run after installing takes about a minute more; later runs load them from
     :func:`kernel_cache_dir`)."""
-    if _compile_state["announced"] or not uncached_kernels(*kernels):
+    if compile_state["announced"] or not uncached_kernels(*kernels):
         return
-    _compile_state["announced"] = True
+    compile_state["announced"] = True
     from twoxplat import console
 
     console.log(f"compiling CPU kernels, once: ~{_COLD_COMPILE_S} s (cached in {kernel_cache_dir()})")

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from twoxplat.render.backends.cpu.common import _FASTMATH, _F32, _HALF, _ONE, _ZERO, TILE
+from twoxplat.render.backends.cpu.common import FASTMATH, F32, HALF, ONE, ZERO, TILE
 from twoxplat.render.backends.cpu.jit import njit
 
 # ----------------------------------------------------------------------------------------------- kernels
@@ -19,23 +19,23 @@ from twoxplat.render.backends.cpu.jit import njit
 # LLVM unrolls it fully and, unable to rule out that the weights and the accumulators (one buffer, offsets known
 # only at run time) overlap, leaves it scalar; with a run-time count the loop vectoriser adds one overlap check and
 # emits vector code (the kernel runs about 30 % faster, with identical results; the backward pass gains nothing).
-_LOG2E = _F32(1.4426950408889634)
-_LN2_HI = _F32(0.693359375)
-_LN2_LO = _F32(-2.12194440e-4)
-_EXP_ARG_MAX = _F32(30.0)
-_INV_FACT = tuple(_F32(1.0 / math.factorial(k)) for k in range(8))
-_BLOCK = 4
-_LANE_X = (np.arange(TILE) % _BLOCK).astype(np.float32)  # pixel offsets of the 16 lanes inside a block
-_LANE_Y = (np.arange(TILE) // _BLOCK).astype(np.float32)
-_NL = np.uint64(TILE)  # unsigned lane/offset arithmetic: no negative-index wraparound, so accesses stay contiguous
-_NP = np.uint64(TILE * TILE)
+_LOG2E = F32(1.4426950408889634)
+_LN2_HI = F32(0.693359375)
+_LN2_LO = F32(-2.12194440e-4)
+_EXP_ARG_MAX = F32(30.0)
+_INV_FACT = tuple(F32(1.0 / math.factorial(k)) for k in range(8))
+BLOCK = 4
+LANE_X = (np.arange(TILE) % BLOCK).astype(np.float32)  # pixel offsets of the 16 lanes inside a block
+LANE_Y = (np.arange(TILE) // BLOCK).astype(np.float32)
+NL = np.uint64(TILE)  # unsigned lane/offset arithmetic: no negative-index wraparound, so accesses stay contiguous
+NPIX = np.uint64(TILE * TILE)
 
 
-@njit(inline="always", fastmath=_FASTMATH)
-def _exp_neg(s):
+@njit(inline="always", fastmath=FASTMATH)
+def exp_neg(s):
     """float32 ``exp(-s)`` for ``s >= 0`` (arguments are clamped to [0, 30]), relative error below 1e-7."""
-    s = min(max(s, _ZERO), _EXP_ARG_MAX)
-    n = np.floor(s * _LOG2E + _HALF)
+    s = min(max(s, ZERO), _EXP_ARG_MAX)
+    n = np.floor(s * _LOG2E + HALF)
     x = n * _LN2_HI - s + n * _LN2_LO  # -s = -n·ln2 + x, |x| ≤ ln2/2
     p = _INV_FACT[7]
     p = p * x + _INV_FACT[6]
@@ -46,24 +46,26 @@ def _exp_neg(s):
     p = p * x + _INV_FACT[1]
     p = p * x + _INV_FACT[0]
     k = np.int32(n)  # 0 ≤ k ≤ 44: 2^-k from its bits, exact and branch-free
-    p *= _F32(0.5) if k & 1 else _ONE
-    p *= _F32(0.25) if k & 2 else _ONE
-    p *= _F32(2.0**-4) if k & 4 else _ONE
-    p *= _F32(2.0**-8) if k & 8 else _ONE
-    p *= _F32(2.0**-16) if k & 16 else _ONE
-    p *= _F32(2.0**-32) if k & 32 else _ONE
+    p *= F32(0.5) if k & 1 else ONE
+    p *= F32(0.25) if k & 2 else ONE
+    p *= F32(2.0**-4) if k & 4 else ONE
+    p *= F32(2.0**-8) if k & 8 else ONE
+    p *= F32(2.0**-16) if k & 16 else ONE
+    p *= F32(2.0**-32) if k & 32 else ONE
     return p
 
 
 
 @njit(inline="always")
-def _lane_index(row, col):
+def lane_index(row, col):
     """Block-major index of tile-local pixel (row, col) in the per-pixel tile buffers."""
-    return ((row // _BLOCK) * (TILE // _BLOCK) + col // _BLOCK) * TILE + (row % _BLOCK) * _BLOCK + col % _BLOCK
+    return ((row // BLOCK) * (TILE // BLOCK) + col // BLOCK) * TILE + (row % BLOCK) * BLOCK + col % BLOCK
 
 
-@njit(inline="always", fastmath=_FASTMATH)
-def _tile_box(item, tiles_x, n_tiles, width, height):
+@njit(inline="always", fastmath=FASTMATH)
+def tile_box(item, tiles_x, n_tiles, width, height):
+    """View and pixel box ``(cam, x0, y0, x1, y1)`` (exclusive ends, clipped to the image) of tile ``item`` of the
+    ``n_tiles`` per view (``tiles_x`` per row)."""
     cam = item // n_tiles
     tile = item % n_tiles
     px0 = (tile % tiles_x) * TILE

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from twoxplat.render.backends.cpu.common import _CHUNKS, _FASTMATH, _chunk
+from twoxplat.render.backends.cpu.common import CHUNKS, FASTMATH, chunk_range
 from twoxplat.render.backends.cpu.jit import njit, prange
 from twoxplat.render.projection import ALPHA_THRESHOLD, MAX_EXTEND
 
@@ -32,18 +32,21 @@ def _rotation(quats, n, R):
     return qw, qx, qy, qz, inv
 
 
-@njit(parallel=True, fastmath=_FASTMATH, cache=True)
-def _project_fwd(means, quats, scales, viewmats, Ks, width, height, near, far, eps2d, opacities, radius_clip,
-                 means2d, conics, depths, cov2d, valid, radii):
-    """float64 maths; outputs may be float32. ``radii`` ``[C, N, 2]`` as
-    :func:`twoxplat.render.projection.compute_radii` computes them from ``opacities`` ``[C, N]`` (0 = culled)."""
+@njit(parallel=True, fastmath=FASTMATH, cache=True)
+def project_fwd(means, quats, scales, viewmats, Ks, width, height, near, far, eps2d, opacities, radius_clip,
+                means2d, conics, depths, cov2d, valid, radii):
+    """Projects ``means [N, 3]``, ``quats [N, 4]`` (wxyz) and ``scales [N, 3]`` into the views ``viewmats
+    [C, 4, 4]`` (world-to-camera) and ``Ks [C, 3, 3]`` (both float64) in float64 maths. Writes ``means2d [C, N, 2]``,
+    ``conics [C, N, 3]``, ``depths [C, N]``, ``cov2d [C, N, 3]``, ``valid [C, N]`` (as
+    :class:`~twoxplat.render.projection.Projected`; outputs may be float32) and ``radii [C, N, 2]`` int32 as
+    :func:`twoxplat.render.projection.compute_radii` computes them from ``opacities [C, N]`` (0 = culled)."""
     C = viewmats.shape[0]
     N = means.shape[0]
-    for ch in prange(_CHUNKS):
+    for ch in prange(CHUNKS):
         R = np.empty((3, 3))
         M = np.empty((3, 3))
         Mc = np.empty((3, 3))
-        n0, n1 = _chunk(ch, N)
+        n0, n1 = chunk_range(ch, N)
         for n in range(n0, n1):
             _rotation(quats, n, R)
             for i in range(3):
@@ -104,20 +107,22 @@ def _project_fwd(means, quats, scales, viewmats, Ks, width, height, near, far, e
                     radii[c, n, 1] = np.int32(ry)
 
 
-@njit(parallel=True, fastmath=_FASTMATH, cache=True)
-def _project_bwd(means, quats, scales, viewmats, Ks, width, height, eps2d, valid, v_means2d, v_conics, v_depths,
-                 v_means, v_quats, v_scales, v_view_parts, v_K_parts):
-    """Backward of :func:`_project_fwd`. Per-Gaussian gradients are written directly; per-view gradients
-    (``v_view_parts [chunks, C, 3, 4]``, ``v_K_parts [chunks, C, 4]`` = fx, fy, cx, cy) per fixed chunk."""
+@njit(parallel=True, fastmath=FASTMATH, cache=True)
+def project_bwd(means, quats, scales, viewmats, Ks, width, height, eps2d, valid, v_means2d, v_conics, v_depths,
+                v_means, v_quats, v_scales, v_view_parts, v_K_parts):
+    """Backward of :func:`project_fwd` given ``v_means2d [C, N, 2]``, ``v_conics [C, N, 3]`` and ``v_depths [C, N]``.
+    Per-Gaussian gradients ``v_means [N, 3]``, ``v_quats [N, 4]``, ``v_scales [N, 3]`` are written directly;
+    per-view gradients (``v_view_parts [chunks, C, 3, 4]``, the top rows of viewmats; ``v_K_parts [chunks, C, 4]``
+    = fx, fy, cx, cy) are added per fixed chunk (float64)."""
     C = viewmats.shape[0]
     N = means.shape[0]
-    for ch in prange(_CHUNKS):
+    for ch in prange(CHUNKS):
         R = np.empty((3, 3))
         M = np.empty((3, 3))
         Mc = np.empty((3, 3))
         v_Mc = np.empty((3, 3))
         v_M = np.empty((3, 3))
-        n0, n1 = _chunk(ch, N)
+        n0, n1 = chunk_range(ch, N)
         for n in range(n0, n1):
             qw, qx, qy, qz, inv = _rotation(quats, n, R)
             for i in range(3):

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from twoxplat.render.backends.cpu.common import _CHUNKS, _chunk
+from twoxplat.render.backends.cpu.common import CHUNKS, chunk_range
 from twoxplat.render.backends.cpu.jit import njit, prange
 from twoxplat.sh import C0 as _SH_C0
 from twoxplat.sh import C1 as _SH_C1
@@ -80,12 +80,12 @@ def _unit_dir(means, campos, n, c):
 
 
 @njit(parallel=True, cache=True)
-def _sh_fwd(coeffs, means, campos, degree, rgb):
+def sh_fwd(coeffs, means, campos, degree, rgb):
     """``rgb[c, n] = max(Σ_k coeffs[n, k]·Y_k(normalize(means[n] − campos[c])) + 0.5, 0)`` ``[C, N, 3]``."""
     C, N, K = campos.shape[0], means.shape[0], (degree + 1) ** 2
-    for ch in prange(_CHUNKS):
+    for ch in prange(CHUNKS):
         basis = np.empty(16)
-        n0, n1 = _chunk(ch, N)
+        n0, n1 = chunk_range(ch, N)
         for n in range(n0, n1):
             for c in range(C):
                 x, y, z, _ = _unit_dir(means, campos, n, c)
@@ -98,16 +98,16 @@ def _sh_fwd(coeffs, means, campos, degree, rgb):
 
 
 @njit(parallel=True, cache=True)
-def _sh_bwd(coeffs, means, campos, degree, v_rgb, v_coeffs, v_means, v_campos_parts):
-    """Backward of :func:`_sh_fwd`: writes ``v_coeffs [N, K, 3]`` (first (degree+1)² rows; the others are left
+def sh_bwd(coeffs, means, campos, degree, v_rgb, v_coeffs, v_means, v_campos_parts):
+    """Backward of :func:`sh_fwd`: writes ``v_coeffs [N, K, 3]`` (first (degree+1)² rows; the others are left
     alone), ``v_means [N, 3]`` and per fixed chunk ``v_campos_parts [chunks, C, 3]``. A clamped colour
     (``rgb == 0``) passes no gradient, like torch's ``clamp_min``, which passes it where the sum is ≥ 0."""
     C, N, K = campos.shape[0], means.shape[0], (degree + 1) ** 2
-    for ch in prange(_CHUNKS):
+    for ch in prange(CHUNKS):
         basis = np.empty(16)
         vb = np.empty(16)
         vc = np.empty((16, 3))  # float64 sums over the views of one Gaussian
-        n0, n1 = _chunk(ch, N)
+        n0, n1 = chunk_range(ch, N)
         for n in range(n0, n1):
             vc[:K] = 0.0
             vmx = vmy = vmz = 0.0

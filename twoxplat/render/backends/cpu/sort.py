@@ -11,10 +11,11 @@ _SIGN = np.uint64(1 << 63)
 
 
 @njit(parallel=True, cache=True)
-def _depth_order(depths, visible):
-    """Per view, the stable front-to-back order ``[C, N]`` int32 of the visible Gaussians followed by the culled
-    ones (in index order): ``torch.sort(depths.masked_fill(~visible, inf), stable=True)``, as an LSD radix sort
-    of the float64 bit patterns (11-bit digits; passes whose digit is the same for all keys are skipped)."""
+def depth_order(depths, visible):
+    """Per view, the stable front-to-back order ``[C, N]`` int32 of the Gaussians with ``visible [C, N]`` by
+    ``depths [C, N]``, followed by the culled ones (in index order):
+    ``torch.sort(depths.masked_fill(~visible, inf), stable=True)``, as an LSD radix sort of the float64 bit patterns
+    (11-bit digits; passes whose digit is the same for all keys are skipped)."""
     C, N = depths.shape
     order = np.empty((C, N), np.int32)
     n_bins = 1 << _DIGIT_BITS
