@@ -10,7 +10,7 @@ import torch
 
 from twoxplat.render import rasterization
 from twoxplat.render.projection import compute_radii, project_gaussians
-from twoxplat.render.reference import reference_projection, reference_rasterize
+from twoxplat.render.backends.reference import reference_projection, reference_rasterize
 
 D64 = torch.float64
 

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import inspect
+
 import torch
 
 from twoxplat.cameras import Cameras
 from twoxplat.gaussians import Gaussians
 from twoxplat.render import rasterization, render_gaussians, view_dependent_opacity
-from twoxplat.render.gsplat_backend import gsplat_available
+from twoxplat.render.backends import REGISTRY, get_backend
+from twoxplat.render.backends.base import Backend
 from twoxplat.sh import eval_sh
 
 
@@ -92,7 +95,18 @@ def test_auto_backend_on_cpu_tensors_uses_cpu_and_gsplat_is_import_safe():
     gs, cams = make_gaussians(), make_cameras(((16, 16),))
     _, _, meta = direct(gs, cams, [0], torch.sigmoid(gs.opacity_logits))
     assert meta["backend"] == "cpu"
-    assert gsplat_available(torch.device("cpu")) is False
+    assert get_backend("gsplat").unavailable(torch.device("cpu"), True) == "it needs CUDA tensors, not cpu"
     _, _, meta = rasterization(gs.means, gs.quats, gs.log_scales.exp(), torch.sigmoid(gs.opacity_logits), gs.sh,
                                cams.w2c.float(), cams.K.float(), 16, 16, sh_degree=1, backend="auto")
     assert meta["backend"] == "cpu"
+
+
+def test_every_registered_backend_takes_the_interface_parameters():
+    """Each backend's project, sh_colors, rasterize and unavailable take the parameters of the Backend protocol,
+    in its order (rasterization calls them positionally)."""
+    for name in REGISTRY:
+        backend = get_backend(name)
+        for method in ("unavailable", "project", "sh_colors", "rasterize"):
+            want = list(inspect.signature(getattr(Backend, method)).parameters)[1:]  # without self
+            got = list(inspect.signature(getattr(backend, method)).parameters)
+            assert got[:len(want)] == want, (name, method, got)

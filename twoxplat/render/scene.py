@@ -9,6 +9,7 @@ from torch import Tensor
 
 from twoxplat.cameras import Cameras, camera_centers
 from twoxplat.gaussians import Gaussians
+from twoxplat.render.api import rasterization
 from twoxplat.sh import eval_sh
 
 
@@ -37,15 +38,22 @@ def render_gaussians(
     """Render every camera of ``cameras`` (activations applied here: exp scales, sigmoid opacity, unit quats).
 
     With ``gaussians.opacity_sh`` set, the opacity is view dependent (:func:`view_dependent_opacity`, one value per
-    camera). Cameras are rendered in groups of equal image size.
+    camera). Cameras are rendered in groups of equal image size with :func:`~twoxplat.render.api.rasterization`.
 
+    Args:
+        gaussians: ``N`` Gaussians before activation (means ``[N, 3]``, quats ``[N, 4]`` wxyz, log_scales
+            ``[N, 3]``, opacity_logits ``[N]``, optional opacity_sh ``[N, M]``, sh ``[N, K, 3]``), in the cameras'
+            world frame.
+        cameras: ``C`` pinhole cameras: w2c ``[C, 4, 4]`` world-to-camera with OpenCV axes, K ``[C, 3, 3]`` in
+            pixels, width / height ``[C]`` (cast to the Gaussians' dtype and device here).
+        background: RGB behind the Gaussians (one for every camera), or None (black).
+        render_mode, backend, near_plane, far_plane: as in :func:`~twoxplat.render.api.rasterization`.
+        device: where to render (default: the Gaussians' device).
     Returns:
         ``{"rgb": [C, H, W, 3], "alpha": [C, H, W, 1], "depth": [C, H, W, 1]}`` in camera order; "rgb" only for
         modes with RGB, "depth" only for modes with D/ED (camera z; expected depth for ED). When the cameras
         have different sizes each entry is instead a list of ``[H_i, W_i, ·]`` tensors.
     """
-    from twoxplat.render import rasterization
-
     if len(cameras) == 0:
         raise ValueError("render_gaussians: no cameras to render")
     device = torch.device(device) if device is not None else gaussians.means.device

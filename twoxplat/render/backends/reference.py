@@ -1,10 +1,13 @@
-"""Dense pure-PyTorch rasteriser: the test oracle (slow; never used by the pipeline).
+"""Dense pure-PyTorch rasteriser: the test oracle (slow; never chosen by ``backend="auto"``).
 
-It is written independently of :mod:`twoxplat.render.projection` and :mod:`twoxplat.render.backends.cpu`: the covariance is
-built with matrix products (``R·S·Sᵀ·Rᵀ``, ``W·Σ·Wᵀ``, ``J·Σ_c·Jᵀ``) and compositing evaluates **every** pixel of a
-block against every Gaussian whose footprint touches the block, with transmittance from a cumulative product.
-Same semantics as gsplat 1.5 "classic" (see :func:`twoxplat.render.rasterization`). Works in float64 for finite
-differences. With gradients enabled each block is checkpointed, so memory stays bounded at benchmark sizes.
+Its projection and compositing are written independently of :mod:`twoxplat.render.projection` and
+:mod:`twoxplat.render.backends.cpu`: the covariance is built with matrix products (``R·S·Sᵀ·Rᵀ``, ``W·Σ·Wᵀ``,
+``J·Σ_c·Jᵀ``) and compositing evaluates **every** pixel of a block against every Gaussian whose footprint touches
+the block, with transmittance from a cumulative product (SH colours are the torch ones of
+:func:`twoxplat.render.projection.sh_colors`). Same semantics as gsplat 1.5 "classic" (see
+:func:`twoxplat.render.rasterization`); tensor conventions as in :mod:`twoxplat.render.backends.base`. Works in
+float64 for finite differences. With gradients enabled each block is checkpointed, so memory stays bounded at
+benchmark sizes.
 """
 
 from __future__ import annotations
@@ -13,7 +16,8 @@ import torch
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
-from twoxplat.render.projection import ALPHA_THRESHOLD, MAX_ALPHA, MAX_EXTEND, TRANSMITTANCE_EPS
+from twoxplat.render.backends.base import divide_expected_depth
+from twoxplat.render.projection import ALPHA_THRESHOLD, MAX_ALPHA, MAX_EXTEND, TRANSMITTANCE_EPS, sh_colors
 
 
 def _rotmat(quats: Tensor) -> Tensor:
@@ -34,8 +38,9 @@ def reference_projection(
     width: int, height: int, near_plane: float = 0.01, far_plane: float = 1e10, eps2d: float = 0.3,
     radius_clip: float = 0.0,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Matrix-form projection. Returns ``means2d [C,N,2]``, ``conics [C,N,3]``, ``depths [C,N]``,
-    ``radii [C,N,2]`` int32 (0 = culled). ``opacities`` ``[N]`` or ``[C, N]``."""
+    """Matrix-form projection, :meth:`~twoxplat.render.backends.base.Backend.project` (``opacities`` may also be
+    ``[N]``). Returns ``means2d [C, N, 2]``, ``conics [C, N, 3]``, ``depths [C, N]``, ``radii [C, N, 2]`` int32
+    (0 = culled)."""
     C = viewmats.shape[0]
     R = _rotmat(quats)
     S = torch.diag_embed(scales)
@@ -93,9 +98,12 @@ def _composite_block(pix: Tensor, means2d: Tensor, conics: Tensor, opac: Tensor,
 
 def reference_rasterize(
     means2d: Tensor, conics: Tensor, opacities: Tensor, features: Tensor, radii: Tensor, depths: Tensor,
-    width: int, height: int, backgrounds: Tensor | None = None, block: int = 16,
+    width: int, height: int, backgrounds: Tensor | None = None, expected_depth: bool = False, block: int = 16,
 ) -> tuple[Tensor, Tensor]:
-    """Dense compositing, block by block. Arguments as :func:`twoxplat.render.backends.cpu.rasterize_to_pixels`.
+    """Dense compositing, block by block: :meth:`~twoxplat.render.backends.base.Backend.rasterize`
+    (``means2d [C, N, 2]``, ``conics [C, N, 3]``, ``opacities [C, N]`` or ``[N]``, ``features [C, N, D]``,
+    ``radii [C, N, 2]``, ``depths [C, N]``, ``backgrounds [C, D]`` or None; returns ``colors [C, H, W, D]`` and
+    ``alphas [C, H, W, 1]``).
 
     Each ``block × block`` pixel block is composited with all Gaussians whose ``mean ± radius`` box touches it
     (every contributing Gaussian does), in stable depth order. ``block >= max(width, height)`` is fully dense.
@@ -140,4 +148,20 @@ def reference_rasterize(
     t_final = torch.stack(t_rows)
     if backgrounds is not None:
         acc = acc + t_final[..., None] * backgrounds[:, None, None, :]
-    return acc, (1.0 - t_final)[..., None]
+    alphas = (1.0 - t_final)[..., None]
+    return (divide_expected_depth(acc, alphas) if expected_depth else acc), alphas
+
+
+class ReferenceBackend:
+    """:class:`~twoxplat.render.backends.base.Backend` of the oracle: any device, any floating dtype."""
+
+    project = staticmethod(reference_projection)
+    sh_colors = staticmethod(sh_colors)
+    rasterize = staticmethod(reference_rasterize)
+
+    def unavailable(self, device: torch.device, warn_on_failure: bool) -> str | None:
+        return None
+
+
+BACKEND = ReferenceBackend()
+
