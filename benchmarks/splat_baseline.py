@@ -13,7 +13,7 @@ screen-space gradient exceeds 2e-4 (NDC units, as 3DGS) are cloned (small) or sp
 scene extent), and Gaussians below opacity 0.005 are pruned.
 
 Both methods' budgets are wall seconds of optimisation (for the classical expert a cap on its fixed schedule of
-:data:`~twoxplat.experts.refinement.optimise.CLASSICAL_STEPS` steps, so a budget longer than the schedule leaves it finished early); the
+:data:`~twoxplat.experts.refinement.optimize.CLASSICAL_STEPS` steps, so a budget longer than the schedule leaves it finished early); the
 classical expert's MVS and initialisation come on top and are listed separately (``pre_s``).
 
     python benchmarks/splat_baseline.py                        # budget 60 s on ../shared/data/fern
@@ -44,7 +44,7 @@ from twoxplat.experts.appearance.classical import ClassicalConfig, classical_gau
 from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.io.colmap import read_model
 from twoxplat.io.images import load_views
-from twoxplat.experts.refinement.optimise import CLASSICAL, box_ssim, camera_extent
+from twoxplat.experts.refinement.optimize import CLASSICAL, box_ssim, camera_extent
 from twoxplat.pipeline.splat import heldout_psnr, working_size
 from twoxplat.render import rasterization
 
@@ -181,7 +181,7 @@ def _densify(params: dict[str, torch.Tensor], state: dict[str, dict], grad: torc
 
 
 def classical_run(images, cameras, points, budget_s: float, seed: int) -> tuple[Gaussians, dict]:
-    config = ClassicalConfig(optimiser=replace(CLASSICAL, budget_s=budget_s, background=BACKGROUND))
+    config = ClassicalConfig(optimizer=replace(CLASSICAL, budget_s=budget_s, background=BACKGROUND))
     start = time.perf_counter()
     g, stats = classical_gaussians(images, cameras, torch.from_numpy(points), config,
                                    torch.Generator().manual_seed(seed))

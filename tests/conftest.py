@@ -46,6 +46,19 @@ def shared_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def close():
+    """``close(actual, expected)``: the pure-function tolerance of conformance/README.md §6,
+    ``|a - b| <= 1e-5 + 1e-5 |b|``, with equal shapes."""
+    import torch
+
+    def check(a, b, rtol=1e-5, atol=1e-5):
+        assert a.shape == b.shape, (a.shape, b.shape)
+        assert torch.all((a - b).abs() <= atol + rtol * b.abs()), (a - b).abs().max()
+
+    return check
+
+
+@pytest.fixture(scope="session")
 def conformance_dir() -> Path:
     return _require(SHARED / "conformance")
 

@@ -20,7 +20,7 @@ def random_c2w(n: int, seed: int = 0) -> torch.Tensor:
     return T
 
 
-def test_invert_se3_is_the_matrix_inverse_and_centres_match():
+def test_invert_se3_is_the_matrix_inverse_and_centers_match():
     T = random_c2w(6)
     assert torch.allclose(cam.invert_se3(T), torch.linalg.inv(T), atol=1e-12)
     assert torch.allclose(cam.invert_se3(T[:, :3, :]), torch.linalg.inv(T), atol=1e-12)
@@ -61,7 +61,7 @@ def test_intrinsics_helpers():
                                            dtype=torch.float64))
 
 
-def test_pixel_rays_hit_the_projected_pixel_centres():
+def test_pixel_rays_hit_the_projected_pixel_centers():
     c2w = random_c2w(2, seed=3)
     K = cam.intrinsics_matrix(torch.tensor([[40.0, 42.0, 16.5, 11.0], [30.0, 30.0, 15.0, 12.0]], dtype=torch.float64))
     o, d = cam.pixel_rays(c2w, K, 24, 32)

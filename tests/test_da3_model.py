@@ -124,7 +124,7 @@ def test_run_da3_and_normalize():
     assert only_inputs["target_c2w"] is None and only_inputs["target_fxfycxcy"] is None
 
 
-def test_api_extrinsics_normalisation():
+def test_api_extrinsics_normalization():
     c2w = torch.eye(4).repeat(1, 4, 1, 1)
     c2w[0, :, :3, 3] = torch.tensor([[1.0, 1, 1], [3, 1, 1], [1, 5, 1], [1, 1, 9]])
     out = normalize_extrinsics_like_api(invert_se3(c2w))

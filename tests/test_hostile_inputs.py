@@ -476,7 +476,7 @@ def test_an_output_that_is_or_contains_an_input_is_refused_before_work(world, tm
 
 
 # ====================================================================== §3 no silent wrong result from bad inputs
-def test_quaternions_scaled_by_2_are_normalised_with_a_warning_and_render_correctly(world, tmp_path, cli):
+def test_quaternions_scaled_by_2_are_normalized_with_a_warning_and_render_correctly(world, tmp_path, cli):
     scene = copy_scene(world, tmp_path / "s")
     edit_model(scene / "sparse" / "0", scale_quaternions(2.0))
     good = cli(*_render_args(world, tmp_path / "good"), record=False)

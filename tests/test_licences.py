@@ -303,7 +303,7 @@ def test_allow_list_entries_are_complete():
         ("Copyright (c) 2001-2002 Enthought, Inc. 2003, SciPy Developers.", UNKNOWN), ("", UNKNOWN),
     ],
 )  # fmt: skip
-def test_licence_spellings_are_normalised(text, category):
+def test_licence_spellings_are_normalized(text, category):
     assert text_category(text) == category
 
 

@@ -29,7 +29,7 @@ def test_psnr_matches_the_mse_formula_and_clamps():
     assert batch.shape == (2,)
 
 
-def test_gaussian_window_is_the_normalised_sigma_1_5_kernel():
+def test_gaussian_window_is_the_normalized_sigma_1_5_kernel():
     w = gaussian_window()
     assert w.shape == (11,) and float(w.sum()) == pytest.approx(1.0)
     x = torch.arange(11, dtype=torch.float64) - 5

@@ -57,8 +57,8 @@ def test_world_gaussians_one_per_pixel_on_the_input_rays(tiny):
     world_scale = 1.0 / float(normalize_scene(c2w)[2].scale)  # normalised -> world length factor
     assert g.log_scales.max() <= MVP_TINY.gaussians.scale_max + math.log(world_scale) + 1e-4
     # Every Gaussian lies on the world ray of its pixel, in front of its camera: (v, row, col) order.
-    centres = c2w[:, :3, 3].float().repeat_interleave(H * W, dim=0)
-    offsets = g.means - centres
+    centers = c2w[:, :3, 3].float().repeat_interleave(H * W, dim=0)
+    offsets = g.means - centers
     w2c = invert_se3(c2w).float().repeat_interleave(H * W, dim=0)
     cam = (w2c[:, :3, :3] @ offsets[:, :, None])[:, :, 0]
     assert (cam[:, 2] > 0).all()

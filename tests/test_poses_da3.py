@@ -189,8 +189,8 @@ def test_full_checkpoint_end_to_end(full_checkpoint, noise_images, tmp_path):
         fx, fy, cx, cy = cam.params
         assert fx > 0 and fy > 0 and (cx, cy) == pytest.approx((w / 2, h / 2), abs=1e-9)  # no crop upstream
     np.testing.assert_allclose(images[names[0]].cam_from_world().matrix(), np.eye(4)[:3], atol=1e-9)
-    centres = np.stack([images[n].projection_center() for n in names])
-    assert np.linalg.norm(centres, axis=-1).max() == pytest.approx(1.0, abs=1e-9)
+    centers = np.stack([images[n].projection_center() for n in names])
+    assert np.linalg.norm(centers, axis=-1).max() == pytest.approx(1.0, abs=1e-9)
 
     backend = _sidecar(workspace)["backend"]
     assert backend["preset"] == "da3-tiny-full" and backend["checkpoint_kind"] == "upstream DA3 file"

@@ -52,9 +52,9 @@ def test_render_writes_every_camera_with_depth_and_alpha(tmp_path):
         img = np.asarray(Image.open(out / name))
         assert img.shape == (48, 64, 3)
         # Each Gaussian shows its own colour where it projects; the background stays white.
-        for mean, colour in zip(g.means, np.eye(3) * 255):
+        for mean, color in zip(g.means, np.eye(3) * 255):
             u, v = _project(cams, i, mean)
-            assert np.abs(img[v, u].astype(float) - colour).max() < 60, (name, u, v, img[v, u])
+            assert np.abs(img[v, u].astype(float) - color).max() < 60, (name, u, v, img[v, u])
         assert (img[0, 0] == 255).all()
         alpha = np.asarray(Image.open(out / "alpha" / name))
         assert alpha.shape == (48, 64) and alpha[0, 0] == 0 and alpha.max() > 200

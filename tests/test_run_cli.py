@@ -27,7 +27,7 @@ def example(tmp_path_factory):
     return out
 
 
-def _mean_colour_psnr(example, held_out: list[str]) -> float:
+def _mean_color_psnr(example, held_out: list[str]) -> float:
     names = sorted(p.name for p in (example / "images").iterdir())
     images = {n: load_image(example / "images" / n) for n in names}
     mean = np.mean([images[n] for n in names if n not in held_out], axis=(0, 1, 2))
@@ -49,7 +49,7 @@ def test_run_with_ground_truth_poses_scores_held_out_views_and_skips_done_stages
     assert [s["status"] for s in summary["stages"]] == ["provided", "computed", "computed", "computed"]
     # Held-out views are never seen by the splat; a splat that generalises to new viewpoints must beat the best
     # constant prediction, the context views' mean colour, clearly (measured: 14.1 dB against 12.4 dB at 60 steps).
-    assert summary["metrics"]["psnr"] > _mean_colour_psnr(example, summary["held_out"]) + 1.5, summary["metrics"]
+    assert summary["metrics"]["psnr"] > _mean_color_psnr(example, summary["held_out"]) + 1.5, summary["metrics"]
 
     again = runner.invoke(app, args)
     assert again.exit_code == 0

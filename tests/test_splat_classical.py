@@ -36,7 +36,7 @@ def _heldout(scene: Path, ply: Path, resolution: int, background=(1.0, 1.0, 1.0)
     return float(np.mean(splat.heldout_psnr(read_ply(ply), scene / "images", test, resolution, background)))
 
 
-def _mean_colour_psnr(scene: Path, resolution: int) -> float:
+def _mean_color_psnr(scene: Path, resolution: int) -> float:
     """PSNR of rendering every held-out view as the mean colour of the context views (the trivial baseline)."""
     split = json.loads((scene / "split.json").read_text())
     cams = read_model(scene / "sparse" / "0").cameras
@@ -67,7 +67,7 @@ def test_fern_heldout_psnr(fern_run):
     value = _heldout(scene, out, FERN_RES)
     # Measured 20.6 dB at these settings (rendering the mean colour: 12.5 dB).
     assert value > 18.5, value
-    assert value > _mean_colour_psnr(scene, FERN_RES) + 5
+    assert value > _mean_color_psnr(scene, FERN_RES) + 5
     assert summary["gaussians"] > 1000
 
 
@@ -154,7 +154,7 @@ def test_synthetic_heldout_psnr(synthetic_scene, tmp_path):
     value = _heldout(scene, out, SYNTH_SIZE, sky)
     # Measured 14.5 dB against 11.8 dB for the mean colour: a small 12-view orbit at 80 px, where fronto-parallel
     # plane sweep keeps only 29 % of the pixels (slanted ground, textureless sky), is hard for this expert.
-    assert value > 13.5 and value > _mean_colour_psnr(scene, SYNTH_SIZE) + 1.5, value
+    assert value > 13.5 and value > _mean_color_psnr(scene, SYNTH_SIZE) + 1.5, value
 
 
 @pytest.mark.parametrize("options", [{"optimise": False}, {"iterations": 0}])
@@ -168,13 +168,13 @@ def test_the_default_is_the_fixed_schedule(monkeypatch, synthetic_scene, tmp_pat
     """SplatConfig's defaults: CLASSICAL_STEPS steps and no time cap (checked on the optimiser settings that
     reach the expert, without running the 1000 steps)."""
     from twoxplat.experts.appearance import classical
-    from twoxplat.experts.refinement.optimise import CLASSICAL_STEPS
+    from twoxplat.experts.refinement.optimize import CLASSICAL_STEPS
 
     seen = {}
     real = classical.classical_gaussians
 
     def spy(images, cameras, points, config, generator):
-        seen["optimiser"] = config.optimiser
+        seen["optimiser"] = config.optimizer
         return real(images, cameras, points, replace(config, optimise=False), generator)
 
     monkeypatch.setattr(classical, "classical_gaussians", spy)

@@ -14,12 +14,12 @@ from typer.testing import CliRunner
 
 from twoxplat import synthetic
 from twoxplat.cli.main import app
-from twoxplat.experts.refinement import optimise
+from twoxplat.experts.refinement import optimize
 from twoxplat.errors import (
     EXIT_BAD_INPUT, EXIT_MISSING_WEIGHTS, EXIT_OK, EXIT_OUTPUT_EXISTS, EXIT_USAGE, UsageError,
 )
 from twoxplat.io.ply import read_ply
-from twoxplat.experts.refinement.optimise import CLASSICAL_STEPS
+from twoxplat.experts.refinement.optimize import CLASSICAL_STEPS
 from twoxplat.pipeline import splat as stage
 
 runner = CliRunner()
@@ -56,7 +56,7 @@ def test_help_shows_every_option_with_defaults():
         assert stated in text, stated
 
 
-def test_the_help_states_the_optimiser_schedule():
+def test_the_help_states_the_optimizer_schedule():
     from twoxplat.cli import splat as cli_splat
 
     assert cli_splat.CLASSICAL_STEPS == CLASSICAL_STEPS  # the CLI keeps a torch-free copy for --help
@@ -111,21 +111,16 @@ def _model_with(tmp_path: Path, camera: pycolmap.Camera, register: bool) -> Path
     return model
 
 
-def test_model_without_registered_images(scene, tmp_path):
-    camera = pycolmap.Camera(camera_id=1, model="PINHOLE", width=48, height=36, params=[40.0, 40.0, 24.0, 18.0])
-    model = _model_with(tmp_path, camera, register=False)
+@pytest.mark.parametrize("camera_model,params,register,message", [
+    ("PINHOLE", [40.0, 40.0, 24.0, 18.0], False, "no registered images"),  # a model without registered images
+    ("SIMPLE_RADIAL", [40.0, 24.0, 18.0, 0.1], True, "SIMPLE_RADIAL"),  # an unsupported camera model
+])
+def test_unusable_model(scene, tmp_path, camera_model, params, register, message):
+    camera = pycolmap.Camera(camera_id=1, model=camera_model, width=48, height=36, params=params)
+    model = _model_with(tmp_path, camera, register=register)
     out = tmp_path / "bad.ply"
     result = _splat(scene, out, "--expert", "classical", poses=model)
-    assert result.exit_code == EXIT_BAD_INPUT and "no registered images" in result.output
-    assert _nothing_written(out)
-
-
-def test_unsupported_camera_model(scene, tmp_path):
-    camera = pycolmap.Camera(camera_id=1, model="SIMPLE_RADIAL", width=48, height=36, params=[40.0, 24.0, 18.0, 0.1])
-    model = _model_with(tmp_path, camera, register=True)
-    out = tmp_path / "bad.ply"
-    result = _splat(scene, out, "--expert", "classical", poses=model)
-    assert result.exit_code == EXIT_BAD_INPUT and "SIMPLE_RADIAL" in result.output
+    assert result.exit_code == EXIT_BAD_INPUT and message in result.output
     assert _nothing_written(out)
 
 
@@ -240,7 +235,7 @@ def test_the_same_seed_gives_the_same_bytes(scene, tmp_path):
 
 def test_a_budget_that_cuts_the_schedule_says_so(scene, tmp_path, monkeypatch):
     ticks = itertools.count()
-    monkeypatch.setattr(optimise, "_clock", lambda: float(next(ticks)))  # one second per reading, one per step
+    monkeypatch.setattr(optimize, "_clock", lambda: float(next(ticks)))  # one second per reading, one per step
     out = tmp_path / "capped.ply"
     result = _splat(scene, out, "--expert", "classical", "--iterations", "10", "--budget-s", "3.5", "--json")
     assert result.exit_code == EXIT_OK, result.output

@@ -131,7 +131,7 @@ def test_the_ply_renders_what_the_network_predicted(vdo_run, scene, checkpoints)
     assert rgb.shape == (2, SIZE, SIZE, 3) and float(rgb.std()) > 0.01 and not torch.equal(rgb[0], rgb[1])
 
 
-def test_each_gaussian_renders_its_colour_at_its_source_pixel(vdo_run, scene):
+def test_each_gaussian_renders_its_color_at_its_source_pixel(vdo_run, scene):
     """Opaque and shrunk to a fraction of a pixel, every other Gaussian of view 2 (so that neighbours, 2 px away,
     barely overlap) shows exactly its own colour at its own pixel of view 2: the .ply is pixel-aligned for the
     renderer too, rows and columns the right way round."""
@@ -146,8 +146,8 @@ def test_each_gaussian_renders_its_colour_at_its_source_pixel(vdo_run, scene):
     dots = Gaussians(own.means, own.quats, (0.2 * pixel).log().float()[:, None].expand(-1, 3).contiguous(),
                      torch.full((len(own),), 12.0), own.sh[:, :1].contiguous())
     rgb = render_gaussians(dots, camera, render_mode="RGB")["rgb"][0, ::2, ::2].reshape(-1, 3)
-    colour = (0.5 + SH_C0 * own.sh[:, 0]).clamp_min(0)
-    torch.testing.assert_close(rgb, colour.clamp_max(1), atol=0.02, rtol=0)
+    color = (0.5 + SH_C0 * own.sh[:, 0]).clamp_min(0)
+    torch.testing.assert_close(rgb, color.clamp_max(1), atol=0.02, rtol=0)
 
 
 def test_no_vdo_keeps_the_static_logit_and_safetensors_load_the_same(scene, checkpoints, vdo_run, tmp_path):

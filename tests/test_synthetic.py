@@ -59,7 +59,7 @@ def test_layout_and_model_read_back(written, example):
     assert sorted(im.name for im in rec.images.values()) == names
     assert len(rec.cameras) == 1
     cam = next(iter(rec.cameras.values()))
-    W, H = synthetic.image_size(SIZE)
+    W, H = synthetic.example_image_size(SIZE)
     assert (cam.model.name, cam.width, cam.height) == ("PINHOLE", W, H)
     assert cam.params[2] == W / 2 and cam.params[3] == H / 2
 
@@ -130,7 +130,7 @@ def test_scene_points_project_onto_pixels_with_matching_depth(written, example):
     cams, pts = model.cameras, torch.from_numpy(model.points)
     H, W = example.depth.shape[1:]
     agree_any = torch.zeros(len(pts), dtype=torch.bool)
-    colour_errors = []
+    color_errors = []
     for view in range(VIEWS):
         cam = pts @ cams.w2c[view, :3, :3].T + cams.w2c[view, :3, 3]
         z = cam[:, 2]
@@ -146,11 +146,11 @@ def test_scene_points_project_onto_pixels_with_matching_depth(written, example):
         agree = rel.abs().amin(-1) < 0.05  # one 48-px pixel step on grazing ground changes z by a few %
         agree_any[inside.nonzero()[:, 0][agree]] = True
         nearest = torch.floor(uv[inside][agree]).long()
-        colour = example.images[view, nearest[:, 1], nearest[:, 0]].double()
-        colour_errors.append(colour - torch.from_numpy(model.colors[inside.numpy()][agree.numpy()]).double())
+        color = example.images[view, nearest[:, 1], nearest[:, 0]].double()
+        color_errors.append(color - torch.from_numpy(model.colors[inside.numpy()][agree.numpy()]).double())
     # The rest are seen in a single view only, next to an outline or the image border.
     assert agree_any.float().mean() > 0.95
-    assert torch.cat(colour_errors).abs().median() < 20
+    assert torch.cat(color_errors).abs().median() < 20
 
 
 def test_generation_is_deterministic(written, example, tmp_path):

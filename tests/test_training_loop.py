@@ -127,7 +127,7 @@ def test_presets_and_weight_sources():
     assert model.pose_regressor.cfg.ffn == "mlp" and model.training
 
 
-def test_optimiser_details(tiny_weights):
+def test_optimizer_details(tiny_weights):
     model, _ = build_model(init=tiny_weights)
     decay, no_decay = parameter_groups(model, 0.05)
     assert decay["weight_decay"] == 0.05 and no_decay["weight_decay"] == 0.0

@@ -66,7 +66,7 @@ def _unit_quat(rec, name: str) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------- poses
 @pytest.mark.parametrize("fmt", FORMATS)
-def test_scaled_quaternions_normalised_with_one_warning(tmp_path, capsys, fmt):
+def test_scaled_quaternions_normalized_with_one_warning(tmp_path, capsys, fmt):
     def scale(rec):
         _set_pose(rec, "a.png", 2.0 * _unit_quat(rec, "a.png"))
         _set_pose(rec, "c.png", 0.5 * _unit_quat(rec, "c.png"))

@@ -10,7 +10,8 @@ import time
 from typing import TYPE_CHECKING, Iterator
 
 from twoxplat.cache import read_json, write_json
-from twoxplat.errors import UsageError
+from twoxplat import console
+from twoxplat.errors import OutOfMemoryError, UsageError
 
 if TYPE_CHECKING:
     import torch
@@ -104,14 +105,36 @@ def available_memory(device: "torch.device") -> int | None:
         import torch
 
         return int(torch.cuda.mem_get_info(device)[0])
+    return _proc_bytes("/proc/meminfo", "MemAvailable")
+
+
+def _proc_bytes(path: str, key: str) -> int | None:
+    """The ``key: N kB`` line of a /proc file, in bytes; None when there is no such file or line."""
     try:
-        with open("/proc/meminfo") as f:
+        with open(path) as f:
             for line in f:
-                if line.startswith("MemAvailable:"):
+                if line.startswith(key + ":"):
                     return int(line.split()[1]) * 1024
     except (OSError, ValueError, IndexError):
         pass
     return None
+
+
+def guard_memory(what: str, total: int, breakdown: str, need: int, available: int | None, device: "torch.device",
+                 detail: str, remedy: str) -> None:
+    """The memory guard of a forward pass: log its estimate, then refuse it when it cannot fit.
+
+    Logs ``{what}: estimated peak memory {total} ({breakdown}) for ...; {available} available on {device}``;
+    raises :class:`~twoxplat.errors.OutOfMemoryError` (exit 6) when the ``need`` bytes still to be allocated
+    exceed ``available`` (:func:`available_memory`; None: unknown, nothing refused), naming ``detail`` and the
+    ``remedy``. ``what`` is the expert's name and the work, e.g. ``"mvp: 6 views at 224x224"``.
+    """
+    expert, _, work = what.partition(": ")
+    console.log(f"{expert}: estimated peak memory {format_bytes(total)} ({breakdown}) for {work}; "
+                f"{format_bytes(available) if available is not None else 'unknown'} available on {device}")
+    if available is not None and need > available:
+        raise OutOfMemoryError(f"{what} need about {format_bytes(need)} more on {device} ({detail}) but only "
+                               f"{format_bytes(available)} is available; {remedy}")
 
 
 def reset_peak_rss() -> bool:
@@ -128,13 +151,9 @@ def reset_peak_rss() -> bool:
 def peak_rss() -> int:
     """Peak resident memory of this process in bytes: ``VmHWM`` since the last :func:`reset_peak_rss`, else (no
     /proc) ``ru_maxrss`` over the process's life."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
+    peak = _proc_bytes("/proc/self/status", "VmHWM")
+    if peak is not None:
+        return peak
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
@@ -244,8 +263,6 @@ def timed_forward(expert: str, flops: int, device: "torch.device", autocast_dtyp
 
     ``expert`` names the network and its size (e.g. ``"da3 da3-large"``): rates are kept per name.
     """
-    from twoxplat import console
-
     seconds, basis = expected_seconds(expert, flops, device, autocast_dtype)
     console.log(f"{expert.split()[0]}: {flops / 1e12:.3g} TFLOP, expected to take about {format_duration(seconds)} "
                 f"({basis})")

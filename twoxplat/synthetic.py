@@ -253,8 +253,8 @@ def intersect(
     a, od, oo = _dot(dirs, dirs), _dot(origins, dirs), _dot(origins, origins)
     bounds = [(s.center, s.radius, None) for s in scene.spheres]
     bounds += [(b.center, math.sqrt(sum(h * h for h in b.half_size)), b) for b in scene.boxes]
-    for obj, (centre, radius, box) in enumerate(bounds, start=1):
-        c = torch.tensor(centre, dtype=F64)
+    for obj, (center, radius, box) in enumerate(bounds, start=1):
+        c = torch.tensor(center, dtype=F64)
         half_b = od - dirs @ c  # (o - c)·d
         disc = half_b * half_b - a * (oo - 2.0 * (origins @ c) + c @ c - radius * radius)
         cand = torch.nonzero(disc >= 0).squeeze(1)
@@ -332,20 +332,20 @@ def _albedo(scene: SyntheticScene, points: Tensor, obj: int) -> Tensor:
     if mat.kind == "marble":
         warp = noise.fbm(p * 0.6, octaves=4)
         s = (0.5 + 0.5 * torch.sin(3.0 * p[:, 2] + 2.0 * p[:, 0] + 8.0 * warp))[:, None]
-        colour = pal[0] * (1 - s) + pal[1] * s
+        color = pal[0] * (1 - s) + pal[1] * s
     elif mat.kind == "patches":
         # Sharp-edged blotches of two colours with accent speckles: corners for SIFT without any period.
         s = _stretch(noise.fbm(p, octaves=3), 6.0)[:, None]
         speck = _stretch(noise.fbm(p * 3.1 + 5.3, octaves=2), 4.0)[:, None]
-        colour = pal[0] * (1 - s) + pal[1] * s
-        colour = colour * (1 - 0.6 * speck) + pal[2] * 0.6 * speck
+        color = pal[0] * (1 - s) + pal[1] * s
+        color = color * (1 - 0.6 * speck) + pal[2] * 0.6 * speck
     else:
         a = noise.fbm(p, octaves=5)[:, None]
         b = noise.fbm(p * 2.1 + 3.7, octaves=3)[:, None]
-        colour = pal[0] * (1 - a) + pal[1] * a
-        colour = colour * (1 - b) + pal[2] * b
+        color = pal[0] * (1 - a) + pal[1] * a
+        color = color * (1 - b) + pal[2] * b
     detail = _stretch(noise.fbm(p * 3.0, octaves=2))[:, None]
-    return (colour * (0.6 + 0.7 * detail)).clamp(0.0, 1.0)
+    return (color * (0.6 + 0.7 * detail)).clamp(0.0, 1.0)
 
 
 def _stretch(x: Tensor, gain: float = 3.0) -> Tensor:
@@ -389,11 +389,11 @@ def _render_batch(scene: SyntheticScene, cameras: Cameras, s: int) -> tuple[Tens
     origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
     t, ids = intersect(scene, origins, dirs)
     hits = origins + t.clamp(max=1e30)[:, None] * dirs
-    colour = shade(scene, hits, surface_normals(scene, hits, ids), ids).reshape(B, H, s, W, s, 3).mean(dim=(2, 4))
-    centre_hits = hits.reshape(B, H, s, W, s, 3)[:, :, mid, :, mid]
-    z = torch.einsum("bhwc,bc->bhw", centre_hits, cameras.w2c[:, 2, :3]) + cameras.w2c[:, 2, 3, None, None]
+    color = shade(scene, hits, surface_normals(scene, hits, ids), ids).reshape(B, H, s, W, s, 3).mean(dim=(2, 4))
+    center_hits = hits.reshape(B, H, s, W, s, 3)[:, :, mid, :, mid]
+    z = torch.einsum("bhwc,bc->bhw", center_hits, cameras.w2c[:, 2, :3]) + cameras.w2c[:, 2, 3, None, None]
     seen = ids.reshape(B, H, s, W, s)[:, :, mid, :, mid] >= 0
-    return torch.round(colour * 255.0).to(torch.uint8), torch.where(seen, z, math.inf).float()
+    return torch.round(color * 255.0).to(torch.uint8), torch.where(seen, z, math.inf).float()
 
 
 @contextlib.contextmanager
@@ -435,7 +435,7 @@ def render(
 
 
 # ---------------------------------------------------------------------------------------------- cameras
-def image_size(size: int) -> tuple[int, int]:
+def example_image_size(size: int) -> tuple[int, int]:
     """``(width, height)`` of the example's 4:3 landscape images with ``size`` px on the long side."""
     return size, max(1, round(size * 3 / 4))
 
@@ -456,7 +456,7 @@ def make_cameras(
         raise UsageError(f"need at least 4 views (an orbit and a forward-facing path), got {num_views}")
     if size < 16:
         raise UsageError(f"the image size must be at least 16 px, got {size}")
-    W, H = image_size(size)
+    W, H = example_image_size(size)
     n_fwd = max(2, round(num_views / 4))
     n_orbit = num_views - n_fwd
     target = torch.tensor([0.0, 0.0, 0.45], dtype=F64)
@@ -479,12 +479,12 @@ def make_cameras(
     phi = 2 * math.pi * torch.arange(n_fwd, dtype=F64) / n_fwd
     right, down, fwd = base[:3, 0], base[:3, 1], base[:3, 2]
     drift = torch.linspace(-0.25, 0.25, n_fwd, dtype=F64)
-    centres = (
+    centers = (
         base_eye + 0.35 * torch.cos(phi)[:, None] * right + 0.2 * torch.sin(phi)[:, None] * down
         + drift[:, None] * fwd
     )
     forward = base.expand(n_fwd, 4, 4).clone()
-    forward[:, :3, 3] = centres
+    forward[:, :3, 3] = centers
 
     c2w = torch.cat([orbit, forward])
     w2c = invert_se3(c2w)
@@ -506,7 +506,7 @@ def visibility(scene: SyntheticScene, cameras: Cameras, points: Tensor) -> Tenso
     ``points`` ``[P, 3]`` must lie on surfaces; a point counts as visible when the first hit along the ray from
     the camera centre is within ``1e-6`` (relative) of the point.
     """
-    centres = camera_centers(cameras.w2c)
+    centers = camera_centers(cameras.w2c)
     out = torch.zeros((len(cameras), points.shape[0]), dtype=torch.bool)
     for i in range(len(cameras)):
         cam = points @ cameras.w2c[i, :3, :3].T + cameras.w2c[i, :3, 3]
@@ -514,7 +514,7 @@ def visibility(scene: SyntheticScene, cameras: Cameras, points: Tensor) -> Tenso
         uv = (cam[:, :2] / z.clamp(min=1e-12)[:, None]) @ cameras.K[i, :2, :2].T + cameras.K[i, :2, 2]
         inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cameras.width[i]) & (uv[:, 1] >= 0)
         inside &= uv[:, 1] < cameras.height[i]
-        t, _ = intersect(scene, centres[i].expand_as(points), points - centres[i])
+        t, _ = intersect(scene, centers[i].expand_as(points), points - centers[i])
         out[i] = inside & (t >= 1.0 - 1e-6)
     return out
 
@@ -595,8 +595,8 @@ def _sample_points(
     others.scatter_(1, ids[:, None], math.inf)
     keep = (others.amin(-1) > 1e-6) & visibility(scene, cameras, points).any(0)
     points, normals, ids = points[keep], normals[keep], ids[keep]
-    colours = torch.round(shade(scene, points, normals, ids) * 255.0).to(torch.uint8)
-    return points.numpy(), colours.numpy()
+    colors = torch.round(shade(scene, points, normals, ids) * 255.0).to(torch.uint8)
+    return points.numpy(), colors.numpy()
 
 
 # ------------------------------------------------------------------------------------------ the example

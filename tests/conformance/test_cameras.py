@@ -3,16 +3,9 @@
 from __future__ import annotations
 
 import pytest
-import torch
 from safetensors.torch import load_file
 
 from twoxplat.cameras import intrinsics_matrix, invert_se3, normalize_scene, pixel_rays
-
-
-def close(a, b, rtol=1e-5, atol=1e-5):
-    """Pure-function tolerance of conformance/README.md §6: |a - b| <= 1e-5 + 1e-5 |b|."""
-    assert a.shape == b.shape, (a.shape, b.shape)
-    assert torch.all((a - b).abs() <= atol + rtol * b.abs()), (a - b).abs().max()
 
 
 @pytest.fixture(scope="module")
@@ -27,13 +20,13 @@ def scene_norm(conformance_dir):
     return load_file(d / "inputs.safetensors"), load_file(d / "outputs.safetensors")
 
 
-def test_intrinsics_and_analytic_inverse(raymap):
+def test_intrinsics_and_analytic_inverse(raymap, close):
     inputs, outputs = raymap
     close(intrinsics_matrix(inputs["fxfycxcy"]), outputs["Ks"])
     close(invert_se3(inputs["c2w"]), outputs["w2c"])
 
 
-def test_pixel_centre_rays(raymap):
+def test_pixel_center_rays(raymap, close):
     inputs, outputs = raymap
     B, V, _, H, W = inputs["image"].shape
     origins, dirs = pixel_rays(inputs["c2w"], intrinsics_matrix(inputs["fxfycxcy"]), H, W)
@@ -42,7 +35,7 @@ def test_pixel_centre_rays(raymap):
 
 
 @pytest.mark.parametrize("scene_scale,suffix", [(1.0, ""), (0.5, "_scene_scale_0p5")])
-def test_scene_normalization(scene_norm, scene_scale, suffix):
+def test_scene_normalization(scene_norm, scene_scale, suffix, close):
     inputs, outputs = scene_norm
     inp, tgt, norm = normalize_scene(inputs["input_c2w"], inputs["target_c2w"], scene_scale)
     close(inp, outputs[f"input_c2w_norm{suffix}"])
@@ -54,7 +47,7 @@ def test_scene_normalization(scene_norm, scene_scale, suffix):
         close(tgt, outputs["dataset_target_c2w_norm"])
 
 
-def test_scene_normalization_unbatched_input_only(scene_norm):
+def test_scene_normalization_unbatched_input_only(scene_norm, close):
     inputs, outputs = scene_norm
     inp, tgt, _ = normalize_scene(inputs["input_c2w"][0])
     assert tgt is None

@@ -13,19 +13,13 @@ from twoxplat.experts.appearance.mvp.model import build_raymap
 from twoxplat.sh import eval_sh
 
 
-def close(a, b, rtol=1e-5, atol=1e-5):
-    """Pure-function tolerance of conformance/README.md §6: |a - b| <= 1e-5 + 1e-5 |b|."""
-    assert a.shape == b.shape, (a.shape, b.shape)
-    assert torch.all((a - b).abs() <= atol + rtol * b.abs()), (a - b).abs().max()
-
-
 def load(conformance_dir, name):
     d = conformance_dir / "functions" / name
     config = json.loads((d / "config.json").read_text())
     return config, load_file(d / "inputs.safetensors"), load_file(d / "outputs.safetensors")
 
 
-def test_raymap(conformance_dir):
+def test_raymap(conformance_dir, close):
     _, inputs, outputs = load(conformance_dir, "raymap")
     raymap, rays_o, rays_d = build_raymap(inputs["image"], inputs["c2w"], inputs["fxfycxcy"])
     close(raymap, outputs["raymap"])
@@ -48,14 +42,14 @@ def decoded(conformance_dir):
     return inputs, outputs, raw, rays_o, rays_d, decode_gaussians(raw, rays_o, rays_d, head)
 
 
-def test_unpatchify_and_rays(decoded):
+def test_unpatchify_and_rays(decoded, close):
     _, outputs, raw, rays_o, rays_d, _ = decoded
     close(raw, outputs["gaussians_raw_per_pixel"])
     close(rays_o, outputs["rays_o"])
     close(rays_d, outputs["rays_d"])
 
 
-def test_decoded_fields(decoded):
+def test_decoded_fields(decoded, close):
     _, outputs, _, _, _, g = decoded
     close(g.distance, outputs["distance"])
     close(g.means, outputs["xyz"])
@@ -67,7 +61,7 @@ def test_decoded_fields(decoded):
     close(g.opacity_sh[..., None], outputs["opacity_sh"])
 
 
-def test_per_target_opacity_and_colour(decoded):
+def test_per_target_opacity_and_color(decoded, close):
     inputs, outputs, _, _, _, g = decoded
     centers = inputs["t_c2w"][..., :3, 3]
     logits = g.opacity_logits(centers)
@@ -75,5 +69,5 @@ def test_per_target_opacity_and_colour(decoded):
     close(torch.sigmoid(logits)[..., None], outputs["opacity_per_target"])
     # gsplat-style colour (renderer convention, not MVP code): max(SH(dir) + 0.5, 0) with dir = μ − C_target.
     dirs = g.means[:, None] - centers[:, :, None]
-    colour = (eval_sh(g.sh[:, None].expand(-1, centers.shape[1], -1, -1, -1), dirs) + 0.5).clamp_min(0.0)
-    close(colour, outputs["color_per_target_gsplat_style"])
+    color = (eval_sh(g.sh[:, None].expand(-1, centers.shape[1], -1, -1, -1), dirs) + 0.5).clamp_min(0.0)
+    close(color, outputs["color_per_target_gsplat_style"])

@@ -138,6 +138,16 @@ def test_shapes_follow_the_fixture_layouts(appearance_run):
         assert captured[name].shape == outputs[name].shape, name
 
 
+def _close_gaussians(gs, outputs, target_c2w):
+    """The decoded Gaussians against the e2e fixture's outputs (opacity seen from each target centre)."""
+    close(gs.means, outputs["xyz"])
+    close(gs.sh, outputs["sh_color"])
+    close(gs.log_scales, outputs["log_scale_clamped"])
+    close(gs.quats, outputs["quat_raw"])
+    close(gs.opacity_sh[..., None], outputs["opacity_sh"])
+    close(gs.opacity_logits(target_c2w[..., :3, 3])[..., None], outputs["opacity_logit_per_target"])
+
+
 def test_e2e_appearance_part_from_predicted_cameras(tiny_dir, tiny_mvp):
     d = tiny_dir / "e2e_pred_cams_112"
     inputs, outputs = load_file(d / "inputs.safetensors"), load_file(d / "outputs.safetensors")
@@ -148,13 +158,7 @@ def test_e2e_appearance_part_from_predicted_cameras(tiny_dir, tiny_mvp):
     close(build_raymap(inputs["input_image"], c2w, fxfycxcy)[0], outputs["raymap"])
     close(intrinsics_matrix(fxfycxcy), outputs["Ks"])
     close(invert_se3(c2w), outputs["i_w2c"])
-    gs = out.gaussians
-    close(gs.means, outputs["xyz"])
-    close(gs.sh, outputs["sh_color"])
-    close(gs.log_scales, outputs["log_scale_clamped"])
-    close(gs.quats, outputs["quat_raw"])
-    close(gs.opacity_sh[..., None], outputs["opacity_sh"])
-    close(gs.opacity_logits(outputs["pred_t_c2w"][..., :3, 3])[..., None], outputs["opacity_logit_per_target"])
+    _close_gaussians(out.gaussians, outputs, outputs["pred_t_c2w"])
 
 
 def test_e2e_full_pipeline_with_the_geometry_expert(tiny_dir, tiny_mvp):
@@ -172,10 +176,4 @@ def test_e2e_full_pipeline_with_the_geometry_expert(tiny_dir, tiny_mvp):
     close(cams["input_fxfycxcy"], outputs["pred_i_fxfycxcy"])
     close(cams["target_c2w"], outputs["pred_t_c2w"])
     close(cams["target_fxfycxcy"], outputs["pred_t_fxfycxcy"])
-    gs = out.gaussians
-    close(gs.means, outputs["xyz"])
-    close(gs.sh, outputs["sh_color"])
-    close(gs.log_scales, outputs["log_scale_clamped"])
-    close(gs.quats, outputs["quat_raw"])
-    close(gs.opacity_sh[..., None], outputs["opacity_sh"])
-    close(gs.opacity_logits(cams["target_c2w"][..., :3, 3])[..., None], outputs["opacity_logit_per_target"])
+    _close_gaussians(out.gaussians, outputs, cams["target_c2w"])

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
 from safetensors.torch import load_file
 
 from twoxplat.experts.appearance.mvp.prope import PropeAttention, prope_qkv, rope_qk
@@ -20,12 +19,6 @@ CASES = [
 ]
 
 
-def close(a, b, rtol=1e-5, atol=1e-5):
-    """Pure-function tolerance of conformance/README.md §6: |a - b| <= 1e-5 + 1e-5 |b|."""
-    assert a.shape == b.shape, (a.shape, b.shape)
-    assert torch.all((a - b).abs() <= atol + rtol * b.abs()), (a - b).abs().max()
-
-
 @pytest.fixture(scope="module")
 def fixture(conformance_dir):
     d = conformance_dir / "functions" / "prope_attention"
@@ -34,7 +27,7 @@ def fixture(conformance_dir):
 
 
 @pytest.mark.parametrize("name", CASES)
-def test_prope_case(fixture, name):
+def test_prope_case(fixture, name, close):
     cases, inputs, outputs = fixture
     c = cases[name]
     module = PropeAttention(
@@ -63,7 +56,7 @@ def test_prope_case(fixture, name):
         close(produced[key], value)
 
 
-def test_tables_are_not_persistent_and_follow_the_resolution(fixture):
+def test_tables_are_not_persistent_and_follow_the_resolution(fixture, close):
     cases, _, outputs = fixture
     c = cases["prope_regs2_hd16"]
     module = PropeAttention(c["head_dim"], 2, 2, 16, 16, c["num_register_tokens"])

@@ -45,6 +45,14 @@ Device = Annotated[str, typer.Option("--device", help="auto | cpu | cuda | cuda:
 Debug = Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors. (default: off)")]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors on stderr. (default: off)")]
 Json = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout. (default: off)")]
+
+
+def precision_option(networks: str, ignored: str = "") -> Any:
+    """The ``--precision`` option type of a command: the ``networks`` it sets, then the sentence ``ignored`` saying
+    what does not use it (the policy itself is :func:`twoxplat.runtime.resolve_precision`)."""
+    return Annotated[str, typer.Option("--precision", help=(
+        f"{networks}: auto | fp32 | bf16 (autocast, on the CPU too: faster there than fp32, less exact)."
+        + (f" {ignored}" if ignored else "")), show_default="auto: bf16 on CUDA, fp32 on CPU")]
 LpipsWeights = Annotated[Optional[Path], typer.Option(
     "--lpips-weights", help="LPIPS v0.1 VGG heads vgg.pth, file or folder (default: $TWOXPLAT_LPIPS_WEIGHTS, "
     "else an installed lpips package's copy).", show_default=False)]

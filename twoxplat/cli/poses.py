@@ -8,9 +8,9 @@ from typing import Annotated, Optional
 import typer
 
 from twoxplat.cli.common import (
-    MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, print_json,
+    MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, precision_option, print_json,
 )
-from twoxplat.experts import hub
+from twoxplat.experts import base, hub
 
 _EPILOG = (
     "Output: WORKSPACE/sparse/0 with PINHOLE cameras at the images' stored resolution, w2c with OpenCV axes "
@@ -34,7 +34,8 @@ def register(app: typer.Typer) -> None:
         images: Annotated[Path, typer.Argument(help="Folder of input images (names sorted = capture order).")],
         output: Annotated[Path, typer.Option("-o", "--output", help="Workspace; writes WORKSPACE/sparse/0.")],
         expert: Annotated[str, typer.Option(
-            help="da3 | sfm | auto (da3 when a checkpoint is found, else sfm; the choice is announced).")] = "auto",
+            help=base.choices("geometry", "da3 when a checkpoint is found, else sfm; the choice is announced") + ". "
+            + base.summaries("geometry"))] = "auto",
         checkpoint: Annotated[Optional[str], typer.Option(
             help="DA3 checkpoint: a file or folder (model.safetensors + config.json, or a 2Xplat .pt), or a hub id "
                  "in the local Hugging Face cache (never downloaded): HwasikJeong/2Xplat gives the 2Xplat-L "
@@ -85,10 +86,7 @@ def register(app: typer.Typer) -> None:
         text: Annotated[bool, typer.Option(
             "--text", help="Write the text format instead of binary (image names must not contain whitespace). "
                            "(default: off)")] = False,
-        precision: Annotated[str, typer.Option(
-            help="da3: auto | fp32 | bf16 (autocast, on the CPU too: faster there than fp32, less exact). "
-                 "sfm ignores it.",
-            show_default="auto: bf16 on CUDA, fp32 on CPU")] = "auto",
+        precision: precision_option("da3", "sfm ignores it.") = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:

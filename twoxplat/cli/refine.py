@@ -9,7 +9,7 @@ import typer
 
 from twoxplat.cli.common import (
     MAX_RESOLUTION, Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Vgg16Weights, background_option,
-    check_range, execute, print_json, zero_or_at_least,
+    check_range, execute, precision_option, print_json, zero_or_at_least,
 )
 
 _EPILOG = (
@@ -72,9 +72,7 @@ def register(app: typer.Typer) -> None:
         vgg_weights: Vgg16Weights = None,
         renders: Annotated[bool, typer.Option("--renders/--no-renders", help="Write OUT/renders/*.png.")] = True,
         backend: Annotated[str, typer.Option(help="Rasterizer: auto | cpu | gsplat.")] = "auto",
-        precision: Annotated[str, typer.Option(
-            help="The LPIPS network of the mse+lpips loss: auto | fp32 | bf16 (autocast, on the CPU too).",
-            show_default="auto: bf16 on CUDA, fp32 on CPU")] = "auto",
+        precision: precision_option("The LPIPS network of the mse+lpips loss") = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:

@@ -8,8 +8,9 @@ from typing import Annotated, Optional
 import typer
 
 from twoxplat.cli import tables
+from twoxplat.experts import base
 from twoxplat.cli.common import (
-    Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, print_json, zero_or_at_least,
+    Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, precision_option, print_json, zero_or_at_least,
 )
 
 
@@ -18,11 +19,11 @@ def register(app: typer.Typer) -> None:
     def run(
         images: Annotated[Path, typer.Argument(help="Folder of input images.")],
         output: Annotated[Path, typer.Option("-o", "--output", help="Workspace: sparse/0, scene.ply, renders/.")],
-        geometry: Annotated[str, typer.Option(help="Poses expert: auto | da3 | sfm.")] = "auto",
+        geometry: Annotated[str, typer.Option(help="Poses expert: " + base.choices("geometry", "as in poses") + ".")] = "auto",
         geometry_checkpoint: Annotated[Optional[str], typer.Option(
             help="DA3 checkpoint path, hub id or REPO:FILENAME.",
             show_default="$TWOXPLAT_DA3_CHECKPOINT, else the 2Xplat-L geometry expert of HwasikJeong/2Xplat if cached")] = None,
-        appearance: Annotated[str, typer.Option(help="Splat expert: auto | mvp | classical.")] = "auto",
+        appearance: Annotated[str, typer.Option(help="Splat expert: " + base.choices("appearance", "as in splat") + ".")] = "auto",
         appearance_checkpoint: Annotated[Optional[str], typer.Option(
             help="MVP checkpoint path, hub id or REPO:FILENAME.",
             show_default="2xplat_large_dl3dv_lr.pt of HwasikJeong/2Xplat from the local hub cache")] = None,
@@ -45,10 +46,7 @@ def register(app: typer.Typer) -> None:
         resolution: Annotated[Optional[int], typer.Option(
             min=16, help="Splat working resolution (pixels, as `2xplat splat --resolution`).",
             show_default="the appearance expert's: 224 mvp, 256 classical")] = None,
-        precision: Annotated[str, typer.Option(
-            help="The learned experts (da3 poses, mvp splat): auto | fp32 | bf16 (autocast, on the CPU too). SfM "
-                 "and the classical splat ignore it.",
-            show_default="auto: bf16 on CUDA, fp32 on CPU")] = "auto",
+        precision: precision_option("The learned experts (da3 poses, mvp splat)", "SfM and the classical splat ignore it.") = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:

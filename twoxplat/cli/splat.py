@@ -7,11 +7,12 @@ from typing import Annotated, Optional
 
 import typer
 
+from twoxplat.experts import base
 from twoxplat.cli.common import (
-    MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, print_json,
+    MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, precision_option, print_json,
 )
 
-#: The classical expert's step schedule (twoxplat.experts.refinement.optimise.CLASSICAL_STEPS, which imports torch: kept in step by
+#: The classical expert's step schedule (twoxplat.experts.refinement.optimize.CLASSICAL_STEPS, which imports torch: kept in step by
 #: tests/test_splat_cli.py so that --help stays fast).
 CLASSICAL_STEPS = 1000
 
@@ -31,8 +32,9 @@ def register(app: typer.Typer) -> None:
         poses: Annotated[Path, typer.Option("--poses", help="COLMAP model (sparse/0 or a workspace); the .ply is "
                                             "written in its world frame.")],
         output: Annotated[Path, typer.Option("-o", "--output", help="Output .ply (INRIA 3DGS layout).")],
-        expert: Annotated[str, typer.Option(help="mvp | classical | auto (mvp when a checkpoint is found, else "
-                                            "classical; the choice is printed).")] = "auto",
+        expert: Annotated[str, typer.Option(help=base.choices(
+            "appearance", "mvp when a checkpoint is found, else classical; the choice is printed") + ". "
+            + base.summaries("appearance"))] = "auto",
         checkpoint: Annotated[Optional[str], typer.Option(help="MVP checkpoint path or hub id (default: "
                                                           "HwasikJeong/2Xplat from the local hub cache, whose "
                                                           "2xplat_large_dl3dv_lr.pt is preferred); REPO:FILENAME "
@@ -68,9 +70,7 @@ def register(app: typer.Typer) -> None:
         mvs_scale: Annotated[float, typer.Option(
             callback=check_range(0, 1, lo_open=True),
             help="Classical: MVS and Gaussian-grid resolution relative to --resolution, 0 < s <= 1.")] = 0.5,
-        precision: Annotated[str, typer.Option(
-            help="mvp: auto | fp32 | bf16 (autocast, on the CPU too: faster there than fp32, less exact). The "
-            "classical expert ignores it.", show_default="auto: bf16 on CUDA, fp32 on CPU")] = "auto",
+        precision: precision_option("mvp", "The classical expert ignores it.") = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:

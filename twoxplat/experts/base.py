@@ -14,7 +14,7 @@ then add one :class:`Expert` line to :data:`EXPERTS`. ``docs/architecture.md`` s
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING, Protocol
@@ -39,8 +39,9 @@ class Expert:
         summary: one line for ``--help`` and the docs.
         adapter: import path of the module holding ``run`` (imported only when the expert runs).
         learned: whether it loads network weights (``auto`` prefers a learned expert whose weights are found).
-        options: the stage-config fields this expert reads besides the shared ones (images, cameras, output,
-            seed, device, overwrite); the others are ignored by it.
+        options: name of the adapter's frozen options dataclass: the stage options this expert reads, filled
+            by :func:`options_for` from the stage config's fields of the same names (the expert never sees the
+            stage config itself, nor the options of another expert).
     """
 
     name: str
@@ -48,29 +49,28 @@ class Expert:
     summary: str
     adapter: str
     learned: bool
-    options: tuple[str, ...] = field(default=())
+    options: str
 
     def load(self) -> ModuleType:
         """The adapter module (its ``run`` follows the protocol of :attr:`role`)."""
         return importlib.import_module(self.adapter)
 
+    def options_for(self, config: object) -> object:
+        """The adapter's :attr:`options` dataclass with each field taken from ``config``'s attribute of that name."""
+        cls = getattr(self.load(), self.options)
+        return cls(**{f.name: getattr(config, f.name) for f in fields(cls)})
+
 
 EXPERTS: tuple[Expert, ...] = (
     Expert("da3", "geometry", "Depth Anything 3 (the 2Xplat geometry expert, or an upstream DA3 file): one forward "
-           "pass predicts every camera", "twoxplat.experts.geometry.da3.run", learned=True,
-           options=("checkpoint", "variant", "camera_mode", "intrinsics", "max_views", "resolution", "triangulate",
-                    "ba", "depth", "matcher", "vocab_tree", "precision", "backend_log", "threads")),
+           "pass predicts every camera", "twoxplat.experts.geometry.da3.run", learned=True, options="DA3Options"),
     Expert("sfm", "geometry", "classical structure from motion (pycolmap: SIFT, matching, incremental or global "
-           "mapping)", "twoxplat.experts.geometry.sfm.run", learned=False,
-           options=("camera_mode", "intrinsics", "focal_prior", "max_views", "resolution", "matcher", "mapper",
-                    "vocab_tree", "backend_log", "threads")),
+           "mapping)", "twoxplat.experts.geometry.sfm.run", learned=False, options="SfMExpertOptions"),
     Expert("mvp", "appearance", "MVP, the 2Xplat appearance expert: pixel-aligned Gaussians from one forward pass",
-           "twoxplat.experts.appearance.mvp.run", learned=True,
-           options=("checkpoint", "variant", "views", "resolution", "vdo", "max_gaussians", "precision")),
+           "twoxplat.experts.appearance.mvp.run", learned=True, options="MVPOptions"),
     Expert("classical", "appearance", "plane-sweep MVS, pixel-aligned Gaussians, then a fixed photometric "
            "optimisation (no weights)", "twoxplat.experts.appearance.classical.run", learned=False,
-           options=("views", "resolution", "max_gaussians", "optimise", "iterations", "budget_s", "mvs_scale",
-                    "background")),
+           options="ClassicalOptions"),
 )
 
 
@@ -92,6 +92,11 @@ def get(role: str, name: str) -> Expert:
         if expert.name == name:
             return expert
     raise KeyError(f"no {role} expert {name!r}; expected one of {', '.join(names(role))}")
+
+
+def summaries(role: str) -> str:
+    """``name: summary; ...`` of the experts of ``role``, for ``--help``."""
+    return "; ".join(f"{e.name}: {e.summary}" for e in experts(role))
 
 
 def choices(role: str, auto: str | None = None) -> str:
@@ -123,10 +128,10 @@ class GeometryResult:
 
 
 class GeometryExpert(Protocol):
-    def run(self, image_dir: Path, names: list[str], size: tuple[int, int], config, checkpoint: str | None
+    def run(self, image_dir: Path, names: list[str], size: tuple[int, int], options, checkpoint: str | None
             ) -> GeometryResult:
-        """Cameras of ``names`` (all ``size`` = (width, height) px) in ``image_dir``; ``config`` is the stage's
-        :class:`~twoxplat.pipeline.poses.PosesConfig`, ``checkpoint`` the weights chosen for a learned expert."""
+        """Cameras of ``names`` (all ``size`` = (width, height) px) in ``image_dir``; ``options`` is the expert's
+        own options dataclass (:attr:`Expert.options`), ``checkpoint`` the weights chosen for a learned expert."""
 
 
 @dataclass
@@ -150,8 +155,8 @@ def check_gaussian_count(count: int, max_gaussians: int, what: str) -> None:
 
 
 class AppearanceExpert(Protocol):
-    def run(self, images: Path, cameras: "Cameras", points: "np.ndarray | None", config, checkpoint: str | None,
+    def run(self, images: Path, cameras: "Cameras", points: "np.ndarray | None", options, checkpoint: str | None,
             resolution: int) -> AppearanceResult:
         """Gaussians for the context ``cameras`` (stored-size intrinsics) from the images of ``images``;
-        ``points`` ``[P, 3]`` are the model's sparse points (or None), ``config`` the stage's
-        :class:`~twoxplat.pipeline.splat.SplatConfig`, ``resolution`` the working size the stage chose."""
+        ``points`` ``[P, 3]`` are the model's sparse points (or None), ``options`` the expert's own options
+        dataclass (:attr:`Expert.options`), ``resolution`` the working size the stage chose."""

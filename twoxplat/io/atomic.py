@@ -94,7 +94,7 @@ def check_writable(path: str | os.PathLike, overwrite: bool, *, is_dir: bool = F
     versions, e.g. a COLMAP model; ``by`` names the kind of output, so that one command's folder is not taken for
     another's: ``render -o`` a refine output is refused).
     """
-    path = _normalised(path, is_dir)
+    path = _normalized(path, is_dir)
     real = Path(os.path.realpath(path))
     for item in inputs:
         if item is None:
@@ -125,7 +125,7 @@ def check_writable(path: str | os.PathLike, overwrite: bool, *, is_dir: bool = F
     return path
 
 
-def _normalised(path: str | os.PathLike, is_dir: bool) -> Path:
+def _normalized(path: str | os.PathLike, is_dir: bool) -> Path:
     """The output as an absolute path (``-o .`` has no name to put a temporary beside); a folder output given as a
     symbolic link is the folder it points to (the link stays, the folder's contents are replaced)."""
     path = Path(os.path.abspath(path))

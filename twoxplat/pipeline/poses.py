@@ -33,7 +33,7 @@ from twoxplat import __version__, console
 from twoxplat.errors import MissingWeightsError, UsageError, bad_input
 from twoxplat.experts import base
 from twoxplat.experts.geometry.da3.run import ENV_DA3_CHECKPOINT, find_checkpoint
-from twoxplat.experts.geometry.sfm.reconstruct import CAMERA_MODES, MAPPERS, MATCHERS, camera_centers
+from twoxplat.experts.geometry.sfm.reconstruct import CAMERA_MODES, MAPPERS, MATCHERS, registered_centers
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import check_text_names
 from twoxplat.io.images import list_images, write_image
@@ -170,7 +170,7 @@ def anchor_to_view(rec: pycolmap.Reconstruction, ref_name: str, registered: Sequ
     pose = ref.cam_from_world()
     scale = 1.0
     if unit_scale:
-        centers = camera_centers(rec, registered)
+        centers = registered_centers(rec, registered)
         farthest = float(np.linalg.norm(centers - ref.projection_center(), axis=-1).max())
         scale = 1.0 / farthest if farthest > 0 else 1.0
     rec.transform(pycolmap.Sim3d(scale, pose.rotation, scale * pose.translation))
@@ -265,7 +265,8 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
     if config.depth and expert == "sfm":
         raise UsageError("--depth needs the DA3 expert with its depth head (--expert da3 --checkpoint with an "
                          "upstream DA3 file); classical SfM gives no depth maps")
-    out = base.get("geometry", expert).load().run(image_dir, names, size, config, checkpoint)
+    entry = base.get("geometry", expert)
+    out = entry.load().run(image_dir, names, size, entry.options_for(config), checkpoint)
 
     rec, registered = out.reconstruction, out.registered
     ref = _reference_view(names, registered, config.ref_view)

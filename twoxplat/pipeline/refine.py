@@ -37,7 +37,7 @@ from twoxplat.io.images import load_image, load_views, write_image
 from twoxplat.io.layout import REFINED, model_file
 from twoxplat.io.ply import read_ply, write_ply
 from twoxplat.metrics.image import finite_or_none
-from twoxplat.experts.refinement.optimise import POST_OPTIMISATION, optimise_gaussians
+from twoxplat.experts.refinement.optimize import POST_OPTIMIZATION, optimize_gaussians
 from twoxplat.io.layout import output_name
 from twoxplat.experts.refinement.epa import (
     LOSSES,
@@ -61,7 +61,7 @@ SIDECAR = "2xplat.json"
 MODEL = "sparse/0/"
 
 
-def owned(names: Iterable[str]) -> Owned:
+def owned_renders(names: Iterable[str]) -> Owned:
     """Whether a file in an existing output folder is one that refining the views ``names`` writes (an existing
     folder holding others is not replaced)."""
     renders = {f"renders/{output_name(n)}" for n in names}
@@ -261,9 +261,9 @@ def run_gaussians(gaussians: Gaussians, cameras: Cameras, views: list[str], imag
     cams = cameras.select_names(views)
     gt, working = load_working_views(images, cams, config.size)
     post = replace(
-        POST_OPTIMISATION, iterations=POST_OPTIMISATION.iterations if config.iterations is None else config.iterations,
-        budget_s=config.budget_s, loss=config.loss or POST_OPTIMISATION.loss,
-        lpips_weight=POST_OPTIMISATION.lpips_weight if config.lpips_weight is None else config.lpips_weight,
+        POST_OPTIMIZATION, iterations=POST_OPTIMIZATION.iterations if config.iterations is None else config.iterations,
+        budget_s=config.budget_s, loss=config.loss or POST_OPTIMIZATION.loss,
+        lpips_weight=POST_OPTIMIZATION.lpips_weight if config.lpips_weight is None else config.lpips_weight,
         with_poses=config.with_poses, pose_lr=config.pose_lr, background=tuple(config.background),
         backend=config.backend, device=str(device),
     )
@@ -271,7 +271,7 @@ def run_gaussians(gaussians: Gaussians, cameras: Cameras, views: list[str], imag
     requested = post.loss
     post = replace(post, loss=used_loss)
     generator = torch.Generator().manual_seed(config.seed)
-    refined, new_working, stats = optimise_gaussians(gaussians, gt, working, post, generator, perceptual)
+    refined, new_working, stats = optimize_gaussians(gaussians, gt, working, post, generator, perceptual)
     refined = refined.to(device, torch.float32)
     w2c = cameras.w2c.clone()
     for i, name in enumerate(views):
@@ -317,7 +317,7 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
     model = read_model(poses)
     cameras = model.cameras
     targets = choose_targets(gaussians, cameras, config, poses)
-    ours = owned(targets)  # the renders it writes are named after the targets
+    ours = owned_renders(targets)  # the renders it writes are named after the targets
     check_writable(output, config.overwrite, is_dir=True, inputs=[ply, find_model_dir(poses), images], owned=ours,
                    by=REFINED)
     device = resolve_device(config.device)

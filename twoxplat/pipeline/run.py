@@ -103,7 +103,7 @@ def _options(config: Any) -> dict[str, Any]:
     return options
 
 
-def _normalise(value: Any) -> Any:
+def _normalize(value: Any) -> Any:
     """The JSON form (tuples as lists), so a record read back compares equal to a fresh one."""
     return json.loads(json.dumps(value, default=str))
 
@@ -188,10 +188,10 @@ class _Stages:
             tmp.write_text(json.dumps(self.record(), indent=2) + "\n")
 
     def _result(self, name: str) -> list[list]:
-        return _normalise(fingerprint(*(self.workspace / out for out in OUTPUTS[name]), base=self.workspace))
+        return _normalize(fingerprint(*(self.workspace / out for out in OUTPUTS[name]), base=self.workspace))
 
     def __call__(self, name: str, inputs: dict, fn: Callable[[], Any], provided: bool = False) -> None:
-        inputs = _normalise(inputs)
+        inputs = _normalize(inputs)
         output = OUTPUTS[name][0]
         shown = self.workspace / output
         if _exists(self.workspace, name):
@@ -323,7 +323,7 @@ def _check_outputs(workspace: Path, images: Path, names: list[str], config: RunC
         unchecked += [workspace / "heldout", workspace / "metrics.json"]
     if config.refine:
         check_writable(workspace / "refined", True, is_dir=True, inputs=[images],
-                       owned=refine.owned(held_out(names, config.holdout)), by=REFINED)
+                       owned=refine.owned_renders(held_out(names, config.holdout)), by=REFINED)
     else:
         unchecked.append(workspace / "refined")
     check_writable(workspace / RECORD, True, inputs=[images])

@@ -52,7 +52,7 @@ class SplatConfig:
     max_gaussians: int = 5_000_000  #: refuse to predict / write more Gaussians than this (before pruning), >= 1
     optimise: bool = True  #: classical: run the photometric optimisation
     #: classical: optimisation steps, >= 0 (0: none). None: the expert's fixed schedule,
-    #: :data:`twoxplat.experts.refinement.optimise.CLASSICAL_STEPS`; the same seed then gives the same .ply bytes.
+    #: :data:`twoxplat.experts.refinement.optimize.CLASSICAL_STEPS`; the same seed then gives the same .ply bytes.
     iterations: int | None = None
     budget_s: float | None = None  #: classical: optional wall-clock cap of the optimisation, seconds (> 0)
     mvs_scale: float = 0.5  #: classical: MVS resolution relative to the working resolution, in (0, 1]
@@ -214,9 +214,9 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     check_images_match(images, model.cameras, context, poses)
     expert, checkpoint = resolve_expert(config)
     cams = model.cameras.select_names(context)
-    adapter = base.get("appearance", expert).load()
-    resolution = config.resolution or adapter.DEFAULT_RESOLUTION
-    result = adapter.run(images, cams, model.points, config, checkpoint, resolution)
+    entry = base.get("appearance", expert)
+    resolution = config.resolution or entry.load().DEFAULT_RESOLUTION
+    result = entry.load().run(images, cams, model.points, entry.options_for(config), checkpoint, resolution)
     gaussians, stats = result.gaussians, result.stats
     timings.update(result.timings)
     before = len(gaussians)

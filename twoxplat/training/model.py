@@ -19,12 +19,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from twoxplat.cameras import SceneNormalization, invert_se3, intrinsics_matrix, normalize_scene, scene_normalization
+from twoxplat.cameras import invert_se3, intrinsics_matrix, normalize_scene
 from twoxplat.errors import UsageError, bad_input
 from twoxplat.experts.appearance.mvp import load as mvp_load
 from twoxplat.experts.appearance.mvp import model as mvp
 from twoxplat.experts.geometry.da3 import load as da3_load
 from twoxplat.experts.geometry.da3 import model as da3
+from twoxplat.experts.geometry.da3.normalize import normalize_predicted_cameras
 from twoxplat.experts.checkpoints import LoadReport, load_into, read_state_dict
 from twoxplat.experts.appearance.mvp.decode import DecodedGaussians
 
@@ -86,16 +87,6 @@ class JointOutput:
     gaussians: DecodedGaussians
 
 
-def normalize_cameras(input_c2w: Tensor, target_c2w: Tensor, detach_scale: bool = True) -> tuple[Tensor, Tensor]:
-    """2Xplat normalisation (average input frame, L∞ scale of the inputs) of ``[B, V, 4, 4]`` and ``[B, T, 4, 4]``;
-    the targets receive the inputs' transform. ``detach_scale`` stops gradients through the scale, as the official
-    code does for the predicted cameras."""
-    norm = scene_normalization(input_c2w)
-    if detach_scale:
-        norm = SceneNormalization(frame=norm.frame, scale=norm.scale.detach())
-    return norm.apply(input_c2w), norm.apply(target_c2w)
-
-
 def geometry_size(height: int, width: int) -> tuple[int, int]:
     """The DA3 input size: the nearest multiple of 14 per side (the model size itself at 224²)."""
     return (max(1, round(height / da3.PATCH_SIZE)) * da3.PATCH_SIZE,
@@ -117,16 +108,16 @@ def render_targets(gaussians: DecodedGaussians, c2w: Tensor, fxfycxcy: Tensor, h
     opacity = torch.sigmoid(gaussians.opacity_logits(c2w[..., :3, 3]))  # [B, T, N]
     viewmats, Ks = invert_se3(c2w), intrinsics_matrix(fxfycxcy)
     background = torch.tensor(BACKGROUND, dtype=torch.float32, device=c2w.device).expand(T, 3)
-    colours, alphas = [], []
+    colors, alphas = [], []
     for b in range(B):
         rgb, alpha, _ = rasterization(
             gaussians.means[b], gaussians.quats[b], gaussians.log_scales[b].exp(), opacity[b], gaussians.sh[b],
             viewmats[b], Ks[b], width, height, near_plane=NEAR_PLANE, far_plane=FAR_PLANE,
             sh_degree=int(round(gaussians.sh.shape[-2] ** 0.5)) - 1, backgrounds=background, backend=backend,
         )
-        colours.append(rgb.permute(0, 3, 1, 2))
+        colors.append(rgb.permute(0, 3, 1, 2))
         alphas.append(alpha.permute(0, 3, 1, 2))
-    return torch.stack(colours), torch.stack(alphas)
+    return torch.stack(colors), torch.stack(alphas)
 
 
 class TwoExpertModel(mvp.MVP):
@@ -159,9 +150,12 @@ class TwoExpertModel(mvp.MVP):
                                    align_corners=False).unflatten(0, (B, S))
         with torch.autocast(images.device.type, enabled=False):
             pred = self.pose_regressor(images.float())
-        scale = torch.tensor([W / gw, H / gh, W / gw, H / gh], dtype=torch.float32, device=images.device)
-        ctx, tgt = normalize_cameras(pred["c2w"][:, :num_inputs], pred["c2w"][:, num_inputs:])
-        return torch.cat([ctx, tgt], dim=1), pred["fxfycxcy"] * scale
+        out = normalize_predicted_cameras(pred["c2w"], pred["fxfycxcy"], num_inputs, (W / gw, H / gh),
+                                          detach_scale=True)
+        c2w, fxfycxcy = out["input_c2w"], out["input_fxfycxcy"]
+        if out["target_c2w"] is not None:
+            c2w, fxfycxcy = torch.cat([c2w, out["target_c2w"]], 1), torch.cat([fxfycxcy, out["target_fxfycxcy"]], 1)
+        return c2w, fxfycxcy
 
     def forward(self, batch: Batch, autocast_dtype: torch.dtype | None = None,  # type: ignore[override]
                 dpt_chunk: int | None = None) -> JointOutput:

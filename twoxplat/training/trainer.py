@@ -32,6 +32,7 @@ from torch import Tensor, nn
 from twoxplat import console
 from twoxplat.errors import bad_input
 from twoxplat.io.atomic import atomic_path
+from twoxplat.runtime import resolve_precision
 from twoxplat.training.losses import CameraLossWeights, VGGPerceptualLoss, camera_losses, opacity_regularizer
 from twoxplat.training.model import Batch, JointOutput, TwoExpertModel, enable_activation_checkpointing
 
@@ -200,7 +201,8 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, cosine_schedule(config.warmup, config.steps))
         self.step = 0  # forward-backward passes done
         self.updates = 0  # optimiser steps taken (NaN/Inf steps are skipped)
-        self.autocast = torch.bfloat16 if config.bf16 and par.device.type == "cuda" else None
+        # bf16 is the CUDA default of the one precision policy; training never autocasts on the CPU
+        self.autocast = resolve_precision("auto" if config.bf16 else "fp32", par.device)
 
     # --------------------------------------------------------------------------------------- checkpoints
     @property
@@ -346,7 +348,7 @@ def _truncate_logs(output: Path, step: int) -> None:
         table.write_text("\n".join(keep) + "\n")
 
 
-def describe(record: dict) -> str:
+def step_summary(record: dict) -> str:
     """The progress line: loss terms, PSNR, learning rate and gradient norm."""
     parts = [f"loss {record['loss']:.4f}", f"mse {record['mse']:.4f}", f"psnr {record['psnr']:.2f}"]
     for key, label in (("perceptual", "perc"), ("translation", "t"), ("rotation", "R"), ("intrinsics", "K"),
@@ -385,6 +387,6 @@ class _Progress:
         if self.quiet:
             return
         if self.bar is not None:
-            self.bar.update(self.task, completed=record["step"], description=describe(record))
+            self.bar.update(self.task, completed=record["step"], description=step_summary(record))
         elif record["step"] % self.every == 0 or record["step"] in (self.start + 1, self.total):
-            console.log(f"step {record['step']}/{self.total}: {describe(record)}")
+            console.log(f"step {record['step']}/{self.total}: {step_summary(record)}")

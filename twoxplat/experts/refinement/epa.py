@@ -182,13 +182,8 @@ def image_loss(
 
 
 # ---------------------------------------------------------------------------------------------------- EPA
-def optimise_poses(
-    render: Renderer,
-    w2c_init: Tensor,
-    targets: Sequence[Tensor],
-    config: EPAConfig | None = None,
-    perceptual: Perceptual | None = None,
-) -> EPAResult:
+def optimise_poses(render: Renderer, w2c_init: Tensor, targets: Sequence[Tensor], config: EPAConfig | None = None,
+                   perceptual: Perceptual | None = None) -> EPAResult:
     """Align ``T`` cameras to their images with a frozen scene.
 
     Args:

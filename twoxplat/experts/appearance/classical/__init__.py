@@ -3,9 +3,9 @@
 1. Plane-sweep MVS (:mod:`.mvs`) over the context views at ``mvs_scale`` × the working resolution: a depth map
    per view with confidence and cross-view consistency filtering; holes are filled by push-pull interpolation.
 2. Pixel-aligned Gaussians (:mod:`.init`): confident pixels first, then filled pixels where nothing covers them.
-3. Unless disabled, a short photometric optimisation (:func:`twoxplat.experts.refinement.optimise.optimise_gaussians`, settings
-   :data:`twoxplat.experts.refinement.optimise.CLASSICAL`) against the context images at the working resolution: a fixed schedule of
-   :data:`twoxplat.experts.refinement.optimise.CLASSICAL_STEPS` steps, optionally capped by a wall-clock budget.
+3. Unless disabled, a short photometric optimisation (:func:`twoxplat.experts.refinement.optimize.optimise_gaussians`, settings
+   :data:`twoxplat.experts.refinement.optimize.CLASSICAL`) against the context images at the working resolution: a fixed schedule of
+   :data:`twoxplat.experts.refinement.optimize.CLASSICAL_STEPS` steps, optionally capped by a wall-clock budget.
 
 Everything runs in the world frame of the input cameras, so the Gaussians need no transform on export.
 """
@@ -23,7 +23,7 @@ from twoxplat.cameras import Cameras, camera_centers, scale_intrinsics
 from twoxplat.experts.appearance.classical.init import gaussians_from_depths
 from twoxplat.experts.appearance.classical.mvs import MVSConfig, fill_depth, plane_sweep_mvs, textured, to_gray
 from twoxplat.gaussians import Gaussians
-from twoxplat.experts.refinement.optimise import CLASSICAL, OptimiseConfig, optimise_gaussians
+from twoxplat.experts.refinement.optimize import CLASSICAL, OptimizeConfig, optimize_gaussians
 
 
 @dataclass
@@ -34,7 +34,7 @@ class ClassicalConfig:
     opacity: float = 0.8  #: initial opacity
     optimise: bool = True  #: run the photometric optimisation after the initialisation
     mvs: MVSConfig = field(default_factory=MVSConfig)
-    optimiser: OptimiseConfig = CLASSICAL
+    optimizer: OptimizeConfig = CLASSICAL
 
 
 def contribution_order(cameras: Cameras) -> list[int]:
@@ -55,7 +55,7 @@ def classical_gaussians(
 
     ``points`` ``[P, 3]`` (optional sparse world points) bound the MVS depth range. Returns the Gaussians (SH degree
     0, the cameras' world frame) and stats: ``mvs_seconds``, ``init_seconds``, ``optimise`` (see
-    :func:`~twoxplat.experts.refinement.optimise.optimise_gaussians`, without the loss curve), ``matched_fraction``, ``initial_gaussians``.
+    :func:`~twoxplat.experts.refinement.optimize.optimise_gaussians`, without the loss curve), ``matched_fraction``, ``initial_gaussians``.
     """
     config = config or ClassicalConfig()
     H, W = images.shape[-2:]
@@ -87,7 +87,7 @@ def classical_gaussians(
         "initial_gaussians": len(gaussians),
     }
     if config.optimise:
-        gaussians, _, stats["optimise"] = optimise_gaussians(gaussians, list(images), cameras, config.optimiser,
+        gaussians, _, stats["optimise"] = optimize_gaussians(gaussians, list(images), cameras, config.optimizer,
                                                              generator)
         del stats["optimise"]["loss_curve"]
     return gaussians, stats

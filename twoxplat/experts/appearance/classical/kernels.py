@@ -15,35 +15,34 @@ _F32 = np.float32
 
 
 @njit(cache=True, fastmath=True)
+def _running_mean(src, dst, radius):
+    """``dst[i]`` = mean of ``src[i - r .. i + r]`` clipped to the 1-D array (a running sum)."""
+    n = src.shape[0]
+    acc = _F32(0.0)
+    for i in range(min(radius, n - 1) + 1):
+        acc += src[i]
+    for i in range(n):
+        lo, hi = i - radius, i + radius
+        dst[i] = acc / _F32(min(hi, n - 1) - max(lo, 0) + 1)
+        if hi + 1 < n:
+            acc += src[hi + 1]
+        if lo >= 0:
+            acc -= src[lo]
+
+
+@njit(cache=True, fastmath=True)
 def box_mean(img, radius, row, out):
     """Mean of each channel of ``img`` ``[C, H, W]`` over the ``(2r+1)²`` window clipped to the image.
 
-    ``row`` ``[C, H, W]`` is scratch space; the result goes to ``out`` ``[C, H, W]`` (separable running sums).
+    ``row`` ``[C, H, W]`` is scratch space; the result goes to ``out`` ``[C, H, W]`` (separable: rows, then
+    columns).
     """
     C, H, W = img.shape
     for c in range(C):
         for y in range(H):
-            acc = _F32(0.0)
-            for x in range(min(radius, W - 1) + 1):
-                acc += img[c, y, x]
-            for x in range(W):
-                lo, hi = x - radius, x + radius
-                row[c, y, x] = acc / _F32(min(hi, W - 1) - max(lo, 0) + 1)
-                if hi + 1 < W:
-                    acc += img[c, y, hi + 1]
-                if lo >= 0:
-                    acc -= img[c, y, lo]
+            _running_mean(img[c, y], row[c, y], radius)
         for x in range(W):
-            acc = _F32(0.0)
-            for y in range(min(radius, H - 1) + 1):
-                acc += row[c, y, x]
-            for y in range(H):
-                lo, hi = y - radius, y + radius
-                out[c, y, x] = acc / _F32(min(hi, H - 1) - max(lo, 0) + 1)
-                if hi + 1 < H:
-                    acc += row[c, hi + 1, x]
-                if lo >= 0:
-                    acc -= row[c, lo, x]
+            _running_mean(row[c, :, x], out[c, :, x], radius)
 
 
 @njit(parallel=True, cache=True, fastmath=True)

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 
@@ -16,12 +15,10 @@ from twoxplat.cameras import Cameras
 from twoxplat.errors import UsageError
 from twoxplat.experts.appearance import classical
 from twoxplat.experts.base import AppearanceResult, check_gaussian_count
-from twoxplat.experts.refinement.optimise import CLASSICAL
+from twoxplat.experts.refinement.optimize import CLASSICAL
 from twoxplat.io.images import load_views, working_size
 from twoxplat.runtime import resolve_device
 
-if TYPE_CHECKING:
-    from twoxplat.pipeline.splat import SplatConfig
 
 #: Default ``--resolution``: the long side of the working images.
 DEFAULT_RESOLUTION = 256
@@ -37,7 +34,23 @@ def check_mvs_grid(height: int, width: int, mvs_scale: float) -> None:
                          f"grid; it needs at least {MIN_MVS_PX} px a side (raise --mvs-scale or --resolution)")
 
 
-def run(images: Path, cams: Cameras, points, config: "SplatConfig", checkpoint: str | None, resolution: int
+@dataclass(frozen=True)
+class ClassicalOptions:
+    """What the classical expert reads of the ``splat`` options; the stage fills each field from its option of the
+    same name (:class:`twoxplat.pipeline.splat.SplatConfig`, where each is documented)."""
+
+    optimise: bool = True
+    iterations: int | None = None  #: None: the fixed schedule, CLASSICAL.iterations
+    budget_s: float | None = None
+    mvs_scale: float = 0.5
+    prune_opacity: float = 0.005
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    max_gaussians: int = 5_000_000
+    seed: int = 0
+    device: str = "auto"
+
+
+def run(images: Path, cams: Cameras, points, config: ClassicalOptions, checkpoint: str | None, resolution: int
         ) -> AppearanceResult:
     """Classical Gaussians of the context views ``cams`` (world frame) from images whose long side is
     ``resolution`` (never upsampled); ``points`` ``[P, 3]`` bound the MVS depth range (``checkpoint``: unused)."""
@@ -52,7 +65,7 @@ def run(images: Path, cams: Cameras, points, config: "SplatConfig", checkpoint: 
     steps = CLASSICAL.iterations if config.iterations is None else config.iterations
     expert_config = classical.ClassicalConfig(
         mvs_scale=config.mvs_scale, optimise=config.optimise and steps > 0,
-        optimiser=replace(
+        optimizer=replace(
             CLASSICAL, budget_s=config.budget_s, iterations=steps, prune_opacity=config.prune_opacity,
             background=tuple(config.background),
             device=str(resolve_device(config.device)),

@@ -99,11 +99,11 @@ def decode_gaussians(raw: Tensor, rays_o: Tensor, rays_d: Tensor, config: Gaussi
     if raw.shape[-1] != config.channels:
         raise ValueError(f"expected {config.channels} raw Gaussian channels, got {raw.shape[-1]}")
     raw = raw.float()
-    k_colour = num_coeffs(config.sh_degree)
-    xyz_raw, colour, scale, quat, opacity = raw.split([3, 3 * k_colour, 3, 4, num_coeffs(config.opacity_degree)], -1)
+    k_color = num_coeffs(config.sh_degree)
+    xyz_raw, color, scale, quat, opacity = raw.split([3, 3 * k_color, 3, 4, num_coeffs(config.opacity_degree)], -1)
     distance = config.max_dist * torch.sigmoid(xyz_raw.mean(-1, keepdim=True))
     means = rays_o + distance * rays_d
-    sh = colour.unflatten(-1, (3, k_colour)).transpose(-1, -2)
+    sh = color.unflatten(-1, (3, k_color)).transpose(-1, -2)
     log_scales = torch.clamp_max(scale + config.scale_bias, config.scale_max)
     opacity_sh = torch.cat([opacity[..., :1] + config.opacity_bias, opacity[..., 1:]], dim=-1)
     return DecodedGaussians(

@@ -155,16 +155,8 @@ def _apply_projective(x: Tensor, M: Tensor) -> Tensor:
     return torch.einsum("bcij,bhclmj->bhclmi", M, chunks).flatten(-2)
 
 
-def prope_qkv(
-    q: Tensor,
-    k: Tensor,
-    v: Tensor,
-    viewmats: Tensor,
-    Ks: Tensor | None,
-    tables: dict[str, Tensor],
-    image_width: int,
-    image_height: int,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def prope_qkv(q: Tensor, k: Tensor, v: Tensor, viewmats: Tensor, Ks: Tensor | None, tables: dict[str, Tensor],
+              image_width: int, image_height: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The PRoPE transforms applied before SDPA.
 
     Args:
@@ -191,16 +183,8 @@ def prope_output(o: Tensor, P: Tensor, tables: dict[str, Tensor]) -> Tensor:
     return torch.cat([proj, _rotate_xy(rope, tables, inverse=True)], dim=-1).flatten(2, 3)
 
 
-def prope_attention(
-    q: Tensor,
-    k: Tensor,
-    v: Tensor,
-    viewmats: Tensor,
-    Ks: Tensor | None,
-    tables: dict[str, Tensor],
-    image_width: int,
-    image_height: int,
-) -> Tensor:
+def prope_attention(q: Tensor, k: Tensor, v: Tensor, viewmats: Tensor, Ks: Tensor | None, tables: dict[str, Tensor],
+                    image_width: int, image_height: int) -> Tensor:
     """PRoPE attention over the tokens of ``C`` cameras: ``[B, H, C·L, D] -> [B, H, C·L, D]``."""
     q, k, v, P = prope_qkv(q, k, v, viewmats, Ks, tables, image_width, image_height)
     return prope_output(attend(q, k, v), P, tables)

@@ -12,16 +12,15 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
 from twoxplat import console
 from twoxplat.cameras import Cameras, intrinsics_vector, scene_normalization
-from twoxplat.errors import OutOfMemoryError, UsageError
+from twoxplat.errors import UsageError
 from twoxplat.experts.appearance.mvp.load import WEIGHTS_HINT
 from twoxplat.experts.appearance.mvp.model import MVP
 from twoxplat.experts.base import AppearanceResult, check_gaussian_count
@@ -30,12 +29,10 @@ from twoxplat.experts.hub import APPEARANCE
 from twoxplat.gaussians import Gaussians, transform_gaussians
 from twoxplat.io.images import load_views
 from twoxplat.runtime import (
-    available_memory, format_bytes, precision_label, precision_name, resolve_device, resolve_precision,
+    available_memory, format_bytes, guard_memory, precision_label, precision_name, resolve_device, resolve_precision,
     timed_forward,
 )
 
-if TYPE_CHECKING:
-    from twoxplat.pipeline.splat import SplatConfig
 
 #: Where the MVP / 2Xplat weights are published (looked up in the local hub cache only).
 DEFAULT_MVP_CHECKPOINT = "HwasikJeong/2Xplat"
@@ -133,19 +130,24 @@ def check_mvp_memory(mvp_config, views: int, size: int, device: "torch.device",
         if available is None or need <= available:
             break
     chunked = f", DPT head {chunk} view(s) at a time" if chunk else ""
-    console.log(f"mvp: estimated peak memory {format_bytes(estimate)} ({format_bytes(weights)} weights, {precision}{chunked}) for "
-                f"{views} views at {size}x{size}; {format_bytes(available) if available is not None else 'unknown'} "
-                f"available on {device}")
-    if available is not None and need > available:
-        raise OutOfMemoryError(
-            f"mvp: {views} views at {size}x{size} need about {format_bytes(need)} more on {device} ({precision}, even with "
-            f"the DPT head one view at a time) but only {format_bytes(available)} is available; use fewer --views or a "
-            "lower --resolution"
-        )
+    guard_memory(f"mvp: {views} views at {size}x{size}", estimate, f"{format_bytes(weights)} weights, {precision}{chunked}",
+                 need, available, device, f"{precision}, even with the DPT head one view at a time",
+                 "use fewer --views or a lower --resolution")
     return {"dpt_chunk": chunk, "estimate_bytes": estimate, "weights_bytes": weights, "available_bytes": available}
 
 
-def run(images: Path, cams: Cameras, points, config: "SplatConfig", checkpoint: str, size: int) -> AppearanceResult:
+@dataclass(frozen=True)
+class MVPOptions:
+    """What the mvp expert reads of the ``splat`` options; the stage fills each field from its option of the same
+    name (:class:`twoxplat.pipeline.splat.SplatConfig`, where each is documented)."""
+
+    vdo: bool = True
+    precision: str = "auto"
+    max_gaussians: int = 5_000_000
+    device: str = "auto"
+
+
+def run(images: Path, cams: Cameras, points, config: MVPOptions, checkpoint: str, size: int) -> AppearanceResult:
     """MVP Gaussians of the context views ``cams`` (world frame) from ``size``² crops, their stats and the seconds of
     each step (``points``: unused)."""
     from twoxplat.experts.appearance.mvp.cost import estimate_flops

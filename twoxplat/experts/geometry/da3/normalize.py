@@ -6,18 +6,19 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from twoxplat.cameras import normalize_scene
+from twoxplat.cameras import SceneNormalization, scene_normalization
 from twoxplat.experts.geometry.da3.model import DepthAnything3
 
 
 def normalize_predicted_cameras(c2w: Tensor, fxfycxcy: Tensor, num_inputs: int,
-                                intrinsics_scale: tuple[float, float] = (1.0, 1.0)) -> dict:
+                                intrinsics_scale: tuple[float, float] = (1.0, 1.0), detach_scale: bool = False) -> dict:
     """Split predicted cameras into inputs and targets and normalise them with the inputs' frame and scale.
 
     Args:
         c2w: ``[B, V+T, 4, 4]`` camera-to-world; fxfycxcy: ``[B, V+T, 4]`` pixels at the DA3 resolution.
         num_inputs: V; views ``[0, V)`` are inputs, the rest targets (which never shape the normalisation).
         intrinsics_scale: (sx, sy) applied to (fx, cx) and (fy, cy).
+        detach_scale: stop gradients through the scale, as the official training does for predicted cameras.
     Returns:
         ``input_c2w [B, V, 4, 4]``, ``target_c2w [B, T, 4, 4]`` (None when T = 0), ``input_fxfycxcy``,
         ``target_fxfycxcy`` (None when T = 0) and the :class:`~twoxplat.cameras.SceneNormalization`.
@@ -26,7 +27,10 @@ def normalize_predicted_cameras(c2w: Tensor, fxfycxcy: Tensor, num_inputs: int,
     fxfycxcy = fxfycxcy * torch.tensor([sx, sy, sx, sy], dtype=fxfycxcy.dtype, device=fxfycxcy.device)
     V = num_inputs
     has_targets = c2w.shape[1] > V
-    input_c2w, target_c2w, norm = normalize_scene(c2w[:, :V], c2w[:, V:] if has_targets else None)
+    norm = scene_normalization(c2w[:, :V])
+    if detach_scale:
+        norm = SceneNormalization(frame=norm.frame, scale=norm.scale.detach())
+    input_c2w, target_c2w = norm.apply(c2w[:, :V]), norm.apply(c2w[:, V:]) if has_targets else None
     return {
         "input_c2w": input_c2w, "target_c2w": target_c2w,
         "input_fxfycxcy": fxfycxcy[:, :V], "target_fxfycxcy": fxfycxcy[:, V:] if has_targets else None,

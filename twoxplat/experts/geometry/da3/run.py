@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -22,16 +23,15 @@ import numpy as np
 import pycolmap
 
 from twoxplat import console
-from twoxplat.errors import BadInputError, MissingWeightsError, OutOfMemoryError, ReconstructionError, UsageError
+from twoxplat.errors import BadInputError, MissingWeightsError, ReconstructionError, UsageError
 from twoxplat.experts.base import GeometryResult
-from twoxplat.experts.geometry.sfm.reconstruct import SfMOptions, camera_centers
-from twoxplat.runtime import available_memory, format_bytes, precision_label, precision_name
+from twoxplat.experts.geometry.sfm.reconstruct import SfMOptions, registered_centers
+from twoxplat.runtime import available_memory, format_bytes, guard_memory, precision_label, precision_name
 
 if TYPE_CHECKING:
     import torch
 
     from twoxplat.cameras import Cameras
-    from twoxplat.pipeline.poses import PosesConfig
 
 #: Environment variable naming the DA3 checkpoint used when ``--checkpoint`` is not given.
 ENV_DA3_CHECKPOINT = "TWOXPLAT_DA3_CHECKPOINT"
@@ -39,6 +39,25 @@ ENV_DA3_CHECKPOINT = "TWOXPLAT_DA3_CHECKPOINT"
 DA3_UPSTREAM_RESOLUTION = 504  # upstream DA3 files: the API's upper-bound resize of the long side
 DA3_TWOXPLAT_RESOLUTION = 224  # the 2Xplat geometry expert: the training square (cover + centre crop)
 
+
+@dataclass(frozen=True)
+class DA3Options:
+    """What the da3 expert reads of the ``poses`` options; the stage fills each field from its option of the same
+    name (:class:`twoxplat.pipeline.poses.PosesConfig`, where each is documented)."""
+
+    camera_mode: str = "auto"
+    intrinsics: tuple[float, float, float, float] | None = None
+    resolution: int | None = None  #: network input side; None: DA3_UPSTREAM_RESOLUTION / DA3_TWOXPLAT_RESOLUTION
+    triangulate: bool = False
+    ba: bool = False
+    depth: bool = False
+    precision: str = "auto"
+    matcher: str = "auto"  # matcher, vocab_tree, threads, backend_log: the SIFT tracks of triangulate / ba
+    vocab_tree: Path | None = None
+    threads: int = 1
+    backend_log: str = "warning"
+    seed: int = 0
+    device: str = "auto"
 
 
 def find_checkpoint(spec: str | None, variant: str | None = None) -> tuple[str | None, str]:
@@ -98,17 +117,13 @@ def check_da3_memory(preset: str, views: int, height: int, width: int, device: "
                    - params * act_dtype.itemsize)
     need = activations + (weights if device.type == "cuda" else 0)
     total = weights + activations + RUNTIME_OVERHEAD_BYTES
-    available = available_memory(device)
     precision = precision_label(autocast_dtype)
-    console.log(f"da3: estimated peak memory {format_bytes(total)} ({format_bytes(weights)} weights + {format_bytes(activations)} "
-                f"activations + {format_bytes(RUNTIME_OVERHEAD_BYTES)} runtime, {precision}) for {views} views at "
-                f"{width}x{height}; {format_bytes(available) if available is not None else 'unknown'} available on {device}")
-    if available is not None and need > available:
-        raise OutOfMemoryError(
-            f"da3: {views} views at {width}x{height} need about {format_bytes(need)} more on {device} ({preset}, "
-            f"{precision}; estimate {format_bytes(total)} in all) but only {format_bytes(available)} is available; "
-            "use fewer views (--max-views) or a lower --resolution"
-        )
+    available = available_memory(device)
+    guard_memory(
+        f"da3: {views} views at {width}x{height}", total, f"{format_bytes(weights)} weights + "
+        f"{format_bytes(activations)} activations + {format_bytes(RUNTIME_OVERHEAD_BYTES)} runtime, {precision}",
+        need, available, device, f"{preset}, {precision}; estimate {format_bytes(total)} in all",
+        "use fewer views (--max-views) or a lower --resolution")
     return {"estimate_bytes": total, "weights_bytes": weights, "available_bytes": available}
 
 
@@ -149,13 +164,13 @@ def _da3_input(upstream: bool, resolution: int | None) -> tuple[str, int, str]:
     return "cover", rounded, f"2Xplat: resize to cover, centre crop to {rounded}x{rounded}"
 
 
-def _centre_spread(centers: np.ndarray) -> float:
+def _center_spread(centers: np.ndarray) -> float:
     """RMS distance ``[N, 3]`` camera centres have from their mean (a scale that a similarity multiplies)."""
     return float(np.sqrt(((centers - centers.mean(0)) ** 2).sum(-1).mean()))
 
 
 def _predicted_cameras(pred: dict, plans: list, names: list[str], size: tuple[int, int],
-                       config: "PosesConfig") -> tuple["Cameras", str, str]:
+                       config: DA3Options) -> tuple["Cameras", str, str]:
     """``(cameras at the stored size, camera mode, how K was obtained)`` from one scene's DA3 outputs.
 
     w2c = inverse of the predicted c2w (OpenCV axes, DA3's world frame); K goes back through each view's
@@ -185,7 +200,7 @@ def _predicted_cameras(pred: dict, plans: list, names: list[str], size: tuple[in
     return cameras, camera_mode, how
 
 
-def _tracks_for(cameras: "Cameras", image_dir: Path, config: "PosesConfig", timings: dict
+def _tracks_for(cameras: "Cameras", image_dir: Path, config: DA3Options, timings: dict
                 ) -> tuple[pycolmap.Reconstruction, float | None, float]:
     """Triangulate SIFT tracks for the predicted ``cameras`` and, with ``config.ba``, bundle-adjust them.
 
@@ -211,13 +226,13 @@ def _tracks_for(cameras: "Cameras", image_dir: Path, config: "PosesConfig", timi
     if not config.ba:
         return rec, error, 1.0
     start = time.perf_counter()
-    before = _centre_spread(camera_centers(rec, cameras.names))
+    before = _center_spread(registered_centers(rec, cameras.names))
     # Intrinsics stay fixed: each image has its own camera here, and per-image focal lengths over a few views
     # trade off against depth (measured on exact cameras: focal +25%, rotations drifting by 5°).
     error = bundle_adjust(rec, refine_poses=True, log_level=config.backend_log)
     timings["bundle_adjust"] = time.perf_counter() - start
     console.log(f"da3: bundle adjustment (poses and points) -> mean reprojection error {error:.3f} px")
-    after = _centre_spread(camera_centers(rec, cameras.names))
+    after = _center_spread(registered_centers(rec, cameras.names))
     return rec, error, after / before if before > 0 else 1.0
 
 
@@ -262,7 +277,7 @@ def _check_prediction(cameras) -> None:
 
 
 def run(
-    image_dir: Path, names: list[str], size: tuple[int, int], config: "PosesConfig", checkpoint: str
+    image_dir: Path, names: list[str], size: tuple[int, int], config: DA3Options, checkpoint: str
 ) -> GeometryResult:
     """The learned backend: the DA3 geometry expert predicts every camera in one forward pass.
 

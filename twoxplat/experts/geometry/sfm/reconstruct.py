@@ -368,7 +368,7 @@ def registered_names(rec: pycolmap.Reconstruction) -> set[str]:
     return {im.name for im in rec.images.values() if im.has_pose}
 
 
-def camera_centers(rec: pycolmap.Reconstruction, names: Sequence[str]) -> np.ndarray:
+def registered_centers(rec: pycolmap.Reconstruction, names: Sequence[str]) -> np.ndarray:
     """``[N, 3]`` camera centres of the images ``names`` of ``rec`` (world frame of ``rec``)."""
     by_name = {im.name: im for im in rec.images.values()}
     return np.stack([by_name[n].projection_center() for n in names])
@@ -383,7 +383,7 @@ def check_camera_spread(rec: pycolmap.Reconstruction, names: Sequence[str]) -> N
     """
     if len(names) < 3:
         return
-    c = camera_centers(rec, names)
+    c = registered_centers(rec, names)
     d = np.linalg.norm(c[:, None] - c[None], axis=-1)
     extent = d.max()
     np.fill_diagonal(d, np.inf)

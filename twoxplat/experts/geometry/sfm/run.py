@@ -2,19 +2,38 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from twoxplat import console
 from twoxplat.experts.base import GeometryResult
 from twoxplat.experts.geometry.sfm.reconstruct import SfMOptions, reconstruct
 
-if TYPE_CHECKING:
-    from twoxplat.pipeline.poses import PosesConfig
+
+@dataclass(frozen=True)
+class SfMExpertOptions:
+    """What the sfm expert reads of the ``poses`` options; the stage fills each field from its option of the same
+    name (:class:`twoxplat.pipeline.poses.PosesConfig`, where each is documented). ``triangulate``, ``ba`` and
+    ``precision`` are read only to say that they change nothing here."""
+
+    camera_mode: str = "auto"
+    intrinsics: tuple[float, float, float, float] | None = None
+    focal_prior: bool = True
+    resolution: int | None = None  #: largest image side SIFT works at (None: COLMAP's default)
+    matcher: str = "auto"
+    mapper: str = "incremental"
+    vocab_tree: Path | None = None
+    threads: int = 1
+    backend_log: str = "warning"
+    triangulate: bool = False
+    ba: bool = False
+    precision: str = "auto"
+    seed: int = 0
+    device: str = "auto"
 
 
-def run(image_dir: Path, names: list[str], size: tuple[int, int], config: "PosesConfig", checkpoint: str | None = None
-        ) -> GeometryResult:
+def run(image_dir: Path, names: list[str], size: tuple[int, int], config: SfMExpertOptions,
+        checkpoint: str | None = None) -> GeometryResult:
     """The classical geometry expert: pycolmap SfM of ``names``, largest model (``checkpoint``: unused)."""
     if config.triangulate or config.ba:
         console.log("sfm: points3D come from SfM tracks and are bundle-adjusted during mapping "

@@ -11,8 +11,8 @@ import torch
 
 from twoxplat.cameras import Cameras, invert_se3, look_at_c2w
 from twoxplat.gaussians import SH_C0, Gaussians
-from twoxplat.experts.refinement import optimise
-from twoxplat.experts.refinement.optimise import CLASSICAL, POST_OPTIMISATION, camera_extent, optimise_gaussians
+from twoxplat.experts.refinement import optimize
+from twoxplat.experts.refinement.optimize import CLASSICAL, POST_OPTIMIZATION, camera_extent, optimize_gaussians
 from twoxplat.render.scene import render_gaussians
 
 W, H, VIEWS = 32, 24, 4
@@ -55,9 +55,9 @@ def _mse(gaussians: Gaussians, cameras: Cameras, images) -> float:
 def test_fits_and_is_reproducible(scene, preset):
     cameras, images = scene
     start = _gaussians(150, 1, opacity_sh=False)
-    config = replace(CLASSICAL if preset == "classical" else POST_OPTIMISATION, iterations=40, budget_s=None,
+    config = replace(CLASSICAL if preset == "classical" else POST_OPTIMIZATION, iterations=40, budget_s=None,
                      backend="cpu")
-    runs = [optimise_gaussians(start, images, cameras, config, torch.Generator().manual_seed(3)) for _ in range(2)]
+    runs = [optimize_gaussians(start, images, cameras, config, torch.Generator().manual_seed(3)) for _ in range(2)]
     (g1, cams1, stats1), (g2, _, _) = runs
     assert stats1["steps_done"] == 40 and len(stats1["loss_curve"]) == 40
     assert _mse(g1, cameras, images) < 0.7 * _mse(start, cameras, images)
@@ -71,7 +71,7 @@ def test_pruning_keeps_rows_consistent_and_view_dependent_opacity(scene):
     start = _gaussians(150, 2, opacity_sh=True)
     start.opacity_sh[:40, 0] = -20.0  # transparent from every direction
     config = replace(CLASSICAL, iterations=20, budget_s=None, backend="cpu", prune_at=(0.5,))
-    g, _, stats = optimise_gaussians(start, images, cameras, config)
+    g, _, stats = optimize_gaussians(start, images, cameras, config)
     assert stats["pruned"] >= 40 and len(g) == 150 - stats["pruned"]
     assert all(getattr(g, k).shape[0] == len(g) for k in ("means", "quats", "log_scales", "sh", "opacity_sh"))
     torch.testing.assert_close(g.opacity_logits, SH_C0 * g.opacity_sh[:, 0])
@@ -80,9 +80,9 @@ def test_pruning_keeps_rows_consistent_and_view_dependent_opacity(scene):
 def test_poses_move_only_with_poses(scene):
     cameras, images = scene
     start = _gaussians(150, 1, opacity_sh=False)
-    config = replace(POST_OPTIMISATION, iterations=8, backend="cpu")
-    _, fixed, _ = optimise_gaussians(start, images, cameras, config)
-    _, moved, _ = optimise_gaussians(start, images, cameras, replace(config, with_poses=True))
+    config = replace(POST_OPTIMIZATION, iterations=8, backend="cpu")
+    _, fixed, _ = optimize_gaussians(start, images, cameras, config)
+    _, moved, _ = optimize_gaussians(start, images, cameras, replace(config, with_poses=True))
     assert torch.equal(fixed.w2c, cameras.w2c)
     assert not torch.equal(moved.w2c, cameras.w2c) and moved.w2c.dtype == cameras.w2c.dtype
     R = moved.w2c[:, :3, :3]
@@ -91,8 +91,8 @@ def test_poses_move_only_with_poses(scene):
 
 def test_camera_extent_is_3dgs_radius(scene):
     cameras, _ = scene
-    centres = torch.linalg.inv(cameras.w2c)[:, :3, 3]
-    expected = 1.1 * float((centres - centres.mean(0)).norm(dim=-1).max())
+    centers = torch.linalg.inv(cameras.w2c)[:, :3, 3]
+    expected = 1.1 * float((centers - centers.mean(0)).norm(dim=-1).max())
     assert camera_extent(cameras) == pytest.approx(expected, rel=1e-9)
     assert camera_extent(cameras.select([0])) == 1.0
 
@@ -102,25 +102,25 @@ class FakeClock:
 
     def __init__(self, monkeypatch, first: float, step: float) -> None:
         self.now, self.first, self.step, self.renders = 1000.0, first, step, 0
-        real_render = optimise.render_gaussians
+        real_render = optimize.render_gaussians
 
         def render(*args, **kwargs):
             self.now += self.first if self.renders == 0 else self.step
             self.renders += 1
             return real_render(*args, **kwargs)
 
-        monkeypatch.setattr(optimise, "_clock", lambda: self.now)
-        monkeypatch.setattr(optimise, "render_gaussians", render)
+        monkeypatch.setattr(optimize, "_clock", lambda: self.now)
+        monkeypatch.setattr(optimize, "render_gaussians", render)
 
 
 def test_the_schedule_is_in_steps_whatever_the_clock_says(scene, monkeypatch):
     cameras, images = scene
     start = _gaussians(150, 1, opacity_sh=False)
     config = replace(CLASSICAL, iterations=12, backend="cpu")
-    assert CLASSICAL.budget_s is None and CLASSICAL.iterations == optimise.CLASSICAL_STEPS
-    fast, _, _ = optimise_gaussians(start, images, cameras, config, torch.Generator().manual_seed(3))
+    assert CLASSICAL.budget_s is None and CLASSICAL.iterations == optimize.CLASSICAL_STEPS
+    fast, _, _ = optimize_gaussians(start, images, cameras, config, torch.Generator().manual_seed(3))
     FakeClock(monkeypatch, first=500.0, step=100.0)  # a slow machine: no budget, so nothing may change
-    slow, _, stats = optimise_gaussians(start, images, cameras, config, torch.Generator().manual_seed(3))
+    slow, _, stats = optimize_gaussians(start, images, cameras, config, torch.Generator().manual_seed(3))
     assert (stats["steps_done"], stats["steps_planned"], stats["stopped_by_budget"]) == (12, 12, False)
     assert stats["seconds"] == 500.0 + 11 * 100.0
     for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
@@ -136,7 +136,7 @@ def test_the_budget_is_a_limit(scene, monkeypatch, capsys, first, budget, steps_
     cameras, images = scene
     clock = FakeClock(monkeypatch, first=first, step=1.0)
     config = replace(CLASSICAL, iterations=40, budget_s=budget, backend="cpu")
-    _, _, stats = optimise_gaussians(_gaussians(150, 1, opacity_sh=False), images, cameras, config)
+    _, _, stats = optimize_gaussians(_gaussians(150, 1, opacity_sh=False), images, cameras, config)
     assert (stats["steps_done"], stats["steps_planned"], stats["stopped_by_budget"]) == (steps_done, 40, True)
     assert len(stats["loss_curve"]) == steps_done
     assert clock.renders == steps_done
@@ -150,7 +150,7 @@ def test_the_budget_is_a_limit(scene, monkeypatch, capsys, first, budget, steps_
 def test_progress_reports_steps_loss_psnr_and_gaussians(scene, capsys):
     cameras, images = scene
     config = replace(CLASSICAL, iterations=6, backend="cpu")
-    _, _, stats = optimise_gaussians(_gaussians(150, 1, opacity_sh=False), images, cameras, config)
+    _, _, stats = optimize_gaussians(_gaussians(150, 1, opacity_sh=False), images, cameras, config)
     lines = [line for line in capsys.readouterr().err.splitlines() if "optimising" in line]
     assert len(lines) == 1, lines  # piped: one closing line, not one per step
     assert "optimising: 6/6 steps in" in lines[0] and "warning" not in lines[0]
@@ -162,7 +162,7 @@ def test_progress_reports_steps_loss_psnr_and_gaussians(scene, capsys):
 def test_zero_steps_return_the_input(scene):
     cameras, images = scene
     start = _gaussians(150, 1, opacity_sh=False)
-    g, _, stats = optimise_gaussians(start, images, cameras, replace(CLASSICAL, iterations=0, backend="cpu"))
+    g, _, stats = optimize_gaussians(start, images, cameras, replace(CLASSICAL, iterations=0, backend="cpu"))
     assert (stats["steps_done"], stats["stopped_by_budget"]) == (0, False)
     assert torch.equal(g.means, start.means) and torch.equal(g.sh, start.sh)
 
@@ -171,4 +171,4 @@ def test_zero_steps_return_the_input(scene):
 def test_bad_schedules_are_refused(scene, change):
     cameras, images = scene
     with pytest.raises(ValueError, match="iterations must be >= 0 and budget_s None or > 0"):
-        optimise_gaussians(_gaussians(10, 1, opacity_sh=False), images, cameras, replace(CLASSICAL, **change))
+        optimize_gaussians(_gaussians(10, 1, opacity_sh=False), images, cameras, replace(CLASSICAL, **change))

@@ -48,7 +48,7 @@ _clock = time.perf_counter
 
 
 @dataclass(frozen=True)
-class OptimiseConfig:
+class OptimizeConfig:
     """Settings of :func:`optimise_gaussians`; the defaults are :data:`CLASSICAL`'s."""
 
     iterations: int = CLASSICAL_STEPS  #: the step schedule (0: no optimisation)
@@ -79,9 +79,9 @@ class OptimiseConfig:
 
 
 #: The classical appearance expert's fit (the defaults).
-CLASSICAL = OptimiseConfig()
+CLASSICAL = OptimizeConfig()
 #: ``refine --mode gaussians``: 3DGS's learning rates, constant, full resolution, no pruning, 300 steps.
-POST_OPTIMISATION = OptimiseConfig(
+POST_OPTIMIZATION = OptimizeConfig(
     iterations=300, budget_s=None, lr_means=1.6e-4, lr_means_final=1.0, lr_quats=1e-3, lr_scales=5e-3,
     lr_opacity=2.5e-2, lr_sh=2.5e-3, coarse_fraction=0.0, prune_at=(),
 )
@@ -114,11 +114,11 @@ def box_ssim(x: Tensor, y: Tensor, window: int = 7) -> Tensor:
     return s.mean()
 
 
-def optimise_gaussians(
+def optimize_gaussians(
     gaussians: Gaussians,
     images: Sequence[Tensor],
     cameras: Cameras,
-    config: OptimiseConfig = CLASSICAL,
+    config: OptimizeConfig = CLASSICAL,
     generator: torch.Generator | None = None,
     perceptual=None,
 ) -> tuple[Gaussians, Cameras, dict]:
@@ -220,7 +220,7 @@ def optimise_gaussians(
     return result, out_cams, stats
 
 
-def _loss(pred: Tensor, gt: Tensor, config: OptimiseConfig, perceptual) -> Tensor:
+def _loss(pred: Tensor, gt: Tensor, config: OptimizeConfig, perceptual) -> Tensor:
     if config.loss != "l1+ssim":
         return image_loss([pred], [gt], config.loss, perceptual, config.lpips_weight)[0]
     loss = (1 - config.ssim_weight) * (pred - gt).abs().mean()
