@@ -875,7 +875,7 @@ def readonly(readonly_root, monkeypatch):
 
 
 WORK = ("twoxplat.experts.appearance.classical.run.run", "twoxplat.experts.appearance.mvp.run.run",
-        "twoxplat.render.rasterization", "twoxplat.experts.geometry.sfm.run.run", "twoxplat.experts.geometry.da3.run.run",
+        "twoxplat.render.rasterization", "twoxplat.render.scene.rasterization", "twoxplat.experts.geometry.sfm.run.run", "twoxplat.experts.geometry.da3.run.run",
         "twoxplat.pipeline.refine.run_epa",
         "twoxplat.pipeline.evaluate.evaluate_images", "twoxplat.pipeline.convert._read",
         "twoxplat.training.data.find_scenes", "twoxplat.pipeline.run._Stages.__call__")
