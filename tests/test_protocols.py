@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from twoxplat.cameras import invert_se3, look_at_c2w
 from twoxplat.cli.main import app
+from twoxplat.cli.tables import print_protocol
 from twoxplat.errors import BadInputError
 from twoxplat.experts.geometry.da3.model import DepthAnything3
 from twoxplat.experts.appearance.mvp.model import MVP, MVP_TINY
@@ -155,7 +156,7 @@ def test_dl3dv_6v_every_setting_with_tiny_experts(dl3dv_root, protocols_dir, tmp
     auc = s["pose_auc"]
     assert auc["scenes"] == 2 and "context" in auc["views"]
     assert all(0 <= auc[v][f"auc@{t}"] <= 1 for v in ("v1_yonosplat", "v2_vggt") for t in (5, 10, 20))
-    protocols.print_table(result)
+    print_protocol(result)
     text = capsys.readouterr().out
     for label in ("GT pose + K", "pose-free", "\u2020", "PSNR", "SSIM", "LPIPS", "@5", "@20", "V1 YoNoSplat"):
         assert label in text

@@ -91,6 +91,17 @@ def list_images(folder: str | os.PathLike) -> list[str]:
     return sorted(names)
 
 
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """``(width, height)`` of an image file from its header (nothing is decoded; the stored pixel grid)."""
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        oiio.geterror()
+        raise bad_input(path, "cannot read the image header (missing or not an image)")
+    spec = inp.spec()
+    inp.close()
+    return spec.width, spec.height
+
+
 def _check_decodable(path: Path) -> None:
     if path.suffix.lower() in _OIIO_ONLY:
         inp = oiio.ImageInput.open(str(path))

@@ -18,7 +18,7 @@ Metrics: PSNR / SSIM / LPIPS-VGG per target image (averaged over all target imag
 number of targets), and, when the geometry expert runs, pose AUC@5/10/20 of the predicted **context** cameras
 against the ground truth in both protocols of §7.4 (V1 YoNoSplat, the one the paper compares with; V2 VGGT).
 
-Dataset layouts read (``<root>`` is what the user passes):
+Dataset layouts read (``<root>`` is what the user passes; the files are read by :mod:`twoxplat.io.datasets`):
 
 * ``opencv``: ``<root>/<scene key>/opencv_cameras.json`` (Long-LRM / DL3DV-benchmark format): ``{"frames": [{
   "file_path": path relative to the scene folder (or to ``<root>``), "fx", "fy", "cx", "cy": pixels of the stored image,
@@ -31,7 +31,6 @@ Dataset layouts read (``<root>`` is what the user passes):
 
 from __future__ import annotations
 
-import io
 import json
 import platform
 import time
@@ -41,13 +40,21 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-from PIL import Image
 from torch import Tensor
 
 from twoxplat import __version__, console
 from twoxplat.cameras import intrinsics_matrix, intrinsics_vector, invert_se3, normalize_scene
 from twoxplat.errors import BadInputError, MissingWeightsError, UsageError, bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
+from twoxplat.io.datasets import (
+    DL3DV_CAMERAS,
+    chunk_image,
+    find_chunk_index,
+    opencv_image,
+    pixelsplat_cameras,
+    read_chunk,
+    read_opencv_cameras,
+)
 from twoxplat.io.images import load_image, resize_crop
 from twoxplat.metrics import image as image_metrics
 from twoxplat.metrics import pose as pose_metrics
@@ -57,7 +64,6 @@ from twoxplat.runtime import resolve_device, resolve_precision
 SETTINGS = ("posed", "pose-free", "pose-free+epa")
 #: Row labels in the layout of the paper's tables (REFERENCE §1.3).
 LABELS = {"posed": "GT pose + K", "pose-free": "pose-free", "pose-free+epa": "pose-free \u2020 (EPA)"}
-CAMERAS_FILE = "opencv_cameras.json"
 
 
 @dataclass(frozen=True)
@@ -177,28 +183,12 @@ class Frames:
 
 
 def _opencv_frames(scene_dir: Path, indices: list[int]) -> Frames:
-    path = scene_dir / CAMERAS_FILE
-    try:
-        frames = json.loads(path.read_text())["frames"]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise bad_input(path, f"not a readable {CAMERAS_FILE} with a 'frames' list ({exc})") from None
-    if max(indices) >= len(frames):
-        raise bad_input(path, f"has {len(frames)} frames but the index asks for frame {max(indices)}")
-    images, w2c, K = [], [], []
-    for i in indices:
-        f = frames[i]
-        image = scene_dir / f["file_path"]
-        images.append(load_image(image if image.is_file() else scene_dir.parent / f["file_path"]))
-        w2c.append(torch.tensor(f["w2c"], dtype=torch.float64).reshape(4, 4))
-        K.append(torch.tensor([[f["fx"], 0.0, f["cx"]], [0.0, f["fy"], f["cy"]], [0.0, 0.0, 1.0]], dtype=torch.float64))
-    return Frames(images, torch.stack(w2c), torch.stack(K))
-
-
-def _chunk_index(root: Path) -> Path | None:
-    for candidate in (root / "index.json", root / "test" / "index.json"):
-        if candidate.is_file():
-            return candidate
-    return None
+    path = scene_dir / DL3DV_CAMERAS
+    _, cameras = read_opencv_cameras(path)
+    if max(indices) >= len(cameras):
+        raise bad_input(path, f"has {len(cameras)} frames but the index asks for frame {max(indices)}")
+    images = [load_image(opencv_image(scene_dir, cameras.names[i])) for i in indices]
+    return Frames(images, cameras.w2c[indices], cameras.K[indices])
 
 
 def _chunk_frames(index_path: Path, key: str, indices: list[int], cache: dict) -> Frames:
@@ -206,26 +196,14 @@ def _chunk_frames(index_path: Path, key: str, indices: list[int], cache: dict) -
         cache["index"] = json.loads(index_path.read_text())
     chunk = index_path.parent / cache["index"][key]
     if cache.get("chunk_path") != chunk:
-        try:
-            cache["chunk"] = {item["key"]: item for item in torch.load(chunk, map_location="cpu", weights_only=True)}
-        except Exception as exc:  # noqa: BLE001 - any unreadable chunk is a bad input
-            raise bad_input(chunk, f"not a readable pixelSplat chunk ({type(exc).__name__}: {exc})") from None
+        cache["chunk"] = {item["key"]: item for item in read_chunk(chunk)}
         cache["chunk_path"] = chunk
     item = cache["chunk"].get(key)
     if item is None:
         raise bad_input(chunk, f"scene {key!r} is not in this chunk")
-    cams = torch.as_tensor(item["cameras"], dtype=torch.float64)
-    images, w2c, K = [], [], []
-    for i in indices:
-        pixels = np.asarray(Image.open(io.BytesIO(bytes(item["images"][i].numpy().tobytes()))).convert("RGB"))
-        h, w = pixels.shape[:2]
-        fx, fy, cx, cy = cams[i, :4].tolist()
-        images.append(pixels)
-        K.append(torch.tensor([[fx * w, 0.0, cx * w], [0.0, fy * h, cy * h], [0.0, 0.0, 1.0]], dtype=torch.float64))
-        m = torch.eye(4, dtype=torch.float64)
-        m[:3] = cams[i, 6:].reshape(3, 4)
-        w2c.append(m)
-    return Frames(images, torch.stack(w2c), torch.stack(K))
+    images = [chunk_image(item["images"][i]) for i in indices]
+    w2c, fxfycxcy = pixelsplat_cameras(item["cameras"][indices], [img.shape[1::-1] for img in images])
+    return Frames(images, w2c, intrinsics_matrix(fxfycxcy))
 
 
 class Dataset:
@@ -235,12 +213,12 @@ class Dataset:
         self.root = Path(root)
         if not self.root.is_dir():
             raise bad_input(self.root, "dataset root not found")
-        self.chunk_index = _chunk_index(self.root)
+        self.chunk_index = find_chunk_index(self.root)
         self._cache: dict = {}
         self._chunk_keys: set[str] | None = None
 
     def has(self, key: str) -> bool:
-        if (self.root / key / CAMERAS_FILE).is_file():
+        if (self.root / key / DL3DV_CAMERAS).is_file():
             return True
         if self.chunk_index is None:
             return False
@@ -256,7 +234,7 @@ class Dataset:
         return sorted(keys, key=lambda k: "" if self.layout(k) == "opencv" else str(chunks[k]))
 
     def layout(self, key: str) -> str:
-        return "opencv" if (self.root / key / CAMERAS_FILE).is_file() else "chunks"
+        return "opencv" if (self.root / key / DL3DV_CAMERAS).is_file() else "chunks"
 
     def frames(self, key: str, indices: list[int]) -> Frames:
         if self.layout(key) == "opencv":
@@ -424,7 +402,7 @@ def run_protocol(
     missing = [k for k in keys if k not in set(present)]
     if not present:
         raise bad_input(data_root, f"none of the {len(keys)} scenes of the index is here (e.g. {keys[0]!r}; "
-                                   f"expected <root>/<scene>/{CAMERAS_FILE} or a pixelSplat index.json)")
+                                   f"expected <root>/<scene>/{DL3DV_CAMERAS} or a pixelSplat index.json)")
     if missing:
         console.warn(f"{len(missing)} of {len(keys)} scenes of the index are not in {data_root}; skipped")
     device = resolve_device(config.device)
@@ -478,11 +456,3 @@ def run_protocol(
             tmp.write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")
         console.log(f"wrote {output}")
     return result
-
-
-def print_table(result: dict[str, Any]) -> None:
-    """The old name, kept for its callers: the command line prints the tables, see
-    :func:`twoxplat.cli.tables.print_protocol`."""
-    from twoxplat.cli.tables import print_protocol
-
-    print_protocol(result)

@@ -1,17 +1,15 @@
 """Training data: multi-view scenes with ground-truth cameras, and the frame-window view sampling of §5.3.
 
-Dataset layouts (``find_scenes``, ``format="auto"`` tries them in this order):
+Dataset layouts (``find_scenes``, ``format="auto"`` tries them in this order), the files read by
+:mod:`twoxplat.io.datasets`:
 
 * ``dl3dv``: DL3DV undistorted per scene as the official code reads it (Long-LRM format): one
-  ``opencv_cameras.json`` per scene folder with ``frames[]`` of ``file_path`` (relative to the JSON), ``fx, fy,
-  cx, cy`` (pixels of the stored image), optional ``w, h``, and ``w2c`` (4x4, OpenCV axes). Frames keep the file's
-  order (capture order).
-* ``re10k``: RealEstate10K as converted by pixelSplat-family tools: ``*.torch`` chunk files, each a list of
-  examples ``{"key": str, "url": str, "timestamps": int64 [N], "cameras": float32 [N, 18], "images": [N uint8
-  tensors of JPEG bytes]}``. A camera row is ``[fx/W, fy/H, cx/W, cy/H, 0, 0, w2c[:3, :4] row-major]`` (OpenCV
-  axes). Frames keep the chunk's (temporal) order.
-* ``nerfstudio``: a ``transforms.json`` per scene (DL3DV's own files; OpenGL c2w, read by
-  :func:`twoxplat.io.convert.read_transforms`, sorted by image name, lens distortion refused).
+  ``opencv_cameras.json`` per scene folder, ``file_path`` relative to the JSON. Frames keep the file's order
+  (capture order).
+* ``re10k``: RealEstate10K as converted by pixelSplat-family tools: ``*.torch`` chunk files of examples; the
+  intrinsics are de-normalised with the first frame's size. Frames keep the chunk's (temporal) order.
+* ``nerfstudio``: a ``transforms.json`` per scene (DL3DV's own files; OpenGL c2w, sorted by image name, lens
+  distortion refused).
 * ``colmap``: COLMAP workspaces ``<scene>/images`` + ``<scene>/sparse/0`` (pinhole cameras), sorted by name.
 
 Cameras whose stored size differs from the image by one common factor (a downscaled copy) are rescaled; scenes
@@ -22,7 +20,6 @@ Every image goes through :func:`twoxplat.io.images.resize_crop` (resize to cover
 from __future__ import annotations
 
 import functools
-import io
 import json
 import os
 from dataclasses import dataclass
@@ -31,17 +28,25 @@ from typing import Sequence
 
 import numpy as np
 import torch
-from PIL import Image
 from torch import Tensor
 
 from twoxplat import console
 from twoxplat.cameras import Cameras, intrinsics_matrix, invert_se3, scale_intrinsics
 from twoxplat.errors import UsageError, bad_input
+from twoxplat.io.datasets import (
+    DL3DV_CAMERAS,
+    chunk_image,
+    chunk_image_size,
+    pixelsplat_cameras,
+    read_chunk,
+    read_opencv_cameras,
+    read_transforms,
+    resolve_image,
+)
 from twoxplat.io.images import load_image, resize_crop
 from twoxplat.training.model import Batch
 
 FORMATS = ("auto", "dl3dv", "re10k", "nerfstudio", "colmap")
-DL3DV_CAMERAS = "opencv_cameras.json"
 MAX_TRANSLATION = 1e3
 
 
@@ -67,80 +72,35 @@ class Scene:
     def image(self, i: int) -> np.ndarray:
         """Frame ``i`` as ``[H, W, 3]`` RGB (uint8 for RE10K and 8-bit files, float32 in [0, 1] otherwise)."""
         if self.chunk is not None:
-            data = _read_chunk(self.chunk)[self.example]["images"][i]
-            return np.asarray(Image.open(io.BytesIO(data.numpy().tobytes())).convert("RGB"))
+            return chunk_image(_cached_chunk(self.chunk)[self.example]["images"][i])
         return load_image(self.folder / self.cameras.names[i])
 
 
-def _cameras(names: list[str], w2c: np.ndarray, fxfycxcy: np.ndarray, width: list[int], height: list[int]) -> Cameras:
-    return Cameras(names=names, w2c=torch.from_numpy(np.asarray(w2c, dtype=np.float64)),
-                   K=intrinsics_matrix(torch.from_numpy(np.asarray(fxfycxcy, dtype=np.float64))),
-                   width=torch.tensor(width, dtype=torch.int64), height=torch.tensor(height, dtype=torch.int64))
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    with Image.open(path) as im:
-        return im.size
-
-
-def read_opencv_cameras(path: Path) -> Scene:
-    """A DL3DV scene from its ``opencv_cameras.json`` (Long-LRM format; see the module docstring)."""
-    try:
-        meta = json.loads(path.read_text())
-        frames = meta["frames"]
-        names = [str(f["file_path"]) for f in frames]
-        w2c = np.array([f["w2c"] for f in frames], dtype=np.float64)
-        fxfycxcy = np.array([[f["fx"], f["fy"], f["cx"], f["cy"]] for f in frames], dtype=np.float64)
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise bad_input(path, f"not an opencv_cameras.json ({type(err).__name__}: {err})") from None
-    if w2c.shape != (len(names), 4, 4) or not names:
-        raise bad_input(path, "every frame needs a 4x4 'w2c'")
-    sizes = [(int(f["w"]), int(f["h"])) if "w" in f and "h" in f else None for f in frames]
-    if any(s is None for s in sizes):
-        first = _image_size(path.parent / names[0])
-        sizes = [s or first for s in sizes]
-    scene_name = str(meta.get("scene_name") or path.parent.name)
-    return Scene(scene_name, _cameras(names, w2c, fxfycxcy, [s[0] for s in sizes], [s[1] for s in sizes]),
-                 folder=path.parent)
-
-
-@functools.lru_cache(maxsize=2)
-def _read_chunk(path: Path) -> list:
-    try:
-        chunk = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - any unpickling problem means a wrong file
-        raise bad_input(path, f"not a pixelSplat RE10K chunk ({type(err).__name__}: {err})") from None
-    if not isinstance(chunk, list) or not all(isinstance(e, dict) and {"cameras", "images"} <= set(e) for e in chunk):
-        raise bad_input(path, "not a pixelSplat RE10K chunk (expected a list of {'cameras', 'images', ...} dicts)")
-    return chunk
+#: :func:`read_chunk` keeping the last two chunks in memory (frames are decoded from their scene's chunk).
+_cached_chunk = functools.lru_cache(maxsize=2)(read_chunk)
 
 
 def read_re10k_chunk(path: Path) -> list[Scene]:
     """The scenes of one pixelSplat-format ``.torch`` chunk (intrinsics de-normalised with the first frame's size)."""
     scenes = []
-    for e, example in enumerate(_read_chunk(path)):
-        cams = example["cameras"].double()
-        n = cams.shape[0]
-        if n == 0 or cams.shape[1] != 18 or len(example["images"]) != n:
-            raise bad_input(path, f"example {e}: cameras must be [N, 18] with one image per row")
-        width, height = Image.open(io.BytesIO(example["images"][0].numpy().tobytes())).size
-        w2c = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
-        w2c[:, :3] = cams[:, 6:].reshape(n, 3, 4)
-        fxfycxcy = cams[:, :4] * torch.tensor([width, height, width, height], dtype=torch.float64)
+    for e, example in enumerate(_cached_chunk(path)):
+        n = len(example["cameras"])
+        width, height = chunk_image_size(example["images"][0])
+        w2c, fxfycxcy = pixelsplat_cameras(example["cameras"], (width, height))
         key = str(example.get("key", f"{path.stem}_{e}"))
         names = [f"{key}/{int(t)}" for t in example.get("timestamps", torch.arange(n))]
-        scenes.append(Scene(key, _cameras(names, w2c.numpy(), fxfycxcy.numpy(), [width] * n, [height] * n),
-                            chunk=path, example=e))
+        cameras = Cameras(names=names, w2c=w2c, K=intrinsics_matrix(fxfycxcy),
+                          width=torch.full((n,), width, dtype=torch.int64),
+                          height=torch.full((n,), height, dtype=torch.int64))
+        scenes.append(Scene(key, cameras, chunk=path, example=e))
     return scenes
 
 
 def read_transforms_scene(path: Path) -> Scene:
     """A scene from a nerfstudio ``transforms.json``; images are found the way the converter finds them."""
-    from twoxplat.io.convert import _resolve_image, read_transforms
-
     cameras = read_transforms([path])
     frames = json.loads(path.read_text())["frames"]
-    parents = [_resolve_image(str(f["file_path"]), path.parent, None).parent for f in frames]
+    parents = [resolve_image(str(f["file_path"]), path.parent, None).parent for f in frames]
     return Scene(path.parent.name, cameras, folder=Path(os.path.commonpath(parents)))
 
 
@@ -156,7 +116,7 @@ def _is_colmap_workspace(folder: Path) -> bool:
 
 def _discover(root: Path, fmt: str) -> list[Scene]:
     if fmt == "dl3dv":
-        return [read_opencv_cameras(p) for p in sorted(root.rglob(DL3DV_CAMERAS))]
+        return [Scene(*read_opencv_cameras(p), folder=p.parent) for p in sorted(root.rglob(DL3DV_CAMERAS))]
     if fmt == "re10k":
         chunks = [root] if root.is_file() else sorted(root.glob("*.torch")) or sorted(root.rglob("*.torch"))
         return [s for c in chunks for s in read_re10k_chunk(c)]
