@@ -304,12 +304,9 @@ def test_render_into_the_scenes_image_folder_is_refused_and_the_photos_survive(w
     assert not leftovers(tmp_path)
 
 
-FOREIGN_OUTPUTS = {
-    # command: (args builder, output folder, where the foreign file lies inside it)
-    "render": (_render_args, "renders", "thesis.txt"),
-    "refine": (_refine_args, "refined", "thesis.txt"),
-    "poses": (_poses_args, "ws", "sparse/0/thesis.txt"),
-    "convert": (_convert_args, "ws", "sparse/0/thesis.txt"),
+FOREIGN_OUTPUTS = {  # command: (args builder, output folder, where the foreign file lies inside it)
+    "render": (_render_args, "renders", "thesis.txt"), "refine": (_refine_args, "refined", "thesis.txt"),
+    "poses": (_poses_args, "ws", "sparse/0/thesis.txt"), "convert": (_convert_args, "ws", "sparse/0/thesis.txt"),
 }
 
 
@@ -408,22 +405,24 @@ def test_an_existing_output_without_overwrite_is_exit_4_and_stays(world, tmp_pat
     assert snapshot(out) == before and not leftovers(tmp_path)
 
 
+def _write_twice(cli, build, world, out) -> None:
+    """The command into ``out``, then again with --overwrite: both succeed."""
+    first = cli(*build(world, out), record=False)
+    assert first.exit_code == EXIT_OK, first.output
+    again = cli(*build(world, out, "--overwrite"))
+    assert again.exit_code == EXIT_OK, again.output
+
+
 def test_rerendering_into_its_own_output_with_overwrite_works(world, tmp_path, cli):
     out = tmp_path / "renders"
-    first = cli(*_render_args(world, out), record=False)
-    assert first.exit_code == EXIT_OK, first.output
-    again = cli(*_render_args(world, out, "--overwrite"))
-    assert again.exit_code == EXIT_OK, again.output
+    _write_twice(cli, _render_args, world, out)
     assert sorted(p.name for p in out.iterdir()) == [".2xplat-manifest.json"] + [f"000{i}.png" for i in range(6)]
     assert not leftovers(tmp_path)
 
 
 def test_rerefining_into_its_own_output_with_overwrite_works(world, tmp_path, cli):
     out = tmp_path / "refined"
-    first = cli(*_refine_args(world, out), record=False)
-    assert first.exit_code == EXIT_OK, first.output
-    again = cli(*_refine_args(world, out, "--overwrite"))
-    assert again.exit_code == EXIT_OK, again.output
+    _write_twice(cli, _refine_args, world, out)
     assert (out / "sparse" / "0").is_dir() and (out / "renders" / "0001.png").is_file()
     assert not leftovers(tmp_path)
 

@@ -24,6 +24,7 @@ EXIT_CODES_HELP = (
 )
 
 
+# One small class per exit code: their alike shape is deliberate (the one pair `duplicates` reports here).
 class TwoxplatError(Exception):
     """Base class: a user-facing error with a one-line message and an exit code."""
 

@@ -95,6 +95,8 @@ def rasterize_bwd(rec, D, offsets, ids, slot_offsets, width, height, t_final, la
                             lj = oy + LANE_Y[i]
                             dx = mx - (fx0 + li)
                             dy = my - (fy0 + lj)
+                            # alpha as forward.py computes it, recomputed rather than stored (a float per
+                            # Gaussian and pixel): the one deliberate repeat of the forward kernel
                             sigma = HALF * (a * dx * dx + c * dy * dy) + b * dx * dy
                             gauss = exp_neg(sigma)
                             raw = o * gauss

@@ -114,6 +114,7 @@ def project_bwd(means, quats, scales, viewmats, Ks, width, height, eps2d, valid,
     Per-Gaussian gradients ``v_means [N, 3]``, ``v_quats [N, 4]``, ``v_scales [N, 3]`` are written directly;
     per-view gradients (``v_view_parts [chunks, C, 3, 4]``, the top rows of viewmats; ``v_K_parts [chunks, C, 4]``
     = fx, fy, cx, cy) are added per fixed chunk (float64)."""
+    # The same chunks and scratch as project_fwd (a deliberate repeat: each kernel stays self-contained for numba).
     C = viewmats.shape[0]
     N = means.shape[0]
     for ch in prange(CHUNKS):
