@@ -20,7 +20,7 @@ from twoxplat.experts.refinement.epa import (
     EPAConfig,
     align_cameras,
     gaussian_renderer,
-    optimise_poses,
+    optimize_poses,
     perturb_left,
     pose_change,
     quat_center_from_w2c,
@@ -142,14 +142,14 @@ def test_epa_recovers_a_perturbed_camera(scene, variant, iterations, lr):
     assert result.losses[-1] == pytest.approx(float((final[0] - images[1]).square().mean()), rel=1e-5)
 
 
-def test_optimise_poses_zero_iterations_is_the_initial_render(scene):
+def test_optimize_poses_zero_iterations_is_the_initial_render(scene):
     gaussians, cameras, images = scene
     render = gaussian_renderer(gaussians, cameras.K[:2], [(32, 24)] * 2, backend="cpu")
-    result = optimise_poses(render, cameras.w2c[:2].float(), list(images[:2]), EPAConfig(iterations=0))
+    result = optimize_poses(render, cameras.w2c[:2].float(), list(images[:2]), EPAConfig(iterations=0))
     torch.testing.assert_close(result.w2c.double(), cameras.w2c[:2], atol=1e-6, rtol=0)
     assert result.losses[0] < 1e-10 and len(result.losses) == 1
     with pytest.raises(ValueError, match="perceptual"):
-        optimise_poses(render, cameras.w2c[:2].float(), list(images[:2]),
+        optimize_poses(render, cameras.w2c[:2].float(), list(images[:2]),
                        EPAConfig(variant="yonosplat", iterations=1))
 
 
@@ -175,7 +175,7 @@ def test_yonosplat_loss_adds_the_weighted_perceptual_term(scene):
         for lin in lpips.lins:  # non-negative heads, as in the published weights
             lin.weight.abs_()
     render = gaussian_renderer(gaussians, start.K, [(32, 24)], backend="cpu")
-    result = optimise_poses(render, start.w2c.float(), [images[1]], EPAConfig(variant="yonosplat", iterations=2),
+    result = optimize_poses(render, start.w2c.float(), [images[1]], EPAConfig(variant="yonosplat", iterations=2),
                             lpips)
     first = render(start.w2c.float())[0].detach()
     mse = float((first - images[1]).square().mean())

@@ -1,8 +1,7 @@
 """Conversion between the camera files users bring and :class:`~twoxplat.cameras.Cameras`: the writers.
 
 The readers of nerfstudio/instant-ngp/NeRF ``transforms.json`` (OpenGL c2w) and LLFF ``poses_bounds.npy`` (LLFF
-axes, near/far bounds) live in :mod:`twoxplat.io.datasets` and are re-exported here for ``2xplat convert``; this
-module writes the same formats back (``transforms.json`` with PINHOLE intrinsics, ``poses_bounds.npy`` with one
+axes, near/far bounds) live in :mod:`twoxplat.io.datasets`; this module writes the same formats back (``transforms.json`` with PINHOLE intrinsics, ``poses_bounds.npy`` with one
 focal length and depth bounds from the model's points). COLMAP models are read and written by
 :mod:`twoxplat.io.colmap`.
 """
@@ -21,18 +20,6 @@ import torch
 from twoxplat.cameras import Cameras, opencv_to_llff_c2w, opengl_to_opencv_c2w
 from twoxplat.console import warn
 from twoxplat.io.atomic import atomic_path
-from twoxplat.io.datasets import (
-    POSES_BOUNDS_FILE,
-    TRANSFORMS_FILE,
-    find_transforms_files,
-    read_poses_bounds,
-    read_transforms,
-)
-
-__all__ = [
-    "POSES_BOUNDS_FILE", "TRANSFORMS_FILE", "depth_bounds", "find_transforms_files", "poses_bounds_array",
-    "read_poses_bounds", "read_transforms", "transforms_dict", "write_poses_bounds", "write_transforms",
-]
 
 
 def _shared_intrinsics(cameras: Cameras) -> bool:

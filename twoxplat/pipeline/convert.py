@@ -16,6 +16,7 @@ import numpy as np
 from twoxplat import console
 from twoxplat.errors import BadInputError, UsageError, bad_input
 from twoxplat.io import convert as formats
+from twoxplat.io import datasets
 from twoxplat.io.atomic import check_writable
 from twoxplat.io.colmap import SparseModel, find_model_dir, read_model, write_model
 from twoxplat.io.layout import MODEL, model_file
@@ -54,8 +55,8 @@ def detect_format(path: Path) -> str:
     found = [
         name for name, hit in (
             ("colmap", _is_colmap(path)),
-            ("transforms", (path / formats.TRANSFORMS_FILE).is_file() or any(path.glob("transforms_*.json"))),
-            ("llff", (path / formats.POSES_BOUNDS_FILE).is_file()),
+            ("transforms", (path / datasets.TRANSFORMS_FILE).is_file() or any(path.glob("transforms_*.json"))),
+            ("llff", (path / datasets.POSES_BOUNDS_FILE).is_file()),
         ) if hit
     ]
     if not found:
@@ -79,8 +80,8 @@ def _source_files(path: Path, source: str) -> list[Path]:
     if source == "colmap":
         return [find_model_dir(path)]
     if source == "transforms":
-        return formats.find_transforms_files(path)
-    return [path / formats.POSES_BOUNDS_FILE if path.is_dir() else path]
+        return datasets.find_transforms_files(path)
+    return [path / datasets.POSES_BOUNDS_FILE if path.is_dir() else path]
 
 
 def _read(sources: list[Path], source: str, config: ConvertConfig) -> tuple[SparseModel, np.ndarray | None,
@@ -91,12 +92,12 @@ def _read(sources: list[Path], source: str, config: ConvertConfig) -> tuple[Spar
         return read_model(model_dir), None, config.images or _workspace_images(model_dir)
     if source == "transforms":
         console.log(f"reading {', '.join(f.name for f in sources)}")
-        return SparseModel(formats.read_transforms(sources, config.images)), None, config.images
+        return SparseModel(datasets.read_transforms(sources, config.images)), None, config.images
     npy = sources[0]
     images = config.images or npy.parent / "images"
     if not images.is_dir():
         raise bad_input(images, "image folder not found (LLFF names come from the sorted images; pass --images DIR)")
-    cameras, bounds = formats.read_poses_bounds(npy, images)
+    cameras, bounds = datasets.read_poses_bounds(npy, images)
     return SparseModel(cameras), bounds, images
 
 
@@ -119,9 +120,9 @@ def main(input: Path, output: Path, config: ConvertConfig | None = None) -> dict
     if config.target == "colmap":
         dest = output / "sparse" / "0"
     elif config.target == "transforms":
-        dest = _output_file(output, formats.TRANSFORMS_FILE, ".json")
+        dest = _output_file(output, datasets.TRANSFORMS_FILE, ".json")
     else:
-        dest = _output_file(output, formats.POSES_BOUNDS_FILE, ".npy")
+        dest = _output_file(output, datasets.POSES_BOUNDS_FILE, ".npy")
     sources = _source_files(input, source)
     colmap = config.target == "colmap"
     check_writable(dest, config.overwrite, is_dir=colmap, inputs=[input, config.images, *sources],

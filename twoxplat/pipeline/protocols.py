@@ -2,7 +2,7 @@
 
 For every scene of a fixed context/target index file (the user passes its path; the official files are listed in
 :data:`PROTOCOLS`), the frames are preprocessed with the paper's resize-to-cover + centre crop
-(:func:`twoxplat.io.images.resize_crop`) and evaluated in up to three settings:
+(:func:`twoxplat.io.preprocess.resize_crop`) and evaluated in up to three settings:
 
 * ``posed`` ("GT pose + K"): the appearance expert (MVP) sees the context images with the ground-truth cameras,
   both normalised with 2Xplat's average-context-camera frame and L∞ scale; targets are rendered from the
@@ -55,10 +55,11 @@ from twoxplat.io.datasets import (
     read_chunk,
     read_opencv_cameras,
 )
-from twoxplat.io.images import load_image, resize_crop
+from twoxplat.io.images import load_image
+from twoxplat.io.preprocess import resize_crop
 from twoxplat.metrics import image as image_metrics
 from twoxplat.metrics import pose as pose_metrics
-from twoxplat.experts.refinement.epa import VARIANTS, EPAConfig, gaussian_renderer, optimise_poses, parameter_frame
+from twoxplat.experts.refinement.epa import VARIANTS, EPAConfig, gaussian_renderer, optimize_poses, parameter_frame
 from twoxplat.runtime import resolve_device, resolve_precision
 
 SETTINGS = ("posed", "pose-free", "pose-free+epa")
@@ -328,7 +329,7 @@ def evaluate_scene(
         if norm is not None:
             w2c0 = invert_se3(norm.apply(p_tgt[None])[0])
         gts = [t.to(g.means.device) for t in tgt_img]
-        result = optimise_poses(render, w2c0.float().to(g.means.device), gts, epa, lpips_model)
+        result = optimize_poses(render, w2c0.float().to(g.means.device), gts, epa, lpips_model)
         row["pose-free+epa"] = _metrics(result.renders, tgt_img, lpips_model)
         row["epa_loss"] = {"first": result.losses[0], "final": result.losses[-1]}
         row["seconds"]["epa"] = time.perf_counter() - start
@@ -343,7 +344,7 @@ def _mean(values: list[float | None]) -> float | None:
     return image_metrics.finite_or_none(float(np.mean(vals)))
 
 
-def summarise(rows: list[dict], settings: tuple[str, ...]) -> dict[str, Any]:
+def summarize(rows: list[dict], settings: tuple[str, ...]) -> dict[str, Any]:
     """Per setting: mean PSNR / SSIM / LPIPS over all target images (None if any PSNR is infinite or LPIPS is
     missing); pose AUCs (V1 over scenes, V2 over pooled pairs)."""
     out: dict[str, Any] = {}
@@ -429,7 +430,7 @@ def run_protocol(
         frames = dataset.frames(key, item["context"] + item["target"])
         rows.append(evaluate_scene(key, frames, item["context"], item["target"], models, config, size,
                                    lpips_model, autocast))
-    summary = summarise(rows, settings)
+    summary = summarize(rows, settings)
     result = {
         "protocol": {
             **asdict(protocol), "resolution": size, "index": str(index), "data_root": str(data_root),

@@ -1,6 +1,6 @@
 """Evaluation-time pose alignment (EPA): fit target cameras to their images with the Gaussians frozen.
 
-Two parametrisations (REFERENCE.md §6), both run by :func:`optimise_poses`:
+Two parametrisations (REFERENCE.md §6), both run by :func:`optimize_poses`:
 
 * ``"2xplat"`` (official 2Xplat ``pose_optimization``): per target, the c2w rotation as a quaternion ``q`` (xyzw,
   normalised at every step) and the camera centre ``t``; ``c2w = [R(q/|q|) | t]``; Adam, lr 1e-4; MSE.
@@ -104,7 +104,7 @@ class EPAConfig:
 
 @dataclass
 class EPAResult:
-    """Outcome of :func:`optimise_poses`.
+    """Outcome of :func:`optimize_poses`.
 
     Attributes:
         w2c: ``[T, 4, 4]`` aligned world-to-camera (detached), in the frame of the input cameras.
@@ -182,7 +182,7 @@ def image_loss(
 
 
 # ---------------------------------------------------------------------------------------------------- EPA
-def optimise_poses(render: Renderer, w2c_init: Tensor, targets: Sequence[Tensor], config: EPAConfig | None = None,
+def optimize_poses(render: Renderer, w2c_init: Tensor, targets: Sequence[Tensor], config: EPAConfig | None = None,
                    perceptual: Perceptual | None = None) -> EPAResult:
     """Align ``T`` cameras to their images with a frozen scene.
 
@@ -311,7 +311,7 @@ def align_cameras(
     if normalization is not None:
         w2c = invert_se3(normalization.apply(invert_se3(w2c)[None])[0])
     images = [img.to(device=gaussians.means.device, dtype=dtype) for img in images]
-    result = optimise_poses(render, w2c.to(device=gaussians.means.device, dtype=dtype), images, config, perceptual)
+    result = optimize_poses(render, w2c.to(device=gaussians.means.device, dtype=dtype), images, config, perceptual)
     aligned = result.w2c.double().cpu()
     if normalization is not None:
         aligned = invert_se3(normalization.invert(invert_se3(aligned)[None])[0])
