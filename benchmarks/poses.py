@@ -24,7 +24,7 @@ all threads; CPU time moves less than wall time when other jobs share the cores)
 forward passes measured as the **peak-RSS delta**: ``/proc/self/status`` VmHWM after the passes minus VmRSS just
 before them, the high-water mark reset through ``/proc/self/clear_refs`` (falls back to ``ru_maxrss`` where that
 is not writable); the weights are resident before, so this is activations plus temporaries. Next to it: the
-stage's own estimate (:func:`twoxplat.experts.geometry.da3.model.estimate_peak_memory` without the weights), which is what the
+stage's own estimate (:func:`twoxplat.experts.geometry.da3.cost.estimate_peak_memory` without the weights), which is what the
 memory guard of ``2xplat poses`` compares with the available memory.
 
     python benchmarks/poses.py                 # both parts: SfM 12 and 24 images, 3 repeats; learned as above

@@ -18,7 +18,7 @@ MVP part (``--part mvp``): forward time and peak memory of the full-size 2Xplat 
 subprocess, so its peak RSS (``ru_maxrss``) is that run's alone; a warm-up pass at 64² comes first and is not timed.
 The floor is the network's FLOP count (``FlopCounterMode`` on one forward on fake tensors, so it costs nothing at
 any view count; matmuls, convs and attention) divided by the rate of a 2048² matmul measured in the same run. The
-memory estimate is :func:`~twoxplat.experts.appearance.mvp.model.estimate_peak_memory`, plus the bf16 weight copy under autocast.
+memory estimate is :func:`~twoxplat.experts.appearance.mvp.cost.estimate_peak_memory`, plus the bf16 weight copy under autocast.
 Default (``--part all``): both parts.
 
     python benchmarks/splat.py --part mvp --mvp-views 6 12        # add 24 when there is time (minutes in fp32)

@@ -43,7 +43,7 @@ from twoxplat.cameras import Cameras, quat_wxyz_to_rotmat
 from twoxplat.experts.appearance.classical import ClassicalConfig, classical_gaussians
 from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.io.colmap import read_model
-from twoxplat.io.images import load_views
+from twoxplat.io.preprocess import load_views
 from twoxplat.experts.refinement.optimize import CLASSICAL, box_ssim, camera_extent
 from twoxplat.pipeline.splat import heldout_psnr, working_size
 from twoxplat.render import rasterization

@@ -11,16 +11,8 @@ from PIL import Image
 from twoxplat.cameras import Cameras
 from twoxplat.errors import BadInputError, OutputExistsError
 from twoxplat.io import images as images_mod
-from twoxplat.io.images import (
-    check_same_size,
-    list_images,
-    load_image,
-    load_images,
-    load_views,
-    plan_resize_crop,
-    resize_crop,
-    write_image,
-)
+from twoxplat.io.images import check_same_size, list_images, load_image, load_images, write_image
+from twoxplat.io.preprocess import load_views, plan_resize_crop, resize_crop
 
 RNG = np.random.default_rng(7)
 

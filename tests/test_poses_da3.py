@@ -35,7 +35,8 @@ from twoxplat.io.layout import output_name
 from twoxplat.experts.geometry.da3.model import PRESETS, DA3Net, DepthAnything3
 from twoxplat.experts.geometry.da3 import run as da3_run
 from twoxplat.experts.geometry.da3.load import load_da3
-from twoxplat.io.images import list_images, load_views, plan_resize_crop, upper_bound_resize
+from twoxplat.io.images import list_images
+from twoxplat.io.preprocess import load_views, plan_resize_crop, upper_bound_resize
 from twoxplat.pipeline import poses
 from twoxplat.synthetic import make_cameras, make_scene, render
 

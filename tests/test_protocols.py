@@ -18,7 +18,7 @@ from twoxplat.cli.tables import print_protocol
 from twoxplat.errors import BadInputError
 from twoxplat.experts.geometry.da3.model import DepthAnything3
 from twoxplat.experts.appearance.mvp.model import MVP, MVP_TINY
-from twoxplat.io.images import resize_crop
+from twoxplat.io.preprocess import resize_crop
 from twoxplat.pipeline import protocols
 from twoxplat.pipeline.protocols import PROTOCOLS, Dataset, ProtocolConfig, ProtocolModels, load_index, run_protocol
 

@@ -21,7 +21,7 @@ from twoxplat.experts.appearance.classical.mvs import (
     MVSConfig, coarse_depth_range, depth_error_against_points, fill_depth, plane_sweep_mvs, select_sources, to_gray,
 )
 from twoxplat.io.colmap import read_model
-from twoxplat.io.images import load_views
+from twoxplat.io.preprocess import load_views
 from twoxplat.io.ply import read_ply
 from twoxplat.metrics.image import psnr
 from twoxplat.pipeline import splat

@@ -29,7 +29,7 @@ from twoxplat.experts.appearance.mvp.load import load_mvp
 from twoxplat.experts.appearance.mvp.run import predict_world_gaussians
 from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.io.colmap import read_model, write_model
-from twoxplat.io.images import load_views
+from twoxplat.io.preprocess import load_views
 from twoxplat.io.ply import read_ply
 from twoxplat.pipeline import splat
 from twoxplat.render.scene import render_gaussians

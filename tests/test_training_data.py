@@ -12,7 +12,8 @@ from PIL import Image
 
 from twoxplat.cameras import invert_se3
 from twoxplat.errors import BadInputError, UsageError
-from twoxplat.io.images import load_image, resize_crop
+from twoxplat.io.images import load_image
+from twoxplat.io.preprocess import resize_crop
 from twoxplat.training import data as D
 
 SIZE = 32

@@ -18,7 +18,8 @@ from twoxplat.cameras import Cameras, quat_wxyz_to_rotmat
 from twoxplat.errors import BadInputError, UsageError
 from twoxplat.io import images as images_mod
 from twoxplat.io.colmap import check_text_names, read_model, read_poses, write_model
-from twoxplat.io.images import list_images, load_image, load_views, verify_images
+from twoxplat.io.images import list_images, load_image, verify_images
+from twoxplat.io.preprocess import load_views
 
 FORMATS = ["bin", "txt", "txt-colmap3"]  # binary; text with rigs/frames (COLMAP 4); text without (COLMAP 3)
 

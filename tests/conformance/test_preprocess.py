@@ -10,7 +10,8 @@ import torch
 from safetensors.numpy import load_file
 
 from twoxplat.cameras import intrinsics_matrix, intrinsics_vector
-from twoxplat.io.images import load_image, resize_crop, write_image
+from twoxplat.io.images import load_image, write_image
+from twoxplat.io.preprocess import resize_crop
 
 CASES = ["landscape_40x30_to_16", "portrait_21x37_to_16", "landscape_40x30_to_16_nocrop", "landscape_40x30_to_h12w20"]
 

@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import OpenImageIO as oiio
 import pycolmap
 
 from twoxplat import __version__, console
@@ -36,7 +35,7 @@ from twoxplat.experts.geometry.da3.run import ENV_DA3_CHECKPOINT, find_checkpoin
 from twoxplat.experts.geometry.sfm.reconstruct import CAMERA_MODES, MAPPERS, MATCHERS, registered_centers
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import check_text_names
-from twoxplat.io.images import list_images, write_image
+from twoxplat.io.images import image_size, list_images, write_image
 from twoxplat.io.layout import DEPTH, MODEL, model_file, output_name
 from twoxplat.runtime import PRECISIONS, check_device_name
 
@@ -85,18 +84,8 @@ def select_views(names: Sequence[str], max_views: int | None) -> list[str]:
     return [names[i] for i in idx]
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    """``(width, height)`` from the file header (no pixel decoding)."""
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise bad_input(path, f"cannot read the image header ({oiio.geterror().strip() or 'unknown error'})")
-    spec = inp.spec()
-    inp.close()
-    return spec.width, spec.height
-
-
 def _common_size(image_dir: Path, names: Sequence[str]) -> tuple[int, int]:
-    sizes = [_image_size(image_dir / n) for n in names]
+    sizes = [image_size(image_dir / n) for n in names]
     for name, size in zip(names, sizes):
         if size != sizes[0]:
             raise bad_input(

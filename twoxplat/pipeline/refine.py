@@ -33,7 +33,8 @@ from twoxplat.errors import MissingWeightsError, UsageError, bad_input
 from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import MANIFEST, Owned, atomic_path, check_writable
 from twoxplat.io.colmap import find_model_dir, read_model, write_model
-from twoxplat.io.images import load_image, load_views, write_image
+from twoxplat.io.images import load_image, write_image
+from twoxplat.io.preprocess import load_views
 from twoxplat.io.layout import REFINED, model_file
 from twoxplat.io.ply import read_ply, write_ply
 from twoxplat.metrics.image import finite_or_none

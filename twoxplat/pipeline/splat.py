@@ -26,7 +26,8 @@ from twoxplat.io.atomic import check_writable
 from twoxplat.io.colmap import read_model
 from twoxplat.experts import base
 from twoxplat.experts.appearance.mvp.run import DEFAULT_MVP_CHECKPOINT, find_checkpoint
-from twoxplat.io.images import list_images, load_views, working_size
+from twoxplat.io.images import list_images
+from twoxplat.io.preprocess import load_views, working_size
 from twoxplat.io.ply import write_ply
 from twoxplat.runtime import resolve_precision
 

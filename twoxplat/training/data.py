@@ -14,7 +14,7 @@ Dataset layouts (``find_scenes``, ``format="auto"`` tries them in this order), t
 
 Cameras whose stored size differs from the image by one common factor (a downscaled copy) are rescaled; scenes
 with non-finite poses, rotations with det ≠ 1 or translations above 1e3 are skipped, as the official loader does.
-Every image goes through :func:`twoxplat.io.images.resize_crop` (resize to cover, centre square crop).
+Every image goes through :func:`twoxplat.io.preprocess.resize_crop` (resize to cover, centre square crop).
 """
 
 from __future__ import annotations
@@ -43,7 +43,8 @@ from twoxplat.io.datasets import (
     read_transforms,
     resolve_image,
 )
-from twoxplat.io.images import load_image, resize_crop
+from twoxplat.io.images import load_image
+from twoxplat.io.preprocess import resize_crop
 from twoxplat.training.model import Batch
 
 FORMATS = ("auto", "dl3dv", "re10k", "nerfstudio", "colmap")

@@ -1,7 +1,7 @@
 """Photometric optimisation of Gaussians (and optionally of the cameras) against posed images, through our rasteriser.
 
 One loop serves the classical appearance expert (a short fit from its MVS start, :data:`CLASSICAL`) and
-``2xplat refine --mode gaussians`` (the post-optimisation of pose-free methods, :data:`POST_OPTIMISATION`); they
+``2xplat refine --mode gaussians`` (the post-optimisation of pose-free methods, :data:`POST_OPTIMIZATION`); they
 differ only in their settings.
 
 3DGS-style: Adam on means, log-scales, rotations, opacity and colour SH; one view per step, the views in seeded
@@ -49,7 +49,7 @@ _clock = time.perf_counter
 
 @dataclass(frozen=True)
 class OptimizeConfig:
-    """Settings of :func:`optimise_gaussians`; the defaults are :data:`CLASSICAL`'s."""
+    """Settings of :func:`optimize_gaussians`; the defaults are :data:`CLASSICAL`'s."""
 
     iterations: int = CLASSICAL_STEPS  #: the step schedule (0: no optimisation)
     budget_s: float | None = None  #: optional wall-clock cap in seconds, checked between steps (None: no cap)

@@ -3,7 +3,7 @@
 1. Plane-sweep MVS (:mod:`.mvs`) over the context views at ``mvs_scale`` × the working resolution: a depth map
    per view with confidence and cross-view consistency filtering; holes are filled by push-pull interpolation.
 2. Pixel-aligned Gaussians (:mod:`.init`): confident pixels first, then filled pixels where nothing covers them.
-3. Unless disabled, a short photometric optimisation (:func:`twoxplat.experts.refinement.optimize.optimise_gaussians`, settings
+3. Unless disabled, a short photometric optimisation (:func:`twoxplat.experts.refinement.optimize.optimize_gaussians`, settings
    :data:`twoxplat.experts.refinement.optimize.CLASSICAL`) against the context images at the working resolution: a fixed schedule of
    :data:`twoxplat.experts.refinement.optimize.CLASSICAL_STEPS` steps, optionally capped by a wall-clock budget.
 
@@ -55,7 +55,7 @@ def classical_gaussians(
 
     ``points`` ``[P, 3]`` (optional sparse world points) bound the MVS depth range. Returns the Gaussians (SH degree
     0, the cameras' world frame) and stats: ``mvs_seconds``, ``init_seconds``, ``optimise`` (see
-    :func:`~twoxplat.experts.refinement.optimize.optimise_gaussians`, without the loss curve), ``matched_fraction``, ``initial_gaussians``.
+    :func:`~twoxplat.experts.refinement.optimize.optimize_gaussians`, without the loss curve), ``matched_fraction``, ``initial_gaussians``.
     """
     config = config or ClassicalConfig()
     H, W = images.shape[-2:]

@@ -16,7 +16,7 @@ from twoxplat.errors import UsageError
 from twoxplat.experts.appearance import classical
 from twoxplat.experts.base import AppearanceResult, check_gaussian_count
 from twoxplat.experts.refinement.optimize import CLASSICAL
-from twoxplat.io.images import load_views, working_size
+from twoxplat.io.preprocess import load_views, working_size
 from twoxplat.runtime import resolve_device
 
 

@@ -1,6 +1,6 @@
 """The MVP appearance expert's adapter: pixel-aligned Gaussians from one forward pass, for the ``splat`` stage.
 
-The context views get the shared resize-to-cover + centre square crop (:func:`twoxplat.io.images.load_views`,
+The context views get the shared resize-to-cover + centre square crop (:func:`twoxplat.io.preprocess.load_views`,
 S×S with S = ``--resolution``, :data:`DEFAULT_RESOLUTION` for the published checkpoints), the cameras are
 normalised to the 2Xplat average frame before the network and the Gaussians mapped back by the exact inverse
 similarity (:func:`predict_world_gaussians`), so the .ply overlays the input COLMAP model. Gaussians exist only for
@@ -27,7 +27,7 @@ from twoxplat.experts.base import AppearanceResult, check_gaussian_count
 from twoxplat.experts.checkpoints import is_hub_spec, resolve_checkpoint, resolve_hub, weights_record
 from twoxplat.experts.hub import APPEARANCE
 from twoxplat.gaussians import Gaussians, transform_gaussians
-from twoxplat.io.images import load_views
+from twoxplat.io.preprocess import load_views
 from twoxplat.runtime import (
     available_memory, format_bytes, guard_memory, precision_label, precision_name, resolve_device, resolve_precision,
     timed_forward,
@@ -107,7 +107,7 @@ def check_mvp_memory(mvp_config, views: int, size: int, device: "torch.device",
                      autocast: torch.dtype | None = None) -> dict:
     """Log the peak-memory estimate of one MVP forward pass and pick the DPT-head chunking that fits.
 
-    :func:`twoxplat.experts.appearance.mvp.model.estimate_peak_memory` with fp32 activations, or bf16 ones under ``autocast``
+    :func:`twoxplat.experts.appearance.mvp.cost.estimate_peak_memory` with fp32 activations, or bf16 ones under ``autocast``
     (:func:`twoxplat.runtime.resolve_precision`), which also caches a bf16 copy of the weights (half their fp32
     size; measured on the CPU: peak RSS 2.35 GiB under autocast vs 2.02 GiB fp32 for 6 views at 224²). The
     weights are already loaded on the CPU, so there only the activations must fit into the available memory; on

@@ -98,7 +98,7 @@ def check_da3_memory(preset: str, views: int, height: int, width: int, device: "
                      with_head: bool, autocast_dtype: "torch.dtype | None" = None) -> dict:
     """Log the peak-memory estimate of one DA3 forward pass and refuse it when it cannot fit.
 
-    The estimate is :func:`twoxplat.experts.geometry.da3.model.estimate_peak_memory` with fp32 weights and activations in
+    The estimate is :func:`twoxplat.experts.geometry.da3.cost.estimate_peak_memory` with fp32 weights and activations in
     ``autocast_dtype`` (None: fp32), plus :data:`twoxplat.runtime.RUNTIME_OVERHEAD_BYTES` for the process peak
     that ``/usr/bin/time`` shows. The weights and the runtime are already resident on the CPU, so there only the
     activations must fit into ``MemAvailable``; on CUDA the weights move too. Raises :class:`OutOfMemoryError`
@@ -294,7 +294,7 @@ def run(
     from twoxplat.experts.checkpoints import resolve_checkpoint, weights_record
     from twoxplat.experts.geometry.da3.cost import estimate_flops
     from twoxplat.io.colmap import build_reconstruction
-    from twoxplat.io.images import load_views
+    from twoxplat.io.preprocess import load_views
     from twoxplat.runtime import resolve_device, resolve_precision, timed_forward
 
     device = resolve_device(config.device)
