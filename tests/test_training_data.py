@@ -55,15 +55,15 @@ def test_sampler_is_stateless_and_shares_the_setting_across_ranks(fern):
         D.FrameWindowSampler([fern], D.parse_settings("40", "1", "1", "2-4"), SIZE)
 
 
-def test_load_views_uses_resize_crop(fern, data_dir):
-    sample = D.load_views(fern, [3, 0], [5], SIZE)
+def test_load_sample_uses_resize_crop(fern, data_dir):
+    sample = D.load_sample(fern, [3, 0], [5], SIZE)
     assert sample.images.shape == (3, 3, SIZE, SIZE) and sample.num_context == 2
     pixels = load_image(data_dir / "fern" / "images" / fern.cameras.names[3])
     chw, K, _ = resize_crop(pixels, fern.cameras.K[3], SIZE)
     assert torch.equal(sample.images[0], chw)
     assert torch.allclose(sample.fxfycxcy[0], torch.stack([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]).float())
     assert torch.allclose(sample.c2w[0].double(), invert_se3(fern.cameras.w2c[3]), atol=1e-6)
-    batch = D.collate([sample, D.load_views(fern, [1, 2], [4], SIZE)])
+    batch = D.collate([sample, D.load_sample(fern, [1, 2], [4], SIZE)])
     assert batch.context_images.shape == (2, 2, 3, SIZE, SIZE) and batch.target_c2w.shape == (2, 1, 4, 4)
 
 
@@ -88,15 +88,15 @@ def test_dl3dv_layout_matches_colmap(fern, data_dir, tmp_path):
     (scene,) = D.find_scenes(tmp_path)
     assert scene.name == "scene_a" and len(scene) == 6
     assert torch.allclose(scene.cameras.w2c, fern.cameras.w2c[:6]) and torch.allclose(scene.cameras.K, fern.cameras.K[:6])
-    ours, ref = D.load_views(scene, [0, 5], [2], SIZE), D.load_views(fern, [0, 5], [2], SIZE)
+    ours, ref = D.load_sample(scene, [0, 5], [2], SIZE), D.load_sample(fern, [0, 5], [2], SIZE)
     assert torch.equal(ours.images, ref.images) and torch.allclose(ours.fxfycxcy, ref.fxfycxcy)
 
 
 def test_downscaled_images_rescale_the_camera(fern, data_dir, tmp_path):
     _write_dl3dv(fern, tmp_path, data_dir / "fern" / "images", scale=0.5)
     (scene,) = D.find_scenes(tmp_path, "dl3dv")
-    sample = D.load_views(scene, [0, 1], [2], SIZE)
-    ref = D.load_views(fern, [0, 1], [2], SIZE)
+    sample = D.load_sample(scene, [0, 1], [2], SIZE)
+    ref = D.load_sample(fern, [0, 1], [2], SIZE)
     assert torch.allclose(sample.fxfycxcy, ref.fxfycxcy, rtol=1e-2)
 
 
@@ -116,8 +116,8 @@ def test_re10k_chunk(fern, data_dir, tmp_path):
     assert scene.name == "abc" and len(scene) == 5
     assert torch.allclose(scene.cameras.K, fern.cameras.K[:5], rtol=1e-5)
     assert torch.allclose(scene.cameras.w2c, fern.cameras.w2c[:5], atol=1e-5)
-    sample = D.load_views(scene, [0, 4], [1], SIZE)
-    ref = D.load_views(fern, [0, 4], [1], SIZE)
+    sample = D.load_sample(scene, [0, 4], [1], SIZE)
+    ref = D.load_sample(fern, [0, 4], [1], SIZE)
     assert (sample.images - ref.images).abs().mean() < 0.03  # JPEG re-encoding
     (tmp_path / "bad.torch").write_bytes(b"not a chunk")
     with pytest.raises(BadInputError):
@@ -126,7 +126,7 @@ def test_re10k_chunk(fern, data_dir, tmp_path):
 
 def test_nerfstudio_layout(data_dir):
     (scene,) = D.find_scenes(data_dir / "fox" / "original", "nerfstudio")
-    sample = D.load_views(scene, [0, 10], [5], SIZE)
+    sample = D.load_sample(scene, [0, 10], [5], SIZE)
     assert sample.images.shape == (3, 3, SIZE, SIZE)
     (colmap,) = D.find_scenes(data_dir / "fox", "colmap")
     assert scene.cameras.names == colmap.cameras.names

@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 from twoxplat.cameras import intrinsics_matrix, invert_se3
 from twoxplat.experts.geometry.da3.model import (
     decode_pose_encoding,
-    dpt_position_embedding,
+    dualdpt_position_embedding,
     normalize_extrinsics_like_api,
 )
 from twoxplat.experts.geometry.da3.load import load_da3
@@ -210,7 +210,7 @@ def test_full_images_only(full_case):
     for j in range(4):
         close_model(values["norm"][j], expected[f"images_only/head/norm{j}"])
         project = values[f"project{j}"]
-        E = dpt_position_embedding(*project.shape[1:], W / H)
+        E = dualdpt_position_embedding(*project.shape[1:], W / H)
         close_model(project + 0.1 * E, expected[f"images_only/head/project{j}_plus_pe"])
     for name in [f"project{j}" for j in range(4)] + [f"resize{j}" for j in range(4)] + [
         f"layer{k}_rn" for k in range(1, 5)] + [f"refinenet{k}{s}" for k in range(1, 5) for s in ("", "_aux")] + [

@@ -283,7 +283,7 @@ class FrameWindowSampler:
 
     def batch(self, step: int) -> Batch:
         _, items = self.plan(step)
-        return collate([load_views(self.scenes[s], ctx, tgt, self.size) for s, ctx, tgt in items])
+        return collate([load_sample(self.scenes[s], ctx, tgt, self.size) for s, ctx, tgt in items])
 
 
 @dataclass
@@ -312,7 +312,7 @@ def _frame_K(scene: Scene, i: int, image: np.ndarray) -> Tensor:
     return scale_intrinsics(K, sx, sy)
 
 
-def load_views(scene: Scene, context: list[int], targets: list[int], size: int) -> Sample:
+def load_sample(scene: Scene, context: list[int], targets: list[int], size: int) -> Sample:
     """Decode and preprocess (:func:`resize_crop`) the context then target frames of ``scene``."""
     frames = list(context) + list(targets)
     images, Ks = [], []
@@ -341,4 +341,4 @@ def collate(samples: list[Sample]) -> Batch:
 
 
 __all__ = ["Scene", "ViewSetting", "DL3DV_SETTINGS", "FrameWindowSampler", "find_scenes", "parse_settings",
-           "read_scene_list", "sample_views", "load_views", "collate"]
+           "read_scene_list", "sample_views", "load_sample", "collate"]

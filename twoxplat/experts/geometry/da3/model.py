@@ -423,8 +423,9 @@ class CameraEncoder(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------------ DualDPT
-def dpt_position_embedding(channels: int, h: int, w: int, aspect: float, device=None) -> Tensor:
-    """DualDPT sin/cos embedding ``[channels, h, w]`` in float32 (quirks 16/21).
+def dualdpt_position_embedding(channels: int, h: int, w: int, aspect: float, device=None) -> Tensor:
+    """DualDPT sin/cos embedding ``[channels, h, w]`` in float32 (quirks 16/21): the maths of MVP's
+    ``dpt_position_embedding``, evaluated as DA3 does (float32 linspace), so each matches its official rounding.
 
     Cell-centre coordinates of ``[-a/δ, a/δ] x [-1/δ, 1/δ]`` (a = W/H of the image, δ = √(a²+1)),
     ``ω_k = 100^(-k/(c/4))``, channels ``[sin x | cos x | sin y | cos y]``.
@@ -443,7 +444,7 @@ def dpt_position_embedding(channels: int, h: int, w: int, aspect: float, device=
 
 
 def _add_pos_embed(x: Tensor, height: int, width: int, ratio: float = 0.1) -> Tensor:
-    E = dpt_position_embedding(x.shape[1], x.shape[2], x.shape[3], width / height, x.device)
+    E = dualdpt_position_embedding(x.shape[1], x.shape[2], x.shape[3], width / height, x.device)
     return x + (ratio * E).to(x.dtype)
 
 
