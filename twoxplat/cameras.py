@@ -227,6 +227,18 @@ def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
     return S @ K
 
 
+def scaled_size(width: int, height: int, resolution: int | None = None, downscale: float | None = None
+                ) -> tuple[int, int]:
+    """``(width, height)`` of an image shown with ``resolution`` px on its long side, or with each side divided by
+    ``downscale`` (aspect kept; sides rounded, at least 1 px); the size itself when neither is given."""
+    if resolution is not None and downscale is not None:
+        raise ValueError("give resolution or downscale, not both")
+    if resolution is None and downscale is None:
+        return int(width), int(height)
+    s = resolution / max(width, height) if resolution is not None else 1.0 / downscale
+    return max(1, round(width * s)), max(1, round(height * s))
+
+
 def normalize_intrinsics_prope(K: Tensor, width: int, height: int) -> Tensor:
     """PRoPE/MVP normalised intrinsics: image plane in ``[-1/2, 1/2]²`` over the full image.
 
@@ -404,3 +416,15 @@ class Cameras:
 
     def select_names(self, names: list[str]) -> "Cameras":
         return self.select([self.index(n) for n in names])
+
+    def scaled(self, resolution: int | None = None, downscale: float | None = None) -> "Cameras":
+        """The same views at another image size (:func:`scaled_size` per camera): K scaled by new/old size on
+        each axis (corner-origin pixels, so the pixel grid maps exactly), poses unchanged."""
+        sizes = [scaled_size(int(w), int(h), resolution, downscale) for w, h in zip(self.width, self.height)]
+        width = torch.tensor([s[0] for s in sizes], dtype=self.width.dtype)
+        height = torch.tensor([s[1] for s in sizes], dtype=self.height.dtype)
+        sx, sy = width.to(self.K.dtype) / self.width, height.to(self.K.dtype) / self.height
+        K = self.K.clone()
+        K[:, 0] *= sx[:, None]
+        K[:, 1] *= sy[:, None]
+        return Cameras(names=list(self.names), w2c=self.w2c, K=K, width=width, height=height)

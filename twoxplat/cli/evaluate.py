@@ -56,9 +56,13 @@ def register(app: typer.Typer) -> None:
             "--max-scenes", min=1, help="Only the first N scenes of the index.", show_default="all",
             rich_help_panel="Benchmark protocols")] = None,
         resolution: Annotated[Optional[int], typer.Option(
-            "--resolution", min=16, max=MAX_RESOLUTION, help="Override the protocol's 224, 16-16384 (multiples of 112 "
-            "work for both experts).",
-            show_default="224", rich_help_panel="Benchmark protocols")] = None,
+            "--resolution", min=16, max=MAX_RESOLUTION, help="Pixels, 16-16384. With --renders: score at this long "
+            "side, renders and images both resized with a box filter (area average; never upsampled). With "
+            "--protocol: the network side instead of 224 (multiples of 112 work for both experts).",
+            show_default="the images' size; 224 with --protocol")] = None,
+        downscale: Annotated[Optional[float], typer.Option(
+            "--downscale", help="With --renders: score with each side of the images divided by this factor (>= 1; "
+            "box filter as --resolution). Not with --resolution.", show_default="1")] = None,
         precision: Annotated[str, typer.Option(
             "--precision", help="MVP autocast: auto (bf16 on CUDA as the official inference, fp32 on the CPU) | fp32 "
             "| bf16 (also on the CPU).", rich_help_panel="Benchmark protocols")] = "auto",
@@ -89,8 +93,8 @@ def register(app: typer.Typer) -> None:
             from twoxplat.pipeline import evaluate as stage  # lazy: keeps --help fast
 
             config = stage.EvalConfig(
-                lpips_weights=lpips_weights, vgg_weights=vgg_weights, lpips=lpips, device=device,
-                overwrite=overwrite, seed=seed,
+                lpips_weights=lpips_weights, vgg_weights=vgg_weights, lpips=lpips, resolution=resolution,
+                downscale=downscale, device=device, overwrite=overwrite, seed=seed,
             )
             result = stage.main(renders, images, poses, reference, output, config)
             if not json_out:
@@ -101,8 +105,9 @@ def register(app: typer.Typer) -> None:
             from twoxplat.errors import UsageError
             from twoxplat.pipeline import protocols
 
-            if renders or images or poses or reference:
-                raise UsageError("--protocol runs a whole benchmark; it does not take --renders/--images/--poses")
+            if renders or images or poses or reference or downscale is not None:
+                raise UsageError("--protocol runs a whole benchmark; it does not take --renders/--images/--poses "
+                                 "or --downscale")
             if data_root is None or index is None:
                 raise UsageError("--protocol needs --data-root DIR and --index FILE (the protocol's index JSON)")
             config = protocols.ProtocolConfig(

@@ -22,17 +22,25 @@ def register(app: typer.Typer) -> None:
         alpha: Annotated[bool, typer.Option("--alpha", help="Also write alpha masks to alpha/*.png. (default: off)")] = False,
         background: Annotated[str, typer.Option(help="Background RGB, each channel in [0, 1].")] = "1,1,1",
         backend: Annotated[str, typer.Option(help="Rasterizer: auto | cpu | gsplat.")] = "auto",
+        resolution: Annotated[Optional[int], typer.Option(
+            help="Long side of the written images in pixels, 16-16384 (aspect kept; the intrinsics follow).",
+            show_default="the model's stored size")] = None,
+        downscale: Annotated[Optional[float], typer.Option(
+            help="Divide each side of the stored size by this factor (> 0; 2 = half size, as 3DGS's -r 2). "
+                 "Not with --resolution.", show_default="1")] = None,
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
-        """Render every camera of a COLMAP model (or a subset) at the model's resolution."""
+        """Render every camera of a COLMAP model (or a subset) at the model's resolution (or --resolution /
+        --downscale)."""
 
         def go() -> dict:
             from twoxplat.pipeline import render as stage  # lazy: keeps --help fast
 
             config = stage.RenderConfig(
                 names=[n for n in names.split(",") if n] if names else None, depth=depth, alpha=alpha,
-                background=background_option(background), backend=backend, device=device, overwrite=overwrite,
+                background=background_option(background), backend=backend, resolution=resolution,
+                downscale=downscale, device=device, overwrite=overwrite,
             )
             return stage.main(ply, poses, output, config)
 

@@ -246,6 +246,21 @@ def load_views(
     )
 
 
+#: How ``eval --resolution/--downscale`` resizes images (renders and ground truth alike), as the JSON records it.
+RESIZE_FILTER = "box (area average: each pixel the coverage-weighted mean of the pixels under it; PIL BOX)"
+
+
+def resize_area(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``image`` ``[H, W, C]`` float32 resized to ``height × width`` with :data:`RESIZE_FILTER`, per channel in
+    float32 (an integer factor gives the mean of each block, to float32 rounding); the image itself when the size
+    is its own."""
+    if image.shape[:2] == (height, width):
+        return image
+    channels = [np.asarray(Image.fromarray(np.ascontiguousarray(image[..., c], dtype=np.float32)).resize(
+        (width, height), Image.Resampling.BOX)) for c in range(image.shape[2])]
+    return np.stack(channels, axis=-1)
+
+
 def working_size(height: int, width: int, resolution: int) -> tuple[int, int]:
     """(h, w) with the long side ``resolution`` (aspect kept, never larger than the input)."""
     s = min(1.0, resolution / max(height, width))

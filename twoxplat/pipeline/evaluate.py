@@ -19,14 +19,16 @@ import pycolmap
 import torch
 
 from twoxplat import __version__, console
-from twoxplat.cameras import invert_se3
+from twoxplat.cameras import invert_se3, scaled_size
 from twoxplat.errors import MissingWeightsError, UsageError, bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import find_model_dir, read_poses
 from twoxplat.io.images import list_images, load_image
+from twoxplat.io.preprocess import RESIZE_FILTER, resize_area
 from twoxplat.metrics import image as image_metrics
 from twoxplat.metrics import pose as pose_metrics
 from twoxplat.metrics.lpips import load_lpips_vgg
+from twoxplat.pipeline.render import check_scale
 from twoxplat.runtime import resolve_device
 
 
@@ -35,6 +37,8 @@ class EvalConfig:
     lpips_weights: Path | None = None  #: LPIPS v0.1 heads ``vgg.pth`` (file or folder)
     vgg_weights: Path | None = None  #: torchvision ``vgg16-397923af.pth`` (file or folder)
     lpips: bool = True  #: compute LPIPS when its weights are found
+    resolution: int | None = None  #: score at this long side (both images resized, RESIZE_FILTER; never upsampled)
+    downscale: float | None = None  #: or with each side of the ground truth divided by this (>= 1)
     device: str = "auto"
     overwrite: bool = False
     seed: int = 0
@@ -84,6 +88,29 @@ def _stats(values: list[float]) -> dict[str, float | None]:
     }
 
 
+def _scored_pair(render: Path, image: Path, config: EvalConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The render and its ground truth as ``[3, H, W]`` float32 at the size they are scored at: the image's own,
+    or :func:`~twoxplat.cameras.scaled_size` of it (both resized with :func:`resize_area`, never upsampled)."""
+    pred, gt = load_image(render), load_image(image)
+    (h, w), (ph, pw) = gt.shape[:2], pred.shape[:2]
+    if config.resolution is None and config.downscale is None:
+        if (ph, pw) != (h, w):
+            raise bad_input(render, f"render is {pw}x{ph} but {image.name} is {w}x{h} (score both at one size with "
+                            "--resolution or --downscale)")
+    else:
+        tw, th = scaled_size(w, h, config.resolution, config.downscale)
+        if tw > w or th > h:
+            raise UsageError(f"--resolution {config.resolution}: larger than {image.name} ({w}x{h}); eval never "
+                             "upsamples")
+        if abs(pw * h - ph * w) > (w + h) / 2:  # more than the rounding of a scaled size
+            raise bad_input(render, f"render is {pw}x{ph}, not the aspect of {image.name} ({w}x{h})")
+        if pw < tw or ph < th:
+            raise bad_input(render, f"render is {pw}x{ph}, smaller than the {tw}x{th} it is scored at; render it "
+                            "larger or score at a lower --resolution")
+        pred, gt = resize_area(pred, tw, th), resize_area(gt, tw, th)
+    return torch.from_numpy(pred).permute(2, 0, 1), torch.from_numpy(gt).permute(2, 0, 1)
+
+
 def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str, Any]:
     """Per-image and aggregate PSNR/SSIM/LPIPS of the renders against the ground truth (matched by name)."""
     pairs, unmatched_pred, unmatched_gt = match_images(renders, images)
@@ -105,13 +132,7 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str
     per_image, sizes = [], set()
     with torch.no_grad():
         for pred_name, gt_name in console.track(pairs, "image metrics", unit="images"):
-            pred = torch.from_numpy(load_image(renders / pred_name)).permute(2, 0, 1)
-            gt = torch.from_numpy(load_image(images / gt_name)).permute(2, 0, 1)
-            if pred.shape != gt.shape:
-                raise bad_input(
-                    renders / pred_name,
-                    f"render is {pred.shape[2]}x{pred.shape[1]} but {gt_name} is {gt.shape[2]}x{gt.shape[1]}",
-                )
+            pred, gt = _scored_pair(renders / pred_name, images / gt_name, config)
             sizes.add((gt.shape[2], gt.shape[1]))
             row = {
                 "name": gt_name, "render": pred_name,
@@ -130,6 +151,8 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str
     return {
         "renders": str(renders), "ground_truth": str(images), "count": len(per_image),
         "resolution": [list(s) for s in sorted(sizes)],
+        "scale": None if config.resolution is None and config.downscale is None else {
+            "resolution": config.resolution, "downscale": config.downscale, "filter": RESIZE_FILTER},
         "unmatched_renders": unmatched_pred, "unmatched_ground_truth": unmatched_gt,
         "protocol": {
             "psnr": image_metrics.PSNR_PROTOCOL + "; null = identical images (infinite PSNR)",
@@ -141,6 +164,7 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str
             "lpips_unavailable": lpips_reason,
             "std": "population standard deviation over images",
             "resolution": "[width, height] of the evaluated images",
+            "scale": "null: the stored size; else the long side or factor both images were resized to first",
         },
         "summary": summary,
         "per_image": per_image,
@@ -248,6 +272,7 @@ def main(
     Nothing is written when an error is raised.
     """
     config = config or EvalConfig()
+    check_scale(config.resolution, config.downscale, upscale=False)
     if (renders is None) != (images is None):
         raise UsageError("--renders and --images go together (renders are compared with ground-truth images)")
     if (poses is None) != (reference is None):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -9,7 +10,7 @@ import numpy as np
 import torch
 
 from twoxplat import console
-from twoxplat.errors import bad_input
+from twoxplat.errors import UsageError, bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.layout import RENDERS, output_name
 from twoxplat.io.colmap import find_model_dir, read_cameras
@@ -27,17 +28,35 @@ class RenderConfig:
     alpha: bool = False  #: also write the alpha mask as PNG in alpha/
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
     backend: str = "auto"  #: auto | cpu | gsplat
+    resolution: int | None = None  #: long side of the written images in pixels (aspect kept); None: the model's size
+    downscale: float | None = None  #: each side divided by this (> 0; 2: half size), instead of ``resolution``
     device: str = "auto"
     overwrite: bool = False
+
+
+def check_scale(resolution: int | None, downscale: float | None, upscale: bool = True) -> None:
+    """``--resolution`` (16..16384 px) or ``--downscale`` (> 0; >= 1 unless ``upscale``), not both: else a
+    :class:`UsageError` (exit 2)."""
+    if resolution is not None and downscale is not None:
+        raise UsageError("--resolution and --downscale set the same size: give one of them")
+    if resolution is not None and not 16 <= resolution <= 16384:
+        raise UsageError(f"--resolution {resolution}: expected 16..16384 pixels (the long side)")
+    if downscale is not None and not (math.isfinite(downscale) and (downscale > 0 if upscale else downscale >= 1)):
+        raise UsageError(f"--downscale {downscale:g}: expected a factor " + ("> 0" if upscale else ">= 1 (eval never "
+                         "upsamples)"))
 
 
 def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = None) -> dict:
     """Render ``ply`` at the cameras of the COLMAP model ``poses`` into the folder ``output``.
 
-    Returns a summary dict (``images``, ``gaussians``, ``seconds``, ``output``). An existing ``output`` is replaced
-    (with ``overwrite``) only when it holds nothing but files 2xplat wrote there (its manifest).
+    The images have the cameras' stored size, or the size that ``resolution`` / ``downscale`` give
+    (:meth:`~twoxplat.cameras.Cameras.scaled`: intrinsics scaled with the pixel grid). Returns a summary dict
+    (``images``, ``gaussians``, ``seconds``, ``output``, ``sizes`` [[width, height], ...] written). An existing
+    ``output`` is replaced (with ``overwrite``) only when it holds nothing but files 2xplat wrote there (its
+    manifest).
     """
     config = config or RenderConfig()
+    check_scale(config.resolution, config.downscale)
     if not Path(ply).is_file():  # the inputs first, in the order a user fixes them: then the output
         raise bad_input(ply, "PLY file not found")
     # Only the manifest says which files are ours: renders are named like the photos (a.jpg -> a.png), so a folder
@@ -50,6 +69,7 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
         if missing:
             raise bad_input(poses, f"no camera named {missing[0]!r} in the model ({len(missing)} names not found)")
         cameras = cameras.select_names(config.names)
+    cameras = cameras.scaled(config.resolution, config.downscale)
     device = resolve_device(config.device)
     pick_backend(config.backend, device)  # an explicit backend that cannot run fails before any work
     gaussians = read_ply(ply)
@@ -70,4 +90,6 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
                 write_image(tmp / "alpha" / output_name(name), out["alpha"][0].clamp(0, 1).cpu().numpy())
     views = f"{len(cameras)} view{'s' if len(cameras) != 1 else ''}"
     console.log(f"rendered {views} of {len(gaussians)} Gaussians into {output}")
-    return {"output": str(output), "images": len(cameras), "gaussians": len(gaussians), "seconds": timing["seconds"]}
+    sizes = sorted({(int(w), int(h)) for w, h in zip(cameras.width, cameras.height)})
+    return {"output": str(output), "images": len(cameras), "gaussians": len(gaussians), "seconds": timing["seconds"],
+            "sizes": [list(s) for s in sizes]}
