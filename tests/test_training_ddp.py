@@ -22,7 +22,7 @@ def _batch_and_model(scene_dir: Path, weights: str):
 
     console.set_quiet(True)
     (scene,) = D.find_scenes(scene_dir, "colmap")
-    batch = D.collate([D.load_views(scene, [0, 4], [2], SIZE), D.load_views(scene, [6, 9], [7], SIZE)])
+    batch = D.collate([D.load_sample(scene, [0, 4], [2], SIZE), D.load_sample(scene, [6, 9], [7], SIZE)])
     torch.manual_seed(0)
     model, _ = build_model(init=weights)
     return batch, model

@@ -59,7 +59,7 @@ def scene_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def scene_batch(scene_dir):
     (scene,) = D.find_scenes(scene_dir, "colmap")
-    return D.collate([D.load_views(scene, [0, 4], [1, 3], SIZE)])
+    return D.collate([D.load_sample(scene, [0, 4], [1, 3], SIZE)])
 
 
 def _loss(model, batch, config):
