@@ -134,6 +134,14 @@ def test_synthetic_mvs_depth_is_close_to_ground_truth(synthetic_scene):
     assert torch.isfinite(filled).all() and torch.equal(filled[maps.mask[0]], maps.depth[0][maps.mask[0]])
 
 
+def test_fill_depth_leaves_what_it_cannot_reach_empty():
+    """A one-row map (the pyramid ends at once): the unsupported pixels stay 0 (no Gaussian), never infinite."""
+    depth = torch.tensor([[2.0, 0.0, 0.0, 0.0]])
+    filled = fill_depth(depth, depth > 0)
+    assert torch.equal(filled, depth)
+    assert torch.equal(fill_depth(depth, torch.zeros_like(depth, dtype=torch.bool)), torch.zeros_like(depth))
+
+
 def test_depth_range_without_points_brackets_the_scene(synthetic_scene):
     _, example = synthetic_scene
     cams = example.cameras

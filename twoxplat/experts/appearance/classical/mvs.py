@@ -294,12 +294,14 @@ def fill_depth(depth: Tensor, mask: Tensor) -> Tensor:
     """Fill the pixels outside ``mask`` of a depth map ``[H, W]`` by push-pull interpolation of inverse depth.
 
     Valid inverse depths are averaged down a 2× pyramid until every coarse cell has support, then brought back up
-    (bilinear) into the holes only; kept pixels are unchanged. Returns ``[H, W]`` (all zeros when mask is empty).
+    (bilinear) into the holes only; kept pixels are unchanged. Returns ``[H, W]``, 0 where nothing could be filled
+    (all of it when mask is empty; a pyramid that reaches one pixel a side before every cell has support).
     """
     if not mask.any():
         return torch.zeros_like(depth)
     inv = torch.where(mask, 1.0 / depth.clamp_min(1e-12), torch.zeros_like(depth))
-    return 1.0 / _push_pull(inv[None, None], mask[None, None].to(depth.dtype))[0, 0]
+    filled = _push_pull(inv[None, None], mask[None, None].to(depth.dtype))[0, 0]
+    return torch.where(filled > 0, 1.0 / filled.clamp_min(1e-12), torch.zeros_like(filled))
 
 
 def _push_pull(values: Tensor, weights: Tensor) -> Tensor:
