@@ -25,6 +25,9 @@ def register(app: typer.Typer) -> None:
         resolution: Annotated[Optional[int], typer.Option(
             help="Long side of the written images in pixels, 16-16384 (aspect kept; the intrinsics follow).",
             show_default="the model's stored size")] = None,
+        rasterize_mode: Annotated[str, typer.Option(
+            help="auto (as the .ply was fitted: its header says; else classic) | classic | antialiased (gsplat's "
+                 "modes).")] = "auto",
         downscale: Annotated[Optional[float], typer.Option(
             help="Divide each side of the stored size by this factor (> 0; 2 = half size, as 3DGS's -r 2). "
                  "Not with --resolution.", show_default="1")] = None,
@@ -40,7 +43,7 @@ def register(app: typer.Typer) -> None:
             config = stage.RenderConfig(
                 names=[n for n in names.split(",") if n] if names else None, depth=depth, alpha=alpha,
                 background=background_option(background), backend=backend, resolution=resolution,
-                downscale=downscale, device=device, overwrite=overwrite,
+                downscale=downscale, rasterize_mode=rasterize_mode, device=device, overwrite=overwrite,
             )
             return stage.main(ply, poses, output, config)
 

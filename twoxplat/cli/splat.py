@@ -70,6 +70,9 @@ def register(app: typer.Typer) -> None:
         mvs_scale: Annotated[float, typer.Option(
             callback=check_range(0, 1, lo_open=True),
             help="Classical: MVS and Gaussian-grid resolution relative to --resolution, 0 < s <= 1.")] = 0.5,
+        rasterize_mode: Annotated[str, typer.Option(
+            help="Classical: fit the Gaussians in gsplat's classic or antialiased mode (recorded in the .ply; "
+                 "render uses the same by default).")] = "classic",
         precision: precision_option("mvp", "The classical expert ignores it.") = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
@@ -90,7 +93,8 @@ def register(app: typer.Typer) -> None:
             config = stage.SplatConfig(
                 expert=expert, checkpoint=checkpoint, variant=variant, views=views, resolution=resolution,
                 prune_opacity=prune_opacity, vdo=vdo, max_gaussians=max_gaussians, optimise=optimise,
-                iterations=iterations, budget_s=budget_s, mvs_scale=mvs_scale, precision=precision, seed=seed,
+                iterations=iterations, budget_s=budget_s, mvs_scale=mvs_scale, rasterize_mode=rasterize_mode,
+                precision=precision, seed=seed,
                 device=device, overwrite=overwrite,
             )
             return stage.main(images, poses, output, config)

@@ -16,8 +16,8 @@ from twoxplat.io.layout import RENDERS, output_name
 from twoxplat.io.colmap import find_model_dir, read_cameras
 from twoxplat.io.images import write_image
 from twoxplat.io.ply import read_ply
-from twoxplat.render import pick_backend
-from twoxplat.render.scene import render_gaussians
+from twoxplat.render import RASTERIZE_MODES, pick_backend
+from twoxplat.render.scene import fitted_mode, render_gaussians
 from twoxplat.runtime import resolve_device
 
 
@@ -30,6 +30,7 @@ class RenderConfig:
     backend: str = "auto"  #: auto | cpu | gsplat
     resolution: int | None = None  #: long side of the written images in pixels (aspect kept); None: the model's size
     downscale: float | None = None  #: each side divided by this (> 0; 2: half size), instead of ``resolution``
+    rasterize_mode: str = "auto"  #: auto (as the .ply was fitted, classic if it does not say) | classic | antialiased
     device: str = "auto"
     overwrite: bool = False
 
@@ -73,6 +74,13 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
     device = resolve_device(config.device)
     pick_backend(config.backend, device)  # an explicit backend that cannot run fails before any work
     gaussians = read_ply(ply)
+    mode = config.rasterize_mode
+    if mode not in ("auto", *RASTERIZE_MODES):
+        raise UsageError(f"--rasterize-mode {mode}: expected auto, {', '.join(RASTERIZE_MODES)}")
+    try:
+        mode = fitted_mode(gaussians) if mode == "auto" else mode
+    except ValueError as exc:
+        raise bad_input(ply, str(exc)) from None
     gaussians = gaussians.to(device, torch.float32)
     with console.stage("render") as timing, atomic_path(output, overwrite=config.overwrite, is_dir=True,
                                                         by=RENDERS) as tmp:
@@ -81,6 +89,7 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
             out = render_gaussians(
                 gaussians, view, background=config.background,
                 render_mode="RGB+ED" if config.depth else "RGB", backend=config.backend, device=device,
+                rasterize_mode=mode,
             )
             name = view.names[0]
             write_image(tmp / output_name(name), out["rgb"][0].clamp(0, 1).cpu().numpy())
@@ -92,4 +101,4 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
     console.log(f"rendered {views} of {len(gaussians)} Gaussians into {output}")
     sizes = sorted({(int(w), int(h)) for w, h in zip(cameras.width, cameras.height)})
     return {"output": str(output), "images": len(cameras), "gaussians": len(gaussians), "seconds": timing["seconds"],
-            "sizes": [list(s) for s in sizes]}
+            "sizes": [list(s) for s in sizes], "rasterize_mode": mode}

@@ -28,6 +28,8 @@ from twoxplat.experts import base
 from twoxplat.experts.appearance.mvp.run import DEFAULT_MVP_CHECKPOINT, find_checkpoint
 from twoxplat.io.images import list_images
 from twoxplat.io.preprocess import load_views, working_size
+from twoxplat.render import RASTERIZE_MODES
+from twoxplat.render.scene import MODE_KEY
 from twoxplat.io.ply import write_ply
 from twoxplat.runtime import resolve_precision
 
@@ -59,6 +61,7 @@ class SplatConfig:
     mvs_scale: float = 0.5  #: classical: MVS resolution relative to the working resolution, in (0, 1]
     precision: str = "auto"  #: mvp: auto | fp32 | bf16 (:func:`twoxplat.runtime.resolve_precision`); classical: unused
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  #: classical: colour behind the Gaussians when fitting
+    rasterize_mode: str = "classic"  #: classical: fit in gsplat's classic or antialiased mode (recorded in the .ply)
     seed: int = 0
     device: str = "auto"
     overwrite: bool = False
@@ -169,6 +172,7 @@ def validate(config: SplatConfig) -> None:
         (config.iterations is None or config.iterations >= 0, "--iterations", "expected 0 (no optimisation) or more"),
         (config.budget_s is None or config.budget_s > 0, "--budget-s", "expected a number of seconds > 0"),
         (0 < config.mvs_scale <= 1, "--mvs-scale", "expected a value in (0, 1]"),
+        (config.rasterize_mode in RASTERIZE_MODES, "--rasterize-mode", f"expected {' or '.join(RASTERIZE_MODES)}"),
     )
     for ok, option, expected in checks:
         if not ok:
@@ -230,6 +234,7 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     gaussians.metadata = {
         "producer": "2xplat splat", "expert": expert, "context_views": context, "seed": config.seed,
         "frame": "world frame of the input COLMAP model", "options": _options(config, resolution, checkpoint),
+        MODE_KEY: stats.get("rasterize_mode", "classic"),
         "stats": _jsonable(_reproducible(stats)),
     }
     start = time.perf_counter()

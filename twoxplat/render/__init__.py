@@ -9,7 +9,8 @@
 
 from __future__ import annotations
 
-from twoxplat.render.api import BACKENDS, RENDER_MODES, pick_backend, rasterization
+from twoxplat.render.api import BACKENDS, RASTERIZE_MODES, RENDER_MODES, pick_backend, rasterization
 from twoxplat.render.scene import render_gaussians, view_dependent_opacity
 
-__all__ = ["rasterization", "pick_backend", "render_gaussians", "view_dependent_opacity", "RENDER_MODES", "BACKENDS"]
+__all__ = ["rasterization", "pick_backend", "render_gaussians", "view_dependent_opacity", "RENDER_MODES", "RASTERIZE_MODES",
+           "BACKENDS"]

@@ -1,7 +1,8 @@
 """Differentiable Gaussian rasterisation with a gsplat-compatible functional API.
 
-:func:`rasterization` follows gsplat 1.5 ``rasterization(..., packed=False, rasterize_mode="classic")``: it checks
-the inputs, picks a backend by name (:func:`pick_backend`, from :mod:`twoxplat.render.backends`) and runs its
+:func:`rasterization` follows gsplat 1.5 ``rasterization(..., packed=False)`` with ``rasterize_mode`` "classic" or
+"antialiased" (Mip-Splatting's 2D filter: the opacity scaled by the ratio of the covariance determinants before and
+after the ``eps2d`` dilation, so a Gaussian covers the same area at every resolution): it checks the inputs, picks a backend by name (:func:`pick_backend`, from :mod:`twoxplat.render.backends`) and runs its
 projection, SH colours and compositing (the :class:`~twoxplat.render.backends.base.Backend` interface).
 """
 
@@ -17,6 +18,7 @@ from twoxplat.render.backends import AUTO_ORDER, REGISTRY, get_backend
 from twoxplat.render.backends.base import Backend
 
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
+RASTERIZE_MODES = ("classic", "antialiased")
 BACKENDS = ("auto", *REGISTRY)
 
 
@@ -33,6 +35,20 @@ def _features(
     if colors.ndim == 3 and colors.shape[:2] == (C, N):
         return colors
     raise ValueError(f"colors must be [N, D] or [C, N, D] without sh_degree, got {tuple(colors.shape)}")
+
+
+def antialiasing_compensation(conics: Tensor, eps2d: float, visible: Tensor | None = None) -> Tensor:
+    """gsplat's ``antialiased`` opacity factor ``sqrt(det Σ / det(Σ + eps2d·I))`` ``[C, N]`` from the dilated inverse
+    covariances ``conics`` ``[C, N, 3]`` (upper triangle a, b, c); 0 where a Gaussian is culled: ``visible``
+    ``[C, N]`` False (radii 0: its conic may be anything) or a conic that is not positive definite."""
+    if visible is not None:  # culled rows get a harmless conic, so no NaN reaches the backward pass
+        conics = torch.where(visible[..., None], conics, conics.new_tensor([1.0, 0.0, 1.0]))
+    a, b, c = conics.unbind(-1)
+    det_conic = a * c - b * b  # = 1 / det(Σ + eps2d·I)
+    culled = ~(det_conic > 0) if visible is None else ~visible | ~(det_conic > 0)
+    inv = 1 / torch.where(culled, torch.ones_like(det_conic), det_conic)
+    det_cov = (c * inv - eps2d) * (a * inv - eps2d) - (b * inv) ** 2  # det Σ: the dilation taken off again
+    return torch.where(culled, torch.zeros_like(det_conic), (det_cov * det_conic).clamp_min(1e-20).sqrt())
 
 
 def pick_backend(backend: str, device: torch.device) -> str:
@@ -54,9 +70,9 @@ def rasterization(
     means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, colors: Tensor, viewmats: Tensor, Ks: Tensor,
     width: int, height: int, near_plane: float = 0.01, far_plane: float = 1e10, radius_clip: float = 0.0,
     eps2d: float = 0.3, sh_degree: int | None = None, backgrounds: Tensor | None = None, render_mode: str = "RGB",
-    backend: str = "auto",
+    rasterize_mode: str = "classic", backend: str = "auto",
 ) -> tuple[Tensor, Tensor, dict[str, Any]]:
-    """Render ``N`` 3D Gaussians into ``C`` pinhole views (gsplat 1.5 "classic" semantics).
+    """Render ``N`` 3D Gaussians into ``C`` pinhole views (gsplat 1.5 semantics).
 
     Args:
         means: ``[N, 3]`` world centres. quats: ``[N, 4]`` wxyz, not necessarily unit.
@@ -72,16 +88,20 @@ def rasterization(
         eps2d: low-pass dilation added to the 2D covariance diagonal.
         backgrounds: ``[C, D]`` colour behind the Gaussians (depth channels get 0), or None (black).
         render_mode: "RGB", "D" (Σ wᵢ zᵢ, camera z), "ED" (D / alpha), "RGB+D", "RGB+ED" (depth last).
+        rasterize_mode: "classic", or "antialiased" (opacities times :func:`antialiasing_compensation`).
         backend: "auto" (gsplat for CUDA tensors when it works, else CPU) or a name of
             :data:`~twoxplat.render.backends.REGISTRY`: "cpu", "gsplat", "reference".
     Returns:
         ``render_colors [C, H, W, D']``, ``render_alphas [C, H, W, 1]`` and ``meta`` with ``means2d [C,N,2]``,
-        ``radii [C,N,2]`` int32, ``depths [C,N]``, ``conics [C,N,3]``, ``opacities [C,N]``, ``width``,
+        ``radii [C,N,2]`` int32, ``depths [C,N]``, ``conics [C,N,3]``, ``opacities [C,N]`` (compensated when
+        antialiased), ``width``,
         ``height`` and ``backend`` (the name that rendered).
         Differentiable w.r.t. means, quats, scales, opacities, colors, backgrounds, viewmats and Ks.
     """
     if render_mode not in RENDER_MODES:
         raise ValueError(f"render_mode must be one of {RENDER_MODES}, got {render_mode!r}")
+    if rasterize_mode not in RASTERIZE_MODES:
+        raise ValueError(f"rasterize_mode must be one of {RASTERIZE_MODES}, got {rasterize_mode!r}")
     N = means.shape[0]
     C = viewmats.shape[0]
     if Ks.shape != (C, 3, 3) or viewmats.shape != (C, 4, 4):
@@ -94,6 +114,8 @@ def rasterization(
     opac = opacities.expand(C, N)
     means2d, conics, depths, radii = impl.project(means, quats, scales, opac, viewmats, Ks, width, height,
                                                   near_plane, far_plane, eps2d, radius_clip)
+    if rasterize_mode == "antialiased":  # the radii above keep the uncompensated (larger) footprint
+        opac = opac * antialiasing_compensation(conics, eps2d, (radii > 0).any(-1))
 
     feats = None
     if render_mode in ("RGB", "RGB+D", "RGB+ED"):

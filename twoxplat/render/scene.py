@@ -9,7 +9,7 @@ from torch import Tensor
 
 from twoxplat.cameras import Cameras, camera_centers
 from twoxplat.gaussians import Gaussians
-from twoxplat.render.api import rasterization
+from twoxplat.render.api import RASTERIZE_MODES, rasterization
 from twoxplat.sh import eval_sh
 
 
@@ -25,6 +25,19 @@ def view_dependent_opacity(opacity_sh: Tensor, means: Tensor, centers: Tensor) -
     return torch.sigmoid(logits)
 
 
+#: The metadata key (in the .ply header) of the rasterize mode a splat was fitted in.
+MODE_KEY = "rasterize_mode"
+
+
+def fitted_mode(gaussians: Gaussians) -> str:
+    """The rasterize mode recorded in ``gaussians.metadata`` (:data:`MODE_KEY`), ``classic`` when none is."""
+    mode = gaussians.metadata.get(MODE_KEY, "classic")
+    if mode not in RASTERIZE_MODES:
+        raise ValueError(f"unknown {MODE_KEY} {mode!r} in the Gaussians' metadata; expected one of "
+                         f"{', '.join(RASTERIZE_MODES)}")
+    return mode
+
+
 def render_gaussians(
     gaussians: Gaussians,
     cameras: Cameras,
@@ -34,6 +47,7 @@ def render_gaussians(
     device: torch.device | str | None = None,
     near_plane: float = 0.01,
     far_plane: float = 1e10,
+    rasterize_mode: str = "auto",
 ) -> dict[str, Tensor | list[Tensor]]:
     """Render every camera of ``cameras`` (activations applied here: exp scales, sigmoid opacity, unit quats).
 
@@ -48,6 +62,8 @@ def render_gaussians(
             pixels, width / height ``[C]`` (cast to the Gaussians' dtype and device here).
         background: RGB behind the Gaussians (one for every camera), or None (black).
         render_mode, backend, near_plane, far_plane: as in :func:`~twoxplat.render.api.rasterization`.
+        rasterize_mode: "classic", "antialiased", or "auto": the mode the Gaussians were fitted in
+            (:func:`fitted_mode`), so that a splat is seen as it was optimised.
         device: where to render (default: the Gaussians' device).
     Returns:
         ``{"rgb": [C, H, W, 3], "alpha": [C, H, W, 1], "depth": [C, H, W, 1]}`` in camera order; "rgb" only for
@@ -56,6 +72,8 @@ def render_gaussians(
     """
     if len(cameras) == 0:
         raise ValueError("render_gaussians: no cameras to render")
+    if rasterize_mode == "auto":
+        rasterize_mode = fitted_mode(gaussians)
     device = torch.device(device) if device is not None else gaussians.means.device
     g = gaussians.to(device)
     dtype = g.means.dtype
@@ -81,6 +99,7 @@ def render_gaussians(
         colors, alphas, _ = rasterization(
             g.means, quats, scales, opacities, g.sh, vm, K, size[0], size[1], near_plane=near_plane,
             far_plane=far_plane, sh_degree=g.sh_degree, backgrounds=bgs, render_mode=render_mode, backend=backend,
+            rasterize_mode=rasterize_mode,
         )
         for j, i in enumerate(idx):
             out["alpha"][i] = alphas[j]

@@ -75,6 +75,7 @@ class OptimizeConfig:
     pose_lr: float = 1e-3  #: Adam lr of the twists (radians; translation in camera-extent units)
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
     backend: str = "auto"
+    rasterize_mode: str = "classic"  #: or "antialiased" (:func:`twoxplat.render.api.rasterization`)
     device: str = "cpu"  #: where the Gaussians and images live during the optimisation
 
 
@@ -187,7 +188,8 @@ def optimize_gaussians(
                 view = Cameras([cameras.names[v]], view_w2c, K[v : v + 1], torch.tensor([gt.shape[-1]]),
                                torch.tensor([gt.shape[-2]]))
                 out = render_gaussians(replace(gaussians, **params), view, background=config.background,
-                                       render_mode="RGB", backend=config.backend)
+                                       render_mode="RGB", backend=config.backend,
+                                       rasterize_mode=config.rasterize_mode)
                 pred = out["rgb"][0].permute(2, 0, 1)
                 loss = _loss(pred, gt, config, perceptual)
                 optimizer.zero_grad(set_to_none=True)

@@ -45,6 +45,7 @@ class ClassicalOptions:
     mvs_scale: float = 0.5
     prune_opacity: float = 0.005
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    rasterize_mode: str = "classic"
     max_gaussians: int = 5_000_000
     seed: int = 0
     device: str = "auto"
@@ -67,7 +68,7 @@ def run(images: Path, cams: Cameras, points, config: ClassicalOptions, checkpoin
         mvs_scale=config.mvs_scale, optimise=config.optimise and steps > 0,
         optimizer=replace(
             CLASSICAL, budget_s=config.budget_s, iterations=steps, prune_opacity=config.prune_opacity,
-            background=tuple(config.background),
+            background=tuple(config.background), rasterize_mode=config.rasterize_mode,
             device=str(resolve_device(config.device)),
         ),
     )
@@ -78,5 +79,6 @@ def run(images: Path, cams: Cameras, points, config: ClassicalOptions, checkpoin
     if "optimise" in stats:
         timings["optimise"] = stats["optimise"]["seconds"]
     stats["resolution"] = [int(w), int(h)]
+    stats["rasterize_mode"] = config.rasterize_mode
     check_gaussian_count(len(gaussians), config.max_gaussians, "the classical expert produced")
     return AppearanceResult(gaussians, stats, timings)
