@@ -66,6 +66,20 @@ def test_fits_and_is_reproducible(scene, preset):
     assert cams1 is cameras and g1.metadata == start.metadata
 
 
+def test_coarse_to_fine_levels_render_at_their_resolution(scene, monkeypatch):
+    cameras, images = scene
+    sizes, real = [], optimize.render_gaussians
+
+    def spy(gaussians, view, **kw):
+        sizes.append((int(view.width[0]), int(view.height[0])))
+        return real(gaussians, view, **kw)
+
+    monkeypatch.setattr(optimize, "render_gaussians", spy)
+    config = replace(CLASSICAL, iterations=8, budget_s=None, backend="cpu", levels=((0.25, 4), (0.5, 2)))
+    optimize_gaussians(_gaussians(50, 1, opacity_sh=False), images, cameras, config)
+    assert sizes == [(8, 6)] * 2 + [(16, 12)] * 2 + [(W, H)] * 4
+
+
 def test_pruning_keeps_rows_consistent_and_view_dependent_opacity(scene):
     cameras, images = scene
     start = _gaussians(150, 2, opacity_sh=True)

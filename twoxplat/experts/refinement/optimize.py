@@ -6,14 +6,14 @@ differ only in their settings.
 
 3DGS-style: Adam on means, log-scales, rotations, opacity and colour SH; one view per step, the views in seeded
 random passes; the position learning rate (times the camera extent) decays exponentially to ``lr_means_final`` of
-its start. Optional: a coarse first part of the run at ``1/coarse_factor`` resolution (a step there costs about a
-quarter), pruning of near-transparent Gaussians at fixed points of the run, and a per-camera left se(3) twist per
-step (``with_poses``; folded into the camera and reset, as YoNoSplat's EPA does).
+its start. Optional: coarse-to-fine ``levels`` (a step at half resolution costs about a quarter), pruning of
+near-transparent Gaussians at fixed points of the run, and a per-camera left se(3) twist per step
+(``with_poses``; folded into the camera and reset, as YoNoSplat's EPA does).
 
 View-dependent opacity (``opacity_sh``) is optimised as such and re-evaluated from the camera centre at every step;
 ``opacity_logits`` is reset to its sphere average ``SH_C0·a_0`` afterwards so that ordinary viewers see it.
 
-The run follows a fixed schedule of ``iterations`` steps (learning-rate decay, coarse part and pruning points are
+The run follows a fixed schedule of ``iterations`` steps (learning-rate decay, coarse levels and pruning points are
 fractions of it), so the same seed gives the same result bit for bit. ``budget_s`` is an optional wall-clock cap:
 the clock starts before the first step (so first-run kernel compilation counts) and is read between steps; once it
 is reached the run stops there, at most one step over, and says so. The loop runs with one torch thread (restored
@@ -67,8 +67,9 @@ class OptimizeConfig:
     lr_scales: float = 4e-2
     lr_opacity: float = 1e-1
     lr_sh: float = 4e-2
-    coarse_fraction: float = 0.5  #: the first part of the run renders at 1/coarse_factor resolution
-    coarse_factor: int = 2
+    #: Coarse-to-fine: ``(until, factor)`` pairs, in order: steps before fraction ``until`` of the run render at
+    #: 1/``factor`` of the images' resolution (box-downsampled targets); the rest at full resolution.
+    levels: tuple[tuple[float, int], ...] = ((0.5, 2),)
     prune_opacity: float = 0.005  #: Gaussians below this opacity are dropped at the pruning points
     prune_at: tuple[float, ...] = (0.5,)  #: fractions of the run at which pruning happens
     with_poses: bool = False  #: optimise every camera jointly (a left se(3) twist per step)
@@ -84,7 +85,7 @@ CLASSICAL = OptimizeConfig()
 #: ``refine --mode gaussians``: 3DGS's learning rates, constant, full resolution, no pruning, 300 steps.
 POST_OPTIMIZATION = OptimizeConfig(
     iterations=300, budget_s=None, lr_means=1.6e-4, lr_means_final=1.0, lr_quats=1e-3, lr_scales=5e-3,
-    lr_opacity=2.5e-2, lr_sh=2.5e-3, coarse_fraction=0.0, prune_at=(),
+    lr_opacity=2.5e-2, lr_sh=2.5e-3, levels=(), prune_at=(),
 )
 
 
@@ -150,12 +151,8 @@ def optimize_gaussians(
     pose_opt = torch.optim.Adam([tau], lr=config.pose_lr) if config.with_poses else None
     twist_scale = torch.tensor([extent] * 3 + [1.0] * 3, device=device)
     full = [img.to(device, torch.float32) for img in images]
-    levels = [(full, cameras.K.to(device, torch.float32))]  # (targets, intrinsics): full, then coarse
-    if config.coarse_fraction > 0 and config.coarse_factor > 1:
-        small = [F.avg_pool2d(img[None], config.coarse_factor)[0] for img in full]
-        K = torch.stack([scale_intrinsics(cameras.K[v], s.shape[-1] / f.shape[-1], s.shape[-2] / f.shape[-2])
-                         for v, (s, f) in enumerate(zip(small, full))])
-        levels.append((small, K.to(device, torch.float32)))
+    levels = [(until, _level(full, cameras.K, factor, device)) for until, factor in config.levels if factor > 1]
+    levels.append((math.inf, (full, cameras.K.to(device, torch.float32))))  # (until, (targets, intrinsics))
 
     prune_points = sorted(config.prune_at)
     order: list[int] = []
@@ -182,7 +179,7 @@ def optimize_gaussians(
                 if not order:
                     order = torch.randperm(len(cameras), generator=generator).tolist()
                 v = order.pop()
-                targets, K = levels[-1] if progress < config.coarse_fraction else levels[0]
+                targets, K = next(level for until, level in levels if progress < until)
                 gt = targets[v]
                 view_w2c = perturb_left(w2c[v : v + 1], tau[v : v + 1] * twist_scale) if pose_opt else w2c[v : v + 1]
                 view = Cameras([cameras.names[v]], view_w2c, K[v : v + 1], torch.tensor([gt.shape[-1]]),
@@ -220,6 +217,14 @@ def optimize_gaussians(
              "seconds": seconds, "pruned": pruned, "final_loss": sum(losses[-10:]) / max(len(losses[-10:]), 1),
              "loss_curve": losses}
     return result, out_cams, stats
+
+
+def _level(full: list[Tensor], K: Tensor, factor: int, device: torch.device) -> tuple[list[Tensor], Tensor]:
+    """Targets box-downsampled by ``factor`` and the intrinsics ``[V, 3, 3]`` of their pixel grids."""
+    small = [F.avg_pool2d(img[None], factor)[0] for img in full]
+    Ks = torch.stack([scale_intrinsics(K[v], s.shape[-1] / f.shape[-1], s.shape[-2] / f.shape[-2])
+                      for v, (s, f) in enumerate(zip(small, full))])
+    return small, Ks.to(device, torch.float32)
 
 
 def _loss(pred: Tensor, gt: Tensor, config: OptimizeConfig, perceptual) -> Tensor:
