@@ -80,6 +80,20 @@ def test_coarse_to_fine_levels_render_at_their_resolution(scene, monkeypatch):
     assert sizes == [(8, 6)] * 2 + [(16, 12)] * 2 + [(W, H)] * 4
 
 
+@pytest.mark.parametrize("opacity_sh", [False, True])
+def test_densification_grows_within_its_cap_and_is_reproducible(scene, opacity_sh):
+    cameras, images = scene
+    start = _gaussians(40, 1, opacity_sh=opacity_sh)
+    config = replace(CLASSICAL, iterations=30, budget_s=None, backend="cpu", densify_every=10, densify_grad=1e-5,
+                     max_gaussians=150, prune_at=(0.5,))
+    (g, _, stats), (again, _, _) = (optimize_gaussians(start, images, cameras, config) for _ in range(2))
+    assert stats["densifications"] == 1 and 40 < len(g) <= 150  # step 10 only: 20 >= 0.6 of 30
+    for k in ("means", "quats", "log_scales", "opacity_logits", "sh") + (("opacity_sh",) if opacity_sh else ()):
+        assert getattr(g, k).shape[0] == len(g) and torch.isfinite(getattr(g, k)).all(), k
+        assert torch.equal(getattr(g, k), getattr(again, k)), k
+    assert _mse(g, cameras, images) < _mse(start, cameras, images)
+
+
 def test_pruning_keeps_rows_consistent_and_view_dependent_opacity(scene):
     cameras, images = scene
     start = _gaussians(150, 2, opacity_sh=True)

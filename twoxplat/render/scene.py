@@ -48,6 +48,7 @@ def render_gaussians(
     near_plane: float = 0.01,
     far_plane: float = 1e10,
     rasterize_mode: str = "auto",
+    meta: list[dict] | None = None,
 ) -> dict[str, Tensor | list[Tensor]]:
     """Render every camera of ``cameras`` (activations applied here: exp scales, sigmoid opacity, unit quats).
 
@@ -64,6 +65,8 @@ def render_gaussians(
         render_mode, backend, near_plane, far_plane: as in :func:`~twoxplat.render.api.rasterization`.
         rasterize_mode: "classic", "antialiased", or "auto": the mode the Gaussians were fitted in
             (:func:`fitted_mode`), so that a splat is seen as it was optimised.
+        meta: when a list, each group of equal-size cameras appends ``(indices, rasterization meta)`` to it, with
+            ``meta["means2d"]`` keeping its gradient (``retain_grad``) for densification statistics.
         device: where to render (default: the Gaussians' device).
     Returns:
         ``{"rgb": [C, H, W, 3], "alpha": [C, H, W, 1], "depth": [C, H, W, 1]}`` in camera order; "rgb" only for
@@ -96,11 +99,15 @@ def render_gaussians(
         bgs = None
         if background is not None and has_rgb:
             bgs = torch.tensor(background, dtype=dtype, device=device).expand(len(idx), 3)
-        colors, alphas, _ = rasterization(
+        colors, alphas, group_meta = rasterization(
             g.means, quats, scales, opacities, g.sh, vm, K, size[0], size[1], near_plane=near_plane,
             far_plane=far_plane, sh_degree=g.sh_degree, backgrounds=bgs, render_mode=render_mode, backend=backend,
             rasterize_mode=rasterize_mode,
         )
+        if meta is not None:
+            if group_meta["means2d"].requires_grad:
+                group_meta["means2d"].retain_grad()
+            meta.append((idx, group_meta))
         for j, i in enumerate(idx):
             out["alpha"][i] = alphas[j]
             if has_rgb:

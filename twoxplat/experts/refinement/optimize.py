@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from twoxplat import console
-from twoxplat.cameras import Cameras, camera_centers, scale_intrinsics
+from twoxplat.cameras import Cameras, camera_centers, quat_wxyz_to_rotmat, scale_intrinsics
 from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.experts.refinement.epa import image_loss, perturb_left
 from twoxplat.render.scene import render_gaussians
@@ -72,6 +72,14 @@ class OptimizeConfig:
     levels: tuple[tuple[float, int], ...] = ((0.5, 2),)
     prune_opacity: float = 0.005  #: Gaussians below this opacity are dropped at the pruning points
     prune_at: tuple[float, ...] = (0.5,)  #: fractions of the run at which pruning happens
+    #: 3DGS densification every ``densify_every`` steps (0: never) until fraction ``densify_until`` of the run:
+    #: Gaussians whose mean 2D positional gradient (NDC units) exceeds ``densify_grad`` are cloned when small
+    #: (largest std ≤ 1 % of the camera extent) and split in two 1.6x smaller ones when large; at most
+    #: ``max_gaussians`` in all (the strongest gradients first), transparent ones are pruned at the same time.
+    densify_every: int = 0
+    densify_until: float = 0.6
+    densify_grad: float = 2e-4
+    max_gaussians: int = 1_000_000
     with_poses: bool = False  #: optimise every camera jointly (a left se(3) twist per step)
     pose_lr: float = 1e-3  #: Adam lr of the twists (radians; translation in camera-extent units)
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -155,6 +163,9 @@ def optimize_gaussians(
     levels.append((math.inf, (full, cameras.K.to(device, torch.float32))))  # (until, (targets, intrinsics))
 
     prune_points = sorted(config.prune_at)
+    grad_sum = torch.zeros(len(gaussians), device=device)
+    seen = torch.zeros(len(gaussians), device=device)
+    densified = 0
     order: list[int] = []
     losses: list[float] = []
     pruned = step = 0
@@ -173,6 +184,7 @@ def optimize_gaussians(
                         pruned += int((~keep).sum())
                         params, optimizer = _prune(params, optimizer, lrs, keep)
                         gaussians = gaussians.subset(keep)
+                        grad_sum, seen = grad_sum[keep], seen[keep]
                 for group in optimizer.param_groups:
                     if group["name"] == "means":
                         group["lr"] = lrs["means"] * config.lr_means_final**progress
@@ -184,9 +196,10 @@ def optimize_gaussians(
                 view_w2c = perturb_left(w2c[v : v + 1], tau[v : v + 1] * twist_scale) if pose_opt else w2c[v : v + 1]
                 view = Cameras([cameras.names[v]], view_w2c, K[v : v + 1], torch.tensor([gt.shape[-1]]),
                                torch.tensor([gt.shape[-2]]))
+                meta: list = []
                 out = render_gaussians(replace(gaussians, **params), view, background=config.background,
                                        render_mode="RGB", backend=config.backend,
-                                       rasterize_mode=config.rasterize_mode)
+                                       rasterize_mode=config.rasterize_mode, meta=meta if config.densify_every else None)
                 pred = out["rgb"][0].permute(2, 0, 1)
                 loss = _loss(pred, gt, config, perceptual)
                 optimizer.zero_grad(set_to_none=True)
@@ -201,6 +214,19 @@ def optimize_gaussians(
                         tau.zero_()
                 losses.append(float(loss.detach()))
                 step += 1
+                if config.densify_every:
+                    with torch.no_grad():  # NDC-scaled 2D gradient of every Gaussian this view sees
+                        m = meta[0][1]
+                        g2d = m["means2d"].grad[0] * torch.tensor([gt.shape[-1] / 2, gt.shape[-2] / 2])
+                        visible = (m["radii"][0] > 0).all(-1)
+                        grad_sum += torch.where(visible, g2d.norm(dim=-1), 0.0)
+                        seen += visible.float()
+                    if step % config.densify_every == 0 and step / planned < config.densify_until:
+                        rows, params, optimizer = _densify(params, optimizer, lrs, grad_sum / seen.clamp_min(1),
+                                                           opacity_key, extent, config, generator)
+                        gaussians = gaussians.subset(rows)
+                        grad_sum, seen = torch.zeros(len(rows), device=device), torch.zeros(len(rows), device=device)
+                        densified += 1
                 psnr = -10 * math.log10(max(float(F.mse_loss(pred.detach(), gt)), 1e-10))
                 advance(status=f"loss {losses[-1]:.4f}, {psnr:.2f} dB on {cameras.names[v]}, "
                         f"{len(gaussians):,} Gaussians")
@@ -214,7 +240,8 @@ def optimize_gaussians(
         result = replace(result, opacity_logits=SH_C0 * result.opacity_sh[:, 0])
     out_cams = replace(cameras, w2c=w2c.detach().to(cameras.w2c)) if config.with_poses else cameras
     stats = {"steps_done": step, "steps_planned": planned, "stopped_by_budget": step < planned,
-             "seconds": seconds, "pruned": pruned, "final_loss": sum(losses[-10:]) / max(len(losses[-10:]), 1),
+             "seconds": seconds, "pruned": pruned, "densifications": densified,
+             "final_loss": sum(losses[-10:]) / max(len(losses[-10:]), 1),
              "loss_curve": losses}
     return result, out_cams, stats
 
@@ -244,6 +271,43 @@ def _opacity_logit(params: dict[str, Tensor], key: str) -> Tensor:
 
 def _adam(params: dict[str, Tensor], lrs: dict[str, float]) -> torch.optim.Adam:
     return torch.optim.Adam([{"params": [p], "lr": lrs[k], "name": k} for k, p in params.items()], eps=1e-15)
+
+
+def _densify(params: dict[str, Tensor], optimizer: torch.optim.Adam, lrs: dict[str, float], grad: Tensor,
+             opacity_key: str, extent: float, config: OptimizeConfig, generator: torch.Generator
+             ) -> tuple[Tensor, dict[str, Tensor], torch.optim.Adam]:
+    """One 3DGS densification (see :class:`OptimizeConfig`): returns the source row of every new row (for the
+    fields that are not optimised), the parameters and an Adam that keeps the moments of the kept rows (new rows
+    start at zero). Split children are sampled inside their parent (its std and rotation) and 1.6x smaller."""
+    with torch.no_grad():
+        n = len(grad)
+        alive = torch.sigmoid(_opacity_logit(params, opacity_key)) >= config.prune_opacity
+        room = max(config.max_gaussians - int(alive.sum()), 0)
+        hot = (grad > config.densify_grad) & alive
+        if int(hot.sum()) > room:  # the strongest gradients first
+            hot = torch.zeros_like(hot).index_fill_(0, torch.argsort(grad, descending=True)[:room], True) & hot
+        big = params["log_scales"].exp().amax(-1) > 0.01 * extent
+        clone, split = (hot & ~big).nonzero()[:, 0], (hot & big).nonzero()[:, 0]
+        keep = (alive & ~(hot & big)).nonzero()[:, 0]
+        rows = torch.cat([keep, clone, split, split])
+        new = {k: p.detach()[rows].clone() for k, p in params.items()}
+        children = slice(len(keep) + len(clone), len(rows))
+        R = quat_wxyz_to_rotmat(F.normalize(new["quats"][children], dim=-1))
+        std = new["log_scales"][children].exp()
+        offset = torch.randn(std.shape, generator=generator).to(std) * std
+        new["means"][children] += (R @ offset[..., None])[..., 0]
+        new["log_scales"][children] -= math.log(1.6)
+        is_old = torch.arange(len(rows)) < len(keep)
+    new_params = {k: v.requires_grad_(True) for k, v in new.items()}
+    new_opt = _adam(new_params, lrs)
+    for old_group, group in zip(optimizer.param_groups, new_opt.param_groups):
+        group["lr"] = old_group["lr"]
+        state = optimizer.state.get(old_group["params"][0])
+        if state:
+            new_opt.state[group["params"][0]] = {
+                k: (torch.where(is_old.view(-1, *[1] * (v.ndim - 1)), v[rows], 0) if torch.is_tensor(v) and v.ndim > 0
+                    and v.shape[0] == n else v) for k, v in state.items()}
+    return rows, new_params, new_opt
 
 
 def _prune(params: dict[str, Tensor], optimizer: torch.optim.Adam, lrs: dict[str, float],
