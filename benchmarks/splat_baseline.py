@@ -39,12 +39,12 @@ import numpy as np
 import torch
 
 from twoxplat import console
-from twoxplat.cameras import Cameras, quat_wxyz_to_rotmat
+from twoxplat.cameras import Cameras
 from twoxplat.experts.appearance.classical import ClassicalConfig, classical_gaussians
 from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.io.colmap import read_model
 from twoxplat.io.preprocess import load_views
-from twoxplat.experts.refinement.optimize import CLASSICAL, box_ssim, camera_extent
+from twoxplat.experts.refinement.optimize import CLASSICAL, box_ssim, camera_extent, densify, screen_gradient
 from twoxplat.pipeline.splat import heldout_psnr, working_size
 from twoxplat.render import rasterization
 
@@ -88,16 +88,8 @@ def plain_3dgs(gaussians: Gaussians, images: torch.Tensor, cameras: Cameras, bud
     names = ("means", "quats", "log_scales", "opacity_logits", "sh")
     lrs = {"means": 1.6e-4 * extent, "quats": 1e-3, "log_scales": 5e-3, "opacity_logits": 5e-2, "sh": 2.5e-3}
     params = {k: getattr(gaussians, k).detach().float().clone().requires_grad_(True) for k in names}
-    state: dict[str, dict[str, torch.Tensor]] = {}
-
-    def make_optimizer() -> torch.optim.Adam:
-        opt = torch.optim.Adam([{"params": [params[k]], "lr": lrs[k], "name": k} for k in names], eps=1e-15)
-        for k in names:
-            if k in state:
-                opt.state[params[k]] = state[k]
-        return opt
-
-    optimizer = make_optimizer()
+    optimizer = torch.optim.Adam([{"params": [params[k]], "lr": lrs[k], "name": k} for k in names], eps=1e-15)
+    densify_config = replace(CLASSICAL, densify_grad=2e-4, prune_opacity=0.005, max_gaussians=10**9)
     W, H = int(cameras.width[0]), int(cameras.height[0])
     viewmats, Ks = cameras.w2c.float(), cameras.K.float()
     bg = torch.tensor([BACKGROUND])
@@ -129,18 +121,15 @@ def plain_3dgs(gaussians: Gaussians, images: torch.Tensor, cameras: Cameras, bud
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            with torch.no_grad():
-                g2d = meta["means2d"].grad[0] * torch.tensor([W / 2, H / 2])
-                visible = (meta["radii"][0] > 0).all(-1)
-                grad_sum += torch.where(visible, g2d.norm(dim=-1), 0.0)
-                seen += visible.float()
+            norm, visible = screen_gradient(meta)
+            grad_sum += norm
+            seen += visible
             step += 1
             if step == 1:
                 start = time.perf_counter()
             if step % densify_every == 0 and progress < 0.6:
-                state = {g["name"]: optimizer.state[g["params"][0]] for g in optimizer.param_groups}
-                params, state = _densify(params, state, grad_sum / seen.clamp_min(1), extent, generator)
-                optimizer = make_optimizer()
+                _, params, optimizer = densify(params, optimizer, lrs, grad_sum / seen.clamp_min(1),
+                                               "opacity_logits", extent, densify_config, generator)
                 grad_sum = torch.zeros(len(params["means"]))
                 seen = torch.zeros(len(params["means"]))
                 densified += 1
@@ -148,36 +137,6 @@ def plain_3dgs(gaussians: Gaussians, images: torch.Tensor, cameras: Cameras, bud
         torch.set_num_threads(threads)
     result = Gaussians(**{k: p.detach() for k, p in params.items()})
     return result, {"iterations": step, "seconds": time.perf_counter() - first, "densifications": densified}
-
-
-def _densify(params: dict[str, torch.Tensor], state: dict[str, dict], grad: torch.Tensor, extent: float,
-             generator: torch.Generator, threshold: float = 2e-4, min_opacity: float = 0.005):
-    """Clone / split high-gradient Gaussians and prune transparent ones; Adam moments follow (zeros for new ones)."""
-    with torch.no_grad():
-        big = params["log_scales"].exp().max(-1).values > 0.01 * extent
-        clone, split = (grad > threshold) & ~big, (grad > threshold) & big
-        new = {k: p.detach()[clone] for k, p in params.items()}
-        half = {k: p.detach()[split] for k, p in params.items()}
-        # Split: two children sampled inside the parent, 1.6x smaller (the parent is replaced by the first child).
-        R = quat_wxyz_to_rotmat(torch.nn.functional.normalize(half["quats"], dim=-1))
-        std = half["log_scales"].exp()
-        children = []
-        for _ in range(2):
-            offset = torch.randn(std.shape, generator=generator) * std
-            child = dict(half, means=half["means"] + (R @ offset[..., None])[..., 0],
-                         log_scales=half["log_scales"] - math.log(1.6))
-            children.append(child)
-        keep = ~split & (torch.sigmoid(params["opacity_logits"].detach()) >= min_opacity)
-        out, out_state = {}, {}
-        for k, p in params.items():
-            rows = [p.detach()[keep], new[k], children[0][k], children[1][k]]
-            out[k] = torch.cat(rows).clone().requires_grad_(True)
-            if k in state and state[k]:
-                s = state[k]
-                moments = {m: torch.cat([s[m][keep]] + [torch.zeros_like(r) for r in rows[1:]])
-                           for m in ("exp_avg", "exp_avg_sq")}
-                out_state[k] = {"step": s["step"], **moments}
-    return out, out_state
 
 
 def classical_run(images, cameras, points, budget_s: float, seed: int) -> tuple[Gaussians, dict]:

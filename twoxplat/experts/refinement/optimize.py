@@ -215,15 +215,12 @@ def optimize_gaussians(
                 losses.append(float(loss.detach()))
                 step += 1
                 if config.densify_every:
-                    with torch.no_grad():  # NDC-scaled 2D gradient of every Gaussian this view sees
-                        m = meta[0][1]
-                        g2d = m["means2d"].grad[0] * torch.tensor([gt.shape[-1] / 2, gt.shape[-2] / 2])
-                        visible = (m["radii"][0] > 0).all(-1)
-                        grad_sum += torch.where(visible, g2d.norm(dim=-1), 0.0)
-                        seen += visible.float()
+                    norm, visible = screen_gradient(meta[0][1])
+                    grad_sum += norm
+                    seen += visible
                     if step % config.densify_every == 0 and step / planned < config.densify_until:
-                        rows, params, optimizer = _densify(params, optimizer, lrs, grad_sum / seen.clamp_min(1),
-                                                           opacity_key, extent, config, generator)
+                        rows, params, optimizer = densify(params, optimizer, lrs, grad_sum / seen.clamp_min(1),
+                                                          opacity_key, extent, config, generator)
                         gaussians = gaussians.subset(rows)
                         grad_sum, seen = torch.zeros(len(rows), device=device), torch.zeros(len(rows), device=device)
                         densified += 1
@@ -273,12 +270,25 @@ def _adam(params: dict[str, Tensor], lrs: dict[str, float]) -> torch.optim.Adam:
     return torch.optim.Adam([{"params": [p], "lr": lrs[k], "name": k} for k, p in params.items()], eps=1e-15)
 
 
-def _densify(params: dict[str, Tensor], optimizer: torch.optim.Adam, lrs: dict[str, float], grad: Tensor,
-             opacity_key: str, extent: float, config: OptimizeConfig, generator: torch.Generator
-             ) -> tuple[Tensor, dict[str, Tensor], torch.optim.Adam]:
-    """One 3DGS densification (see :class:`OptimizeConfig`): returns the source row of every new row (for the
-    fields that are not optimised), the parameters and an Adam that keeps the moments of the kept rows (new rows
-    start at zero). Split children are sampled inside their parent (its std and rotation) and 1.6x smaller."""
+def screen_gradient(meta: dict) -> tuple[Tensor, Tensor]:
+    """After a backward pass through one view's :func:`~twoxplat.render.api.rasterization` (``meta`` with
+    ``means2d`` retaining its gradient): each Gaussian's 2D positional gradient norm in NDC units ``[N]`` (0 where
+    unseen) and whether the view saw it ``[N]`` (float 0/1): the statistics 3DGS densifies on."""
+    with torch.no_grad():
+        g2d = meta["means2d"].grad[0] * torch.tensor([meta["width"] / 2, meta["height"] / 2])
+        visible = (meta["radii"][0] > 0).all(-1)
+        return torch.where(visible, g2d.norm(dim=-1), 0.0), visible.float()
+
+
+def densify(params: dict[str, Tensor], optimizer: torch.optim.Adam, lrs: dict[str, float], grad: Tensor,
+            opacity_key: str, extent: float, config: OptimizeConfig, generator: torch.Generator
+            ) -> tuple[Tensor, dict[str, Tensor], torch.optim.Adam]:
+    """One 3DGS densification (thresholds of ``config``, see :class:`OptimizeConfig`) of the Adam-optimised
+    ``params`` (``[N, ...]`` each, learning rates ``lrs``) given each Gaussian's mean NDC gradient ``grad`` ``[N]``.
+
+    Returns the source row ``[M]`` of every new row (for the fields that are not optimised), the parameters and an
+    Adam that keeps the moments of the kept rows (new rows start at zero). Split children are sampled inside their
+    parent (its std and rotation) and 1.6x smaller."""
     with torch.no_grad():
         n = len(grad)
         alive = torch.sigmoid(_opacity_logit(params, opacity_key)) >= config.prune_opacity
