@@ -22,15 +22,15 @@ def register(app: typer.Typer) -> None:
         alpha: Annotated[bool, typer.Option("--alpha", help="Also write alpha masks to alpha/*.png. (default: off)")] = False,
         background: Annotated[str, typer.Option(help="Background RGB, each channel in [0, 1].")] = "1,1,1",
         backend: Annotated[str, typer.Option(help="Rasterizer: auto | cpu | gsplat.")] = "auto",
-        resolution: Annotated[Optional[int], typer.Option(
-            help="Long side of the written images in pixels, 16-16384 (aspect kept; the intrinsics follow).",
-            show_default="the model's stored size")] = None,
-        rasterize_mode: Annotated[str, typer.Option(
-            help="auto (as the .ply was fitted: its header says; else classic) | classic | antialiased (gsplat's "
-                 "modes).")] = "auto",
+        resolution: Annotated[Optional[int], typer.Option(help="Long side of the written images in pixels, 16-16384 "
+                                                          "(aspect kept; the intrinsics follow).",
+                                                          show_default="the model's stored size")] = None,
         downscale: Annotated[Optional[float], typer.Option(
             help="Divide each side of the stored size by this factor (> 0; 2 = half size, as 3DGS's -r 2). "
                  "Not with --resolution.", show_default="1")] = None,
+        rasterize_mode: Annotated[str, typer.Option(
+            help="auto (as the .ply was fitted: its header says; else classic) | classic | antialiased (gsplat's "
+                 "modes).")] = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
