@@ -45,7 +45,7 @@ def register(app: typer.Typer) -> None:
             min=0, help="Classical splat: optimisation steps.", show_default="the classical expert's schedule")] = None,
         resolution: Annotated[Optional[int], typer.Option(
             min=16, help="Splat working resolution (pixels, as `2xplat splat --resolution`).",
-            show_default="the appearance expert's: 224 mvp, 256 classical")] = None,
+            show_default="the appearance expert's: 224 mvp; classical the images' long side, at most 512")] = None,
         precision: precision_option("The learned experts (da3 poses, mvp splat)", "SfM and the classical splat ignore it.") = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,

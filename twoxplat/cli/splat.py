@@ -48,7 +48,7 @@ def register(app: typer.Typer) -> None:
         resolution: Annotated[Optional[int], typer.Option(
             min=16, max=MAX_RESOLUTION, help="Pixels, 16-16384. mvp: side of the square network input (resize to cover + centre crop; a "
             "multiple of 4x the patch size, 224 for the published checkpoints). classical: long side of the working "
-            "images (never upsampled).", show_default="224 for mvp, 256 for classical")] = None,
+            "images (never upsampled).", show_default="224 for mvp; classical: the images' own long side, at most 512")] = None,
         prune_opacity: Annotated[float, typer.Option(
             callback=check_range(0, 1, hi_open=True),
             help="Drop Gaussians below this opacity, 0 <= p < 1 (0 keeps all).")] = 0.005,
@@ -72,7 +72,7 @@ def register(app: typer.Typer) -> None:
             help="Classical: MVS and Gaussian-grid resolution relative to --resolution, 0 < s <= 1.")] = 0.5,
         rasterize_mode: Annotated[str, typer.Option(
             help="Classical: fit the Gaussians in gsplat's classic or antialiased mode (recorded in the .ply; "
-                 "render uses the same by default).")] = "classic",
+                 "render uses the same by default).")] = "antialiased",
         precision: precision_option("mvp", "The classical expert ignores it.") = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,

@@ -61,7 +61,7 @@ class SplatConfig:
     mvs_scale: float = 0.5  #: classical: MVS resolution relative to the working resolution, in (0, 1]
     precision: str = "auto"  #: mvp: auto | fp32 | bf16 (:func:`twoxplat.runtime.resolve_precision`); classical: unused
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  #: classical: colour behind the Gaussians when fitting
-    rasterize_mode: str = "classic"  #: classical: fit in gsplat's classic or antialiased mode (recorded in the .ply)
+    rasterize_mode: str = "antialiased"  #: classical: fit in gsplat's classic or antialiased mode (in the .ply)
     seed: int = 0
     device: str = "auto"
     overwrite: bool = False

@@ -84,12 +84,14 @@ class OptimizeConfig:
     pose_lr: float = 1e-3  #: Adam lr of the twists (radians; translation in camera-extent units)
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
     backend: str = "auto"
-    rasterize_mode: str = "classic"  #: or "antialiased" (:func:`twoxplat.render.api.rasterization`)
+    #: "classic", "antialiased" (:func:`twoxplat.render.api.rasterization`) or "auto": as the Gaussians' metadata says
+    rasterize_mode: str = "auto"
     device: str = "cpu"  #: where the Gaussians and images live during the optimisation
 
 
-#: The classical appearance expert's fit (the defaults).
-CLASSICAL = OptimizeConfig()
+#: The classical appearance expert's fit: the defaults, antialiased (fern at 504x378, held-out PSNR 26.05 dB at
+#: 504 px and 28.45 dB at 256 px; classic 25.92 / 25.15 dB).
+CLASSICAL = OptimizeConfig(rasterize_mode="antialiased")
 #: ``refine --mode gaussians``: 3DGS's learning rates, constant, full resolution, no pruning, 300 steps.
 POST_OPTIMIZATION = OptimizeConfig(
     iterations=300, budget_s=None, lr_means=1.6e-4, lr_means_final=1.0, lr_quats=1e-3, lr_scales=5e-3,

@@ -20,8 +20,10 @@ from twoxplat.io.preprocess import load_views, working_size
 from twoxplat.runtime import resolve_device
 
 
-#: Default ``--resolution``: the long side of the working images.
-DEFAULT_RESOLUTION = 256
+#: Default ``--resolution``: the cap on the long side of the working images, which are the stored images when
+#: smaller (never upsampled), so that the fit is scored at the size ``render`` writes. On 2 cores fern (17 views at
+#: 504x378) takes about 150 s at this size and reaches 26.0 dB held-out PSNR there (22.7 dB when fitted at 256 px).
+DEFAULT_RESOLUTION = 512
 #: The smallest side of the MVS grid (``--mvs-scale`` × the working size) that the expert can match on.
 MIN_MVS_PX = 4
 
@@ -45,7 +47,7 @@ class ClassicalOptions:
     mvs_scale: float = 0.5
     prune_opacity: float = 0.005
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    rasterize_mode: str = "classic"
+    rasterize_mode: str = "antialiased"
     max_gaussians: int = 5_000_000
     seed: int = 0
     device: str = "auto"
