@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from twoxplat import console
-from twoxplat.cameras import Cameras, scale_intrinsics
+from twoxplat.cameras import Cameras, camera_centers, scale_intrinsics
 from twoxplat.experts.appearance.classical import ClassicalConfig, classical_gaussians
 from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.io.colmap import read_model
@@ -76,8 +76,16 @@ def context_views(scene: Path, resolution: int) -> tuple[torch.Tensor, Cameras, 
     return views.images.float(), work, model.points, model.colors
 
 
-def sfm_gaussians(points: np.ndarray, colors: np.ndarray) -> Gaussians:
-    """3DGS initialisation: a Gaussian per point ``[P, 3]`` with colour ``[P, 3]`` uint8."""
+def sfm_gaussians(points: np.ndarray, colors: np.ndarray, cameras: Cameras, seed: int,
+                  random_points: int = 50_000) -> Gaussians:
+    """3DGS initialisation: a Gaussian per point ``[P, 3]`` with colour ``[P, 3]`` uint8; for a model without points
+    (a synthetic scene), 3DGS's random start: ``random_points`` grey points uniform in a cube around the world
+    origin whose half side is a third of the cameras' median distance from it."""
+    if len(points) == 0:
+        g = torch.Generator().manual_seed(seed)
+        half = float(camera_centers(cameras.w2c).norm(dim=-1).median()) / 3
+        points = ((torch.rand(random_points, 3, generator=g, dtype=torch.float64) * 2 - 1) * half).numpy()
+        colors = np.full((random_points, 3), 128, dtype=np.uint8)
     means = torch.from_numpy(points).float()
     d2 = torch.cat([torch.cdist(chunk, means).topk(4, largest=False).values[:, 1:] ** 2
                     for chunk in means.split(2048)])
@@ -207,8 +215,8 @@ def main() -> None:
             elif method == "classical":
                 g, stats = classical_run(images, cameras, points, budget, args.seed)
             else:
-                g, stats = plain_3dgs(sfm_gaussians(points, colors), images, cameras, budget, args.seed,
-                                      args.densify_every)
+                start = sfm_gaussians(points, colors, cameras, args.seed)
+                g, stats = plain_3dgs(start, images, cameras, budget, args.seed, args.densify_every)
             scores = {}
             for label, res in (("stored", stored), ("256", 256)):
                 values = ([mean_color_psnr(images, scene, test, res)] if g is None
