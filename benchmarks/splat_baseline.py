@@ -106,7 +106,7 @@ def plain_3dgs(gaussians: Gaussians, images: torch.Tensor, cameras: Cameras, bud
     lrs = {"means": 1.6e-4 * extent, "quats": 1e-3, "log_scales": 5e-3, "opacity_logits": 5e-2, "sh": 2.5e-3}
     params = {k: getattr(gaussians, k).detach().float().clone().requires_grad_(True) for k in names}
     optimizer = torch.optim.Adam([{"params": [params[k]], "lr": lrs[k], "name": k} for k in names], eps=1e-15)
-    densify_config = replace(CLASSICAL, densify_grad=2e-4, prune_opacity=0.005, max_gaussians=10**9)
+    densify_config = replace(CLASSICAL, densify_grad=2e-4, prune_opacity=0.005, densify_max=10**9)
     viewmats = cameras.w2c.float()
     # The classical fit's coarse-to-fine schedule, allowed to the baseline too: the first half at half resolution.
     half = torch.nn.functional.avg_pool2d(images, 2)

@@ -85,7 +85,7 @@ def test_densification_grows_within_its_cap_and_is_reproducible(scene, opacity_s
     cameras, images = scene
     start = _gaussians(40, 1, opacity_sh=opacity_sh)
     config = replace(CLASSICAL, iterations=30, budget_s=None, backend="cpu", densify_every=10, densify_grad=1e-5,
-                     max_gaussians=150, prune_at=(0.5,))
+                     densify_max=150, prune_at=(0.5,))
     (g, _, stats), (again, _, _) = (optimize_gaussians(start, images, cameras, config) for _ in range(2))
     assert stats["densifications"] == 1 and 40 < len(g) <= 150  # step 10 only: 20 >= 0.6 of 30
     for k in ("means", "quats", "log_scales", "opacity_logits", "sh") + (("opacity_sh",) if opacity_sh else ()):

@@ -14,7 +14,7 @@ from twoxplat.cli.common import (
 
 #: The classical expert's step schedule (twoxplat.experts.refinement.optimize.CLASSICAL_STEPS, which imports torch: kept in step by
 #: tests/test_splat_cli.py so that --help stays fast).
-CLASSICAL_STEPS = 1000
+CLASSICAL_STEPS = 800
 
 
 def _views(value: str) -> str:
@@ -83,7 +83,7 @@ def register(app: typer.Typer) -> None:
 
         2xplat splat scene/images --poses scene/sparse/0 -o scene.ply --expert classical
 
-        (The classical expert runs a fixed schedule of 1000 optimisation steps; --iterations N changes it, and
+        (The classical expert runs a fixed schedule of 800 optimisation steps; --iterations N changes it, and
         an optional --budget-s S caps its time.)
         """
 

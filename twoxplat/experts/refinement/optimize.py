@@ -38,11 +38,11 @@ from twoxplat.experts.refinement.epa import image_loss, perturb_left
 from twoxplat.render.scene import render_gaussians
 
 LOSSES = ("l1+ssim", "mse", "mse+lpips")
-#: Steps of the classical expert's fit, in place of its former 60 s budget. README example (21 context views at
-#: 240x180, ground-truth poses), held-out PSNR: 60 s budget 29.85 dB (1111 steps, most of them coarse); 600 / 800 /
-#: 1000 steps 28.30 / 29.18 / 29.38 dB; 1000 steps took 72 s on a shared 2-core machine (13.9 steps/s). The README
-#: job itself (SfM poses): 29.35 dB in 65 s, the same bytes on a rerun (the 60 s budget gave 28.75-29.58 dB).
-CLASSICAL_STEPS = 1000
+#: Steps of the classical expert's fit (at the images' own size, densified, antialiased; :data:`CLASSICAL`). Held-out
+#: PSNR on 2 cores at the stored size, 1000 / 900 / 800 steps: fern (17 views, 504x378) 26.37 / 26.35 / 26.24 dB in
+#: 165 / 169 / 148 s; lego (24 views, 400²) 29.26 / 29.11 / 29.08 dB in 85 / 86 / 77 s. 800 keeps fern well inside
+#: three minutes on a loaded box (the plain-3DGS baseline reaches 25.84 and 28.74 dB in 180 s).
+CLASSICAL_STEPS = 800
 #: The clock of ``budget_s`` (a module attribute so that tests can drive it).
 _clock = time.perf_counter
 
@@ -75,11 +75,11 @@ class OptimizeConfig:
     #: 3DGS densification every ``densify_every`` steps (0: never) until fraction ``densify_until`` of the run:
     #: Gaussians whose mean 2D positional gradient (NDC units) exceeds ``densify_grad`` are cloned when small
     #: (largest std ≤ 1 % of the camera extent) and split in two 1.6x smaller ones when large; at most
-    #: ``max_gaussians`` in all (the strongest gradients first), transparent ones are pruned at the same time.
+    #: ``densify_max`` in all (the strongest gradients first), transparent ones are pruned at the same time.
     densify_every: int = 0
     densify_until: float = 0.6
     densify_grad: float = 2e-4
-    max_gaussians: int = 1_000_000
+    densify_max: int = 1_000_000
     with_poses: bool = False  #: optimise every camera jointly (a left se(3) twist per step)
     pose_lr: float = 1e-3  #: Adam lr of the twists (radians; translation in camera-extent units)
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -89,9 +89,10 @@ class OptimizeConfig:
     device: str = "cpu"  #: where the Gaussians and images live during the optimisation
 
 
-#: The classical appearance expert's fit: the defaults, antialiased (fern at 504x378, held-out PSNR 26.05 dB at
-#: 504 px and 28.45 dB at 256 px; classic 25.92 / 25.15 dB).
-CLASSICAL = OptimizeConfig(rasterize_mode="antialiased")
+#: The classical appearance expert's fit: the defaults, antialiased, densified every 100 steps for the first 40 % up
+#: to 300k Gaussians. Fern at 504x378 (17 views, 2 cores, 1000 steps), held-out PSNR at 504 px / 256 px: classic
+#: 25.92 / 25.15 dB, antialiased 26.05 / 28.45, + densification 26.37 / 28.59; lego 28.56 -> 29.26 dB with it.
+CLASSICAL = OptimizeConfig(rasterize_mode="antialiased", densify_every=100, densify_until=0.4, densify_max=300_000)
 #: ``refine --mode gaussians``: 3DGS's learning rates, constant, full resolution, no pruning, 300 steps.
 POST_OPTIMIZATION = OptimizeConfig(
     iterations=300, budget_s=None, lr_means=1.6e-4, lr_means_final=1.0, lr_quats=1e-3, lr_scales=5e-3,
@@ -294,7 +295,7 @@ def densify(params: dict[str, Tensor], optimizer: torch.optim.Adam, lrs: dict[st
     with torch.no_grad():
         n = len(grad)
         alive = torch.sigmoid(_opacity_logit(params, opacity_key)) >= config.prune_opacity
-        room = max(config.max_gaussians - int(alive.sum()), 0)
+        room = max(config.densify_max - int(alive.sum()), 0)
         hot = (grad > config.densify_grad) & alive
         if int(hot.sum()) > room:  # the strongest gradients first
             hot = torch.zeros_like(hot).index_fill_(0, torch.argsort(grad, descending=True)[:room], True) & hot

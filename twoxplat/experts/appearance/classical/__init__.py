@@ -4,7 +4,8 @@
    per view with confidence and cross-view consistency filtering; holes are filled by push-pull interpolation.
 2. Pixel-aligned Gaussians (:mod:`.init`): confident pixels first, then filled pixels where nothing covers them.
 3. Unless disabled, a short photometric optimisation (:func:`twoxplat.experts.refinement.optimize.optimize_gaussians`, settings
-   :data:`twoxplat.experts.refinement.optimize.CLASSICAL`) against the context images at the working resolution: a fixed schedule of
+   :data:`twoxplat.experts.refinement.optimize.CLASSICAL`) against the context images at the working resolution
+   (the first half at half of it), antialiased, with 3DGS densification in its first 40 %: a fixed schedule of
    :data:`twoxplat.experts.refinement.optimize.CLASSICAL_STEPS` steps, optionally capped by a wall-clock budget.
 
 Everything runs in the world frame of the input cameras, so the Gaussians need no transform on export.
