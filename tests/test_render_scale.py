@@ -110,6 +110,7 @@ def test_render_writes_the_scaled_size_and_keeps_the_geometry(scene, tmp_path, f
     (("--downscale", "nan"), "--downscale nan: expected a factor > 0"),
     (("--resolution", "5"), "--resolution 5: expected 16..16384 pixels"),
     (("--resolution", "64", "--downscale", "2"), "--resolution and --downscale set the same size"),
+    (("--downscale", "0.001"), "--downscale 0.001: the images would be 96000x72000 px, more than 16384 a side"),
 ])
 def test_render_refuses_bad_scales(scene, tmp_path, flags, message):
     root, _ = scene

@@ -71,6 +71,9 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
             raise bad_input(poses, f"no camera named {missing[0]!r} in the model ({len(missing)} names not found)")
         cameras = cameras.select_names(config.names)
     cameras = cameras.scaled(config.resolution, config.downscale)
+    if int(torch.maximum(cameras.width, cameras.height).max()) > 16384:
+        raise UsageError(f"--downscale {config.downscale:g}: the images would be "
+                         f"{int(cameras.width.max())}x{int(cameras.height.max())} px, more than 16384 a side")
     device = resolve_device(config.device)
     pick_backend(config.backend, device)  # an explicit backend that cannot run fails before any work
     gaussians = read_ply(ply)
