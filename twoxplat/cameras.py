@@ -423,8 +423,6 @@ class Cameras:
         sizes = [scaled_size(int(w), int(h), resolution, downscale) for w, h in zip(self.width, self.height)]
         width = torch.tensor([s[0] for s in sizes], dtype=self.width.dtype)
         height = torch.tensor([s[1] for s in sizes], dtype=self.height.dtype)
-        sx, sy = width.to(self.K.dtype) / self.width, height.to(self.K.dtype) / self.height
-        K = self.K.clone()
-        K[:, 0] *= sx[:, None]
-        K[:, 1] *= sy[:, None]
+        K = torch.stack([scale_intrinsics(k, float(w1 / w0), float(h1 / h0)) for k, w0, h0, w1, h1
+                         in zip(self.K, self.width, self.height, width, height)]) if len(self) else self.K.clone()
         return Cameras(names=list(self.names), w2c=self.w2c, K=K, width=width, height=height)
