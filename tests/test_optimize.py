@@ -200,3 +200,34 @@ def test_bad_schedules_are_refused(scene, change):
     cameras, images = scene
     with pytest.raises(ValueError, match="iterations must be >= 0 and budget_s None or > 0"):
         optimize_gaussians(_gaussians(10, 1, opacity_sh=False), images, cameras, replace(CLASSICAL, **change))
+
+
+def test_in_front_of_near_flags_only_points_a_camera_sees_too_close(scene):
+    cameras, _ = scene
+    c2w = invert_se3(cameras.w2c[:1].double())[0]
+    forward, centre = c2w[:3, 2].float(), c2w[:3, 3].float()
+    right = c2w[:3, 0].float()
+    points = torch.stack([
+        centre + 0.5 * forward,  # on the axis, nearer than the bound: flagged
+        centre + 2.0 * forward,  # beyond the bound
+        centre - 0.5 * forward,  # behind the camera
+        centre + 0.5 * forward + 5.0 * right,  # near but outside the image
+    ])
+    near = torch.tensor([1.0] + [1e-3] * (VIEWS - 1))  # only the first camera has a bound that matters
+    assert optimize.in_front_of_near(points, cameras, near).tolist() == [True, False, False, False]
+
+
+def test_near_pruning_removes_a_floater_in_front_of_a_camera(scene):
+    """A large opaque Gaussian just in front of camera 0: removed at the first pruning step, the rest kept."""
+    cameras, images = scene
+    start = _gaussians(150, 1, opacity_sh=False)
+    c2w = invert_se3(cameras.w2c[:1].double())[0].float()
+    means = torch.cat([start.means, (c2w[:3, 3] + 0.3 * c2w[:3, 2])[None]])
+    g = replace(start.subset(torch.arange(151) % 150), means=means)  # row 150: a copy of row 0, moved
+    config = replace(CLASSICAL, iterations=3, densify_every=0, prune_near_every=2, prune_at=())
+    near = torch.full((VIEWS,), 1.0)
+    out, _, stats = optimize_gaussians(g, images, cameras, config, near=near)
+    assert stats["pruned_near"] == 1 and len(out) == len(g) - 1
+    assert not optimize.in_front_of_near(out.means, cameras, near).any()
+    _, _, stats = optimize_gaussians(g, images, cameras, config)  # no bounds given: nothing of the kind
+    assert stats["pruned_near"] == 0

@@ -7,7 +7,8 @@ differ only in their settings.
 3DGS-style: Adam on means, log-scales, rotations, opacity and colour SH; one view per step, the views in seeded
 random passes; the position learning rate (times the camera extent) decays exponentially to ``lr_means_final`` of
 its start. Optional: coarse-to-fine ``levels`` (a step at half resolution costs about a quarter), pruning of
-near-transparent Gaussians at fixed points of the run, and a per-camera left se(3) twist per step
+near-transparent Gaussians at fixed points of the run, removal of Gaussians in front of the cameras' near bounds
+(when given), and a per-camera left se(3) twist per step
 (``with_poses``; folded into the camera and reset, as YoNoSplat's EPA does).
 
 View-dependent opacity (``opacity_sh``) is optimised as such and re-evaluated from the camera centre at every step;
@@ -80,6 +81,7 @@ class OptimizeConfig:
     densify_until: float = 0.6
     densify_grad: float = 2e-4
     densify_max: int = 1_000_000
+    prune_near_every: int = 100  #: steps between removals of Gaussians in front of a camera's near bound (0: never)
     with_poses: bool = False  #: optimise every camera jointly (a left se(3) twist per step)
     pose_lr: float = 1e-3  #: Adam lr of the twists (radians; translation in camera-extent units)
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -134,6 +136,7 @@ def optimize_gaussians(
     config: OptimizeConfig = CLASSICAL,
     generator: torch.Generator | None = None,
     perceptual=None,
+    near: Tensor | None = None,
 ) -> tuple[Gaussians, Cameras, dict]:
     """Fit ``gaussians`` to ``images`` (``[3, H_i, W_i]`` in ``[0, 1]`` at the cameras' sizes) seen by ``cameras``.
 
@@ -142,6 +145,11 @@ def optimize_gaussians(
     ``stopped_by_budget``, ``seconds``, ``pruned``, ``final_loss`` (mean of the last 10 steps) and ``loss_curve``.
     Shows a progress bar (loss and PSNR of the step's view, Gaussian count) and warns when ``budget_s`` cut the
     schedule short.
+
+    ``near`` ``[V]`` (optional): each camera's near bound in camera z, in front of which it sees no surface (e.g. the
+    MVS sweep's near plane). Every ``prune_near_every`` steps, Gaussians that some camera sees (centre inside its
+    image) nearer than its bound are removed: floaters that cover a context view's pixels from close by, which the
+    photometric loss alone keeps, and which sit in front of novel views.
     """
     if config.iterations < 0 or (config.budget_s is not None and not config.budget_s > 0):
         raise ValueError(f"iterations must be >= 0 and budget_s None or > 0, got {config.iterations}, "
@@ -171,7 +179,7 @@ def optimize_gaussians(
     densified = 0
     order: list[int] = []
     losses: list[float] = []
-    pruned = step = 0
+    pruned = pruned_near = step = 0
     planned, budget = config.iterations, config.budget_s
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -180,6 +188,13 @@ def optimize_gaussians(
         with console.progress("optimising", total=planned, unit="steps") as advance:
             while step < planned and (budget is None or _clock() - start < budget):
                 progress = step / planned
+                if near is not None and config.prune_near_every and step and step % config.prune_near_every == 0:
+                    keep = ~in_front_of_near(params["means"].detach(), cameras, near)
+                    if not keep.all():
+                        pruned_near += int((~keep).sum())
+                        params, optimizer = _prune(params, optimizer, lrs, keep)
+                        gaussians = gaussians.subset(keep)
+                        grad_sum, seen = grad_sum[keep], seen[keep]
                 if prune_points and progress >= prune_points[0]:
                     prune_points.pop(0)
                     keep = torch.sigmoid(_opacity_logit(params, opacity_key)) >= config.prune_opacity
@@ -240,10 +255,25 @@ def optimize_gaussians(
         result = replace(result, opacity_logits=SH_C0 * result.opacity_sh[:, 0])
     out_cams = replace(cameras, w2c=w2c.detach().to(cameras.w2c)) if config.with_poses else cameras
     stats = {"steps_done": step, "steps_planned": planned, "stopped_by_budget": step < planned,
-             "seconds": seconds, "pruned": pruned, "densifications": densified,
+             "seconds": seconds, "pruned": pruned, "pruned_near": pruned_near, "densifications": densified,
              "final_loss": sum(losses[-10:]) / max(len(losses[-10:]), 1),
              "loss_curve": losses}
     return result, out_cams, stats
+
+
+def in_front_of_near(means: Tensor, cameras: Cameras, near: Tensor) -> Tensor:
+    """``[N]`` bool: some camera (w2c ``[V, 4, 4]``, K at its width × height) sees the point ``means`` ``[N, 3]``
+    inside its image, in front of it, nearer than its ``near`` ``[V]`` (camera z)."""
+    out = torch.zeros(len(means), dtype=torch.bool, device=means.device)
+    w2c, K = cameras.w2c.to(means), cameras.K.to(means)
+    for v in range(len(cameras)):
+        cam = means @ w2c[v, :3, :3].T + w2c[v, :3, 3]
+        z = cam[:, 2]
+        uv = cam[:, :2] / z.clamp_min(1e-9)[:, None] * K[v, [0, 1], [0, 1]] + K[v, :2, 2]
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < float(cameras.width[v])) & (uv[:, 1] >= 0) & (
+            uv[:, 1] < float(cameras.height[v]))
+        out |= inside & (z > 0) & (z < float(near[v]))
+    return out
 
 
 def _level(full: list[Tensor], K: Tensor, factor: int, device: torch.device) -> tuple[list[Tensor], Tensor]:
