@@ -165,6 +165,32 @@ def test_synthetic_heldout_psnr(synthetic_scene, tmp_path):
     assert value > 13.5 and value > _mean_color_psnr(scene, SYNTH_SIZE) + 1.5, value
 
 
+def test_the_far_shell_covers_the_background_from_beyond_every_camera(synthetic_scene):
+    """Without a match or texture (the synthetic sky), a pixel gets a Gaussian on the far shell: the MVS start then
+    covers the context views' sky (measured alpha 0.93 there, 0.26 without; PSNR 16.3 against 13.7 dB), and the
+    shell lies past every other camera, so that no background Gaussian can sit in front of one."""
+    from twoxplat.cameras import camera_centers
+    from twoxplat.experts.appearance.classical import ClassicalConfig, classical_gaussians, shell_depths
+    from twoxplat.render.scene import render_gaussians
+
+    _, example = synthetic_scene
+    cams, images = example.cameras, example.images.permute(0, 3, 1, 2).float() / 255
+    sky = ~torch.isfinite(example.depth)
+    results = {}
+    for shell in (False, True):
+        g, _ = classical_gaussians(images, cams, torch.from_numpy(example.points).float(),
+                                   ClassicalConfig(optimise=False, far_shell=shell))
+        out = render_gaussians(g, cams, render_mode="RGB", backend="cpu")
+        results[shell] = (float(out["alpha"][..., 0][sky].mean()), float(psnr(out["rgb"].permute(0, 3, 1, 2),
+                                                                               images).mean()))
+    assert results[True][0] > 0.8 > 0.5 > results[False][0], results
+    assert results[True][1] > results[False][1] + 1.5, results
+    centers = camera_centers(cams.w2c.double())
+    far = torch.full((len(cams),), 3.0, dtype=torch.float64)
+    depths = shell_depths(cams, far)
+    assert (depths >= far).all() and (depths >= 2 * torch.cdist(centers, centers).amax(-1) - 1e-9).all()
+
+
 @pytest.mark.parametrize("options", [{"optimise": False}, {"iterations": 0}])
 def test_no_optimise_writes_the_mvs_gaussians(synthetic_scene, tmp_path, options):
     scene, _ = synthetic_scene

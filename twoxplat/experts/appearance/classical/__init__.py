@@ -2,10 +2,14 @@
 
 1. Plane-sweep MVS (:mod:`.mvs`) over the context views at ``mvs_scale`` × the working resolution: a depth map
    per view with confidence and cross-view consistency filtering; holes are filled by push-pull interpolation.
-2. Pixel-aligned Gaussians (:mod:`.init`): confident pixels first, then filled pixels where nothing covers them.
-3. Unless disabled, a short photometric optimisation (:func:`twoxplat.experts.refinement.optimize.optimize_gaussians`, settings
-   :data:`twoxplat.experts.refinement.optimize.CLASSICAL`) against the context images at the working resolution
-   (the first half at half of it), antialiased, with 3DGS densification in its first 40 %: a fixed schedule of
+2. Pixel-aligned Gaussians (:mod:`.init`): confident pixels first, then filled (textured) pixels where nothing
+   covers them, then every pixel still uncovered on a far shell beyond all cameras (:func:`shell_depths`), which
+   stands for the background: left empty, the optimisation grows dark blobs near the cameras to paint it, and those
+   blobs sit in front of novel views (lego on a dark table, ``benchmarks/scenes.py``: 17.5 -> 21.9 dB held out).
+3. Unless disabled, a short photometric optimisation (:func:`twoxplat.experts.refinement.optimize.optimize_gaussians`,
+   settings :data:`twoxplat.experts.refinement.optimize.CLASSICAL`) against the context images at the working
+   resolution (the first half at half of it), antialiased, with 3DGS densification in its first 40 % and removal of
+   Gaussians that a context view sees nearer than its MVS near plane: a fixed schedule of
    :data:`twoxplat.experts.refinement.optimize.CLASSICAL_STEPS` steps, optionally capped by a wall-clock budget.
 
 Everything runs in the world frame of the input cameras, so the Gaussians need no transform on export.
@@ -31,6 +35,7 @@ from twoxplat.experts.refinement.optimize import CLASSICAL, OptimizeConfig, opti
 class ClassicalConfig:
     mvs_scale: float = 0.5  #: MVS (and Gaussian-grid) resolution relative to the working images
     fill_holes: bool = True  #: give unmatched textured pixels a Gaussian at a push-pull interpolated depth
+    far_shell: bool = True  #: give the remaining uncovered pixels a Gaussian beyond every camera (:func:`shell_depths`)
     footprint_scale: float = 0.8  #: Gaussian std in pixel footprints of the MVS grid
     opacity: float = 0.8  #: initial opacity
     optimise: bool = True  #: run the photometric optimisation after the initialisation
@@ -43,6 +48,15 @@ def contribution_order(cameras: Cameras) -> list[int]:
     from central views (which see it least obliquely on average)."""
     centers = camera_centers(cameras.w2c)
     return torch.argsort((centers - centers.mean(0)).norm(dim=-1), stable=True).tolist()
+
+
+def shell_depths(cameras: Cameras, far: Tensor) -> Tensor:
+    """Per view ``[V]``, a depth at which its uncovered (unmatched, textureless) pixels stand for the far background:
+    beyond its MVS far bound ``far`` ``[V]`` and twice as far as its farthest fellow camera, so that no background
+    Gaussian ends up in front of another camera (in a 360° capture one view's background lies past the cameras
+    on the other side)."""
+    centers = camera_centers(cameras.w2c.double())
+    return torch.maximum(far.double(), 2 * torch.cdist(centers, centers).amax(-1)).to(far.dtype)
 
 
 def classical_gaussians(
@@ -71,15 +85,18 @@ def classical_gaussians(
     mvs_seconds = time.perf_counter() - start
 
     start = time.perf_counter()
-    fill = fill_mask = None
+    fills = []
     if config.fill_holes:
-        fill = torch.stack([fill_depth(depth_maps.depth[v], depth_maps.mask[v]) for v in range(len(cameras))])
-        # Textureless pixels (sky, backdrop) get no guess: a wrong depth there would occlude other views, while
-        # leaving them empty shows the background colour.
-        fill_mask = textured(to_gray(small), config.mvs.min_texture)
+        # Textureless pixels (sky, backdrop) get no interpolated guess: a wrong finite depth there would occlude
+        # other views.
+        interpolated = torch.stack([fill_depth(depth_maps.depth[v], depth_maps.mask[v]) for v in range(len(cameras))])
+        fills.append((interpolated, textured(to_gray(small), config.mvs.min_texture)))
+    if config.far_shell:
+        shell = shell_depths(cameras, depth_maps.depth_range[:, 1]).to(depth_maps.depth)
+        fills.append((shell[:, None, None].expand_as(depth_maps.depth), torch.ones_like(depth_maps.mask)))
     gaussians = gaussians_from_depths(
         small, cameras.w2c.float(), K_small.float(), depth_maps.depth, depth_maps.mask,
-        order=contribution_order(cameras), fill=fill, fill_mask=fill_mask,
+        order=contribution_order(cameras), fills=fills,
         footprint_scale=config.footprint_scale, opacity=config.opacity,
     )
     stats = {
@@ -89,6 +106,6 @@ def classical_gaussians(
     }
     if config.optimise:
         gaussians, _, stats["optimise"] = optimize_gaussians(gaussians, list(images), cameras, config.optimizer,
-                                                             generator)
+                                                             generator, near=depth_maps.depth_range[:, 0])
         del stats["optimise"]["loss_curve"]
     return gaussians, stats

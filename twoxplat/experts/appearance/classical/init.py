@@ -8,6 +8,7 @@ which stays hole-free when seen obliquely from another view).
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -116,8 +117,7 @@ def gaussians_from_depths(
     depth: Tensor,
     mask: Tensor,
     order: list[int] | None = None,
-    fill: Tensor | None = None,
-    fill_mask: Tensor | None = None,
+    fills: Sequence[tuple[Tensor, Tensor]] = (),
     footprint_scale: float = 0.8,
     thickness: float = 0.1,
     opacity: float = 0.8,
@@ -129,11 +129,11 @@ def gaussians_from_depths(
         images: ``[V, 3, H, W]`` colours in ``[0, 1]`` at the depth-map resolution.
         w2c: ``[V, 4, 4]``; K: ``[V, 3, 3]`` at that resolution; depth, mask: ``[V, H, W]``.
         order: the order in which views contribute (default 0..V-1).
-        fill: optional ``[V, H, W]`` hole-filled depths: after every view's kept pixels, the pixels that no
-            Gaussian covers yet get one at this depth (a guess the optimisation can correct), unless it would hide
-            a matched surface of another view (:func:`free_space_violations`; this keeps guesses from e.g. the
-            sky of an orbit from covering the objects seen from the other side). ``fill_mask`` ``[V, H, W]``
-            limits which pixels may be filled (default: all).
+        fills: layers of guessed depths ``(depth [V, H, W], allowed [V, H, W] bool)``, in turn after every
+            view's kept pixels: an allowed pixel that no Gaussian covers yet gets one at the guessed depth (which
+            the optimisation can correct), unless it would hide a matched surface of another view
+            (:func:`free_space_violations`; this keeps guesses from e.g. the sky of an orbit from covering the
+            objects seen from the other side).
         footprint_scale: tangential standard deviation in pixel footprints (depth / focal length).
         thickness: normal-direction standard deviation as a fraction of the tangential one.
         opacity: initial opacity; dedup_tol: relative depth within which a pixel counts as already covered.
@@ -146,9 +146,7 @@ def gaussians_from_depths(
     means, colors, scales, rots = [], [], [], []
     so_far = torch.zeros(0, 3, dtype=depth.dtype)
     passes = [(v, depth[v], mask[v]) for v in order]
-    if fill is not None:
-        allowed = torch.ones_like(mask) if fill_mask is None else fill_mask
-        passes += [(v, fill[v], allowed[v] & ~mask[v]) for v in order]
+    passes += [(v, guess[v], allowed[v] & ~mask[v]) for guess, allowed in fills for v in order]
     for i, (v, d, m) in enumerate(passes):
         # Filled depths are guesses: they only go where no Gaussian at all projects yet.
         tol = dedup_tol if i < len(order) else math.inf
