@@ -233,11 +233,11 @@ def main() -> None:
             print(f"{scene.name} {method:<11} budget {budget or 0:>4g} s: PSNR {r['psnr_stored']:.2f} dB stored, "
                   f"{r['psnr_256']:.2f} dB at 256, {r['steps']} steps, {r['gaussians']} Gaussians, load "
                   f"{load_before:.1f}->{r['load_after']:.1f}", flush=True)
-    header = (f"{'scene':<7}{'method':<12}{'budget s':>9}{'PSNR dB':>9}{'@256':>7}{'steps':>7}{'s/step':>8}"
+    header = (f"{'scene':<11}{'method':<12}{'budget s':>9}{'PSNR dB':>9}{'@256':>7}{'steps':>7}{'s/step':>8}"
               f"{'Gaussians':>11}{'pre s':>7}{'RSS GiB':>8}{'load':>11}")
     print(header)
     for r in rows:
-        print(f"{r['scene']:<7}{r['method']:<12}{r['budget_s'] or 0:>9g}{r['psnr_stored']:>9.2f}{r['psnr_256']:>7.2f}"
+        print(f"{r['scene']:<11}{r['method']:<12}{r['budget_s'] or 0:>9g}{r['psnr_stored']:>9.2f}{r['psnr_256']:>7.2f}"
               f"{r['steps']:>7}{r['optimise_s'] / max(r['steps'], 1):>8.3f}{r['gaussians']:>11}{r['pre_s']:>7.1f}"
               f"{r['peak_rss_gib']:>8.2f}{r['load_before']:>5.1f}->{r['load_after']:<4.1f}")
     info = {"python": platform.python_version(), "torch": torch.__version__, "cpus": os.cpu_count(),
