@@ -82,11 +82,13 @@ def test_fern_ply_metadata_and_frame(fern_run):
     assert meta["options"]["resolution"] == FERN_RES and meta["options"]["iterations"] == FERN_STEPS
     assert meta["stats"]["optimise"]["steps_done"] == meta["stats"]["optimise"]["steps_planned"] == FERN_STEPS
     assert not meta["stats"]["optimise"]["stopped_by_budget"]
-    # Same world frame as the COLMAP model: the Gaussians sit where the model's sparse points are.
+    # Same world frame as the COLMAP model: the Gaussians sit where the model's sparse points are (measured: the
+    # median point has a Gaussian within 0.07 of the points' spread at this small size; the far-shell background
+    # lies elsewhere).
     points = torch.from_numpy(read_model(scene / "sparse" / "0").points).float()
-    med_g, med_p = g.means.median(0).values, points.median(0).values
-    spread = (points - med_p).norm(dim=-1).median()
-    assert (med_g - med_p).norm() < 0.5 * spread
+    spread = (points - points.median(0).values).norm(dim=-1).median()
+    nearest = torch.cat([torch.cdist(chunk, g.means).amin(-1) for chunk in points.split(2048)])
+    assert nearest.median() < 0.2 * spread, (float(nearest.median()), float(spread))
 
 
 def test_fern_is_deterministic_for_a_seed(fern_run, tmp_path):

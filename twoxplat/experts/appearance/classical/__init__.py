@@ -31,6 +31,12 @@ from twoxplat.gaussians import Gaussians
 from twoxplat.experts.refinement.optimize import CLASSICAL, OptimizeConfig, optimize_gaussians
 
 
+#: Pixel spacing of the far shell's Gaussians (:func:`shell_depths`), which are this much wider.
+SHELL_STRIDE = 2
+#: How far (max over RGB, in [0, 1]) a pixel's colour must be from the render background to need a shell Gaussian.
+BACKGROUND_TOLERANCE = 0.02
+
+
 @dataclass
 class ClassicalConfig:
     mvs_scale: float = 0.5  #: MVS (and Gaussian-grid) resolution relative to the working images
@@ -38,6 +44,10 @@ class ClassicalConfig:
     far_shell: bool = True  #: give the remaining uncovered pixels a Gaussian beyond every camera (:func:`shell_depths`)
     footprint_scale: float = 0.8  #: Gaussian std in pixel footprints of the MVS grid
     opacity: float = 0.8  #: initial opacity
+    #: relative depth within which a pixel counts as covered by an earlier view's Gaussian; 0.05 -> 0.1 halves the
+    #: start on many overlapping views (fox-ends 313k -> 175k) and makes room for densification: fox-ends 24.5 ->
+    #: 26.3 dB in 60 s, fern 26.38 -> 26.24 dB in 127 s instead of 155 s, lego 29.0 dB either way
+    dedup_tol: float = 0.1
     optimise: bool = True  #: run the photometric optimisation after the initialisation
     mvs: MVSConfig = field(default_factory=MVSConfig)
     optimizer: OptimizeConfig = CLASSICAL
@@ -90,14 +100,20 @@ def classical_gaussians(
         # Textureless pixels (sky, backdrop) get no interpolated guess: a wrong finite depth there would occlude
         # other views.
         interpolated = torch.stack([fill_depth(depth_maps.depth[v], depth_maps.mask[v]) for v in range(len(cameras))])
-        fills.append((interpolated, textured(to_gray(small), config.mvs.min_texture)))
+        fills.append((interpolated, textured(to_gray(small), config.mvs.min_texture), 1.0))
     if config.far_shell:
+        # The background is smooth (or it would have matched): every SHELL_STRIDE-th pixel with a wider footprint
+        # covers it, and pixels that already show the render background need nothing (lego's white backdrop).
         shell = shell_depths(cameras, depth_maps.depth_range[:, 1]).to(depth_maps.depth)
-        fills.append((shell[:, None, None].expand_as(depth_maps.depth), torch.ones_like(depth_maps.mask)))
+        grid = torch.zeros_like(depth_maps.mask)
+        grid[:, ::SHELL_STRIDE, ::SHELL_STRIDE] = True
+        background = torch.tensor(config.optimizer.background, dtype=small.dtype)[None, :, None, None]
+        visible = (small - background).abs().amax(1) > BACKGROUND_TOLERANCE
+        fills.append((shell[:, None, None].expand_as(depth_maps.depth), grid & visible, float(SHELL_STRIDE)))
     gaussians = gaussians_from_depths(
         small, cameras.w2c.float(), K_small.float(), depth_maps.depth, depth_maps.mask,
         order=contribution_order(cameras), fills=fills,
-        footprint_scale=config.footprint_scale, opacity=config.opacity,
+        footprint_scale=config.footprint_scale, opacity=config.opacity, dedup_tol=config.dedup_tol,
     )
     stats = {
         "mvs_seconds": mvs_seconds, "init_seconds": time.perf_counter() - start,

@@ -129,11 +129,11 @@ def gaussians_from_depths(
         images: ``[V, 3, H, W]`` colours in ``[0, 1]`` at the depth-map resolution.
         w2c: ``[V, 4, 4]``; K: ``[V, 3, 3]`` at that resolution; depth, mask: ``[V, H, W]``.
         order: the order in which views contribute (default 0..V-1).
-        fills: layers of guessed depths ``(depth [V, H, W], allowed [V, H, W] bool)``, in turn after every
-            view's kept pixels: an allowed pixel that no Gaussian covers yet gets one at the guessed depth (which
-            the optimisation can correct), unless it would hide a matched surface of another view
-            (:func:`free_space_violations`; this keeps guesses from e.g. the sky of an orbit from covering the
-            objects seen from the other side).
+        fills: layers of guessed depths ``(depth [V, H, W], allowed [V, H, W] bool, footprint)``, in turn after
+            every view's kept pixels: an allowed pixel that no Gaussian covers yet gets one at the guessed depth
+            (which the optimisation can correct), ``footprint`` times the usual size (for a layer on a sparser pixel
+            grid), unless it would hide a matched surface of another view (:func:`free_space_violations`; this
+            keeps guesses from e.g. the sky of an orbit from covering the objects seen from the other side).
         footprint_scale: tangential standard deviation in pixel footprints (depth / focal length).
         thickness: normal-direction standard deviation as a fraction of the tangential one.
         opacity: initial opacity; dedup_tol: relative depth within which a pixel counts as already covered.
@@ -145,9 +145,9 @@ def gaussians_from_depths(
     c2w = invert_se3(w2c)
     means, colors, scales, rots = [], [], [], []
     so_far = torch.zeros(0, 3, dtype=depth.dtype)
-    passes = [(v, depth[v], mask[v]) for v in order]
-    passes += [(v, guess[v], allowed[v] & ~mask[v]) for guess, allowed in fills for v in order]
-    for i, (v, d, m) in enumerate(passes):
+    passes = [(v, depth[v], mask[v], 1.0) for v in order]
+    passes += [(v, guess[v], allowed[v] & ~mask[v], size) for guess, allowed, size in fills for v in order]
+    for i, (v, d, m, size) in enumerate(passes):
         # Filled depths are guesses: they only go where no Gaussian at all projects yet.
         tol = dedup_tol if i < len(order) else math.inf
         keep = m & (d > 0) & ~_covered(so_far, d, w2c[v], K[v], tol)
@@ -163,7 +163,7 @@ def gaussians_from_depths(
         world = world_map[keep]
         R_cam = frame_from_normal(depth_normals(pts, m)[keep])
         focal = math.sqrt(float(K[v, 0, 0]) * float(K[v, 1, 1]))
-        sigma = d[keep] / focal * footprint_scale
+        sigma = d[keep] / focal * footprint_scale * size
         means.append(world)
         colors.append(images[v].permute(1, 2, 0)[keep])
         scales.append(torch.stack([sigma, sigma, sigma * thickness], dim=-1))
