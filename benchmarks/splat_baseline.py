@@ -23,6 +23,8 @@ optimisation. Each row records steps, Gaussians, peak RSS and the load average b
 
     python benchmarks/splat_baseline.py                        # budget 60 s on ../shared/data/fern
     python benchmarks/splat_baseline.py --budgets 30 60 180 --scenes ../shared/data/{fern,lego,fox}
+    python benchmarks/scenes.py --out /tmp/scenes && python benchmarks/splat_baseline.py --scenes /tmp/scenes/* \
+        --output benchmarks/results/splat_baseline_unseen.json    # harder scenes nobody tuned on
 
 Writes ``benchmarks/results/splat_baseline.json``.
 """

@@ -117,7 +117,7 @@ def gaussians_from_depths(
     depth: Tensor,
     mask: Tensor,
     order: list[int] | None = None,
-    fills: Sequence[tuple[Tensor, Tensor]] = (),
+    fills: Sequence[tuple[Tensor, Tensor, float]] = (),
     footprint_scale: float = 0.8,
     thickness: float = 0.1,
     opacity: float = 0.8,

@@ -22,7 +22,7 @@ from twoxplat.runtime import resolve_device
 
 #: Default ``--resolution``: the cap on the long side of the working images, which are the stored images when
 #: smaller (never upsampled), so that the fit is scored at the size ``render`` writes. On 2 cores fern (17 views at
-#: 504x378) takes about 150 s at this size and reaches 26.0 dB held-out PSNR there (22.7 dB when fitted at 256 px).
+#: 504x378) takes about 135 s at this size and reaches 26.2 dB held-out PSNR there (22.7 dB when fitted at 256 px).
 DEFAULT_RESOLUTION = 512
 #: The smallest side of the MVS grid (``--mvs-scale`` × the working size) that the expert can match on.
 MIN_MVS_PX = 4
