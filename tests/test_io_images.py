@@ -178,6 +178,18 @@ def test_exif_orientation_ignored_and_warned_once(tmp_path, capsys):
     assert err.count("EXIF orientation 6") == 1 and "r1.png" in err
 
 
+@pytest.mark.parametrize("orientation,camera,hint", [(6, (3, 4), True), (8, (3, 4), True), (3, (3, 4), False),
+                                                     (1, (3, 4), False), (6, (8, 6), False)])
+def test_a_camera_of_the_upright_picture_is_explained(tmp_path, orientation, camera, hint):
+    """The stored 4x3 pixels with a camera of 3x4: said to be the EXIF-upright size only when the tag turns it."""
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    Image.fromarray(_rgb8(3, 4)).save(tmp_path / "p.jpg", exif=exif)
+    error = images_mod.size_mismatch(tmp_path / "p.jpg", (4, 3), camera)
+    assert isinstance(error, BadInputError) and str(error).startswith(f"{tmp_path / 'p.jpg'}: image is 4x3 but its")
+    assert ("EXIF orientation" in str(error)) is hint and "\n" not in str(error)
+
+
 def test_load_image_errors_name_the_file(tmp_path):
     with pytest.raises(BadInputError, match="missing.png: image file not found"):
         load_image(tmp_path / "missing.png")

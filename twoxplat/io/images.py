@@ -27,7 +27,7 @@ import OpenImageIO as oiio
 from PIL import Image, UnidentifiedImageError
 
 from twoxplat.console import log, track, warn
-from twoxplat.errors import bad_input
+from twoxplat.errors import BadInputError, bad_input
 from twoxplat.io.atomic import atomic_path
 
 if TYPE_CHECKING:
@@ -44,6 +44,8 @@ IMAGE_EXTENSIONS = frozenset(
 #: Formats Pillow cannot decode; these always go through OpenImageIO.
 _OIIO_ONLY = frozenset({".exr", ".hdr"})
 _EXIF_ORIENTATION = 0x0112
+#: EXIF orientations that turn the picture by 90° (width and height swap when it is shown upright).
+_TRANSPOSING_ORIENTATIONS = frozenset({5, 6, 7, 8})
 _PIL_ERRORS = (OSError, UnidentifiedImageError, SyntaxError, ValueError, Image.DecompressionBombError)
 _state = {"orientation_warned": False}
 #: ``(height, width)`` of the files :func:`load_image` decoded completely, by :func:`_file_key`.
@@ -216,6 +218,29 @@ def _to_rgb(arr: np.ndarray, premultiplied: bool) -> np.ndarray:
     if color.shape[-1] == 1:
         color = np.repeat(color, 3, axis=-1)
     return np.ascontiguousarray(color, dtype=np.float32)
+
+
+def exif_orientation(path: str | os.PathLike) -> int:
+    """The EXIF orientation tag of the image file ``path`` (1 when it has none or cannot be read)."""
+    try:
+        with Image.open(path) as im:
+            return int(im.getexif().get(_EXIF_ORIENTATION, 1))
+    except _PIL_ERRORS:
+        return 1
+
+
+def size_mismatch(path: str | os.PathLike, size: tuple[int, int], camera: tuple[int, int], why: str = ""
+                  ) -> BadInputError:
+    """The one-line error for the image ``path`` of ``size`` (width, height) whose camera is ``camera`` (width,
+    height), ``why`` appended; when the camera has the size of the picture turned upright by its EXIF orientation
+    (a model made by a tool that applies it), the error says so and what to do."""
+    problem = f"image is {size[0]}x{size[1]} but its camera is {camera[0]}x{camera[1]}{why}"
+    orientation = exif_orientation(path)
+    if tuple(camera) == (size[1], size[0]) and orientation in _TRANSPOSING_ORIENTATIONS:
+        problem += (f"; the camera is the picture turned upright by its EXIF orientation {orientation}, but 2xplat "
+                    "uses pixels as stored, as COLMAP does: make the model from these files, or save them upright "
+                    "first (e.g. mogrify -auto-orient)")
+    return bad_input(path, problem)
 
 
 def _note_orientation(path: Path, orientation: int) -> None:

@@ -19,8 +19,7 @@ import numpy as np
 from PIL import Image
 
 from twoxplat.console import track
-from twoxplat.errors import bad_input
-from twoxplat.io.images import check_same_size, load_image
+from twoxplat.io.images import check_same_size, load_image, size_mismatch
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -228,10 +227,7 @@ def load_views(
         if cameras is not None:
             expected = (int(cameras.height[i]), int(cameras.width[i]))
             if pixels.shape[:2] != expected:
-                raise bad_input(
-                    image_dir / name,
-                    f"image is {pixels.shape[1]}x{pixels.shape[0]} but its camera is {expected[1]}x{expected[0]}",
-                )
+                raise size_mismatch(image_dir / name, (pixels.shape[1], pixels.shape[0]), (expected[1], expected[0]))
             K = cameras.K[i]
         if resize == "cover":
             chw, K, plan = resize_crop(pixels, K, size, square_crop)

@@ -33,7 +33,7 @@ from twoxplat.errors import MissingWeightsError, UsageError, bad_input
 from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import MANIFEST, Owned, atomic_path, check_writable
 from twoxplat.io.colmap import find_model_dir, read_model, write_model
-from twoxplat.io.images import load_image, write_image
+from twoxplat.io.images import load_image, size_mismatch, write_image
 from twoxplat.io.preprocess import load_views
 from twoxplat.io.layout import REFINED, model_file
 from twoxplat.io.ply import read_ply, write_ply
@@ -139,8 +139,7 @@ def load_working_views(images: Path, cameras: Cameras, size: int | None) -> tupl
         pixels = load_image(images / name)
         expected = (int(cameras.height[i]), int(cameras.width[i]))
         if pixels.shape[:2] != expected:
-            raise bad_input(images / name, f"image is {pixels.shape[1]}x{pixels.shape[0]} but its camera is "
-                                           f"{expected[1]}x{expected[0]}")
+            raise size_mismatch(images / name, (pixels.shape[1], pixels.shape[0]), (expected[1], expected[0]))
         out.append(torch.from_numpy(pixels).permute(2, 0, 1).contiguous())
     return out, cameras
 

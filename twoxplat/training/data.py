@@ -43,7 +43,7 @@ from twoxplat.io.datasets import (
     read_transforms,
     resolve_image,
 )
-from twoxplat.io.images import load_image
+from twoxplat.io.images import load_image, size_mismatch
 from twoxplat.io.preprocess import resize_crop
 from twoxplat.training.model import Batch
 
@@ -308,7 +308,7 @@ def _frame_K(scene: Scene, i: int, image: np.ndarray) -> Tensor:
     sx, sy = W / w, H / h
     if abs(sx - sy) * max(w, h) > 1.5:
         where = scene.folder / scene.cameras.names[i] if scene.folder else scene.name
-        raise bad_input(where, f"image is {W}x{H} but its camera is {w}x{h} (not a uniformly resized copy)")
+        raise size_mismatch(where, (W, H), (w, h), " (not a uniformly resized copy)")
     return scale_intrinsics(K, sx, sy)
 
 

@@ -33,7 +33,7 @@ import pycolmap
 
 from twoxplat import console
 from twoxplat.errors import ReconstructionError, UsageError, bad_input
-from twoxplat.io.images import verify_images
+from twoxplat.io.images import size_mismatch, verify_images
 
 if TYPE_CHECKING:  # torch stays unimported for classical SfM
     from twoxplat.cameras import Cameras
@@ -433,17 +433,15 @@ def reconstruct(image_dir: str | Path, names: Sequence[str], options: SfMOptions
     )
 
 
-def _set_database_cameras(database: Path, cameras: Cameras) -> dict[str, pycolmap.Image]:
+def _set_database_cameras(database: Path, cameras: Cameras, image_dir: Path) -> dict[str, pycolmap.Image]:
     """Give each database image the PINHOLE intrinsics of its view in ``cameras``; returns the images by name."""
     images = {im.name: im for im in _db_images(database)}
     with pycolmap.Database.open(database) as db:
         for i, name in enumerate(cameras.names):
             cam = db.read_camera(images[name].camera_id)
             if (cam.width, cam.height) != (int(cameras.width[i]), int(cameras.height[i])):
-                raise bad_input(
-                    name, f"image is {cam.width}x{cam.height} but its camera is "
-                    f"{int(cameras.width[i])}x{int(cameras.height[i])}",
-                )
+                raise size_mismatch(image_dir / name, (cam.width, cam.height),
+                                    (int(cameras.width[i]), int(cameras.height[i])))
             K = cameras.K[i].numpy()
             cam.model = pycolmap.CameraModelId.PINHOLE
             cam.params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
@@ -473,7 +471,7 @@ def triangulate(
     with pycolmap_log(options.log_level), tempfile.TemporaryDirectory(prefix="2xplat-tri-") as tmp:
         database = Path(tmp) / "database.db"
         extract_features(database, image_dir, cameras.names, per_image)
-        db_images = _set_database_cameras(database, cameras)
+        db_images = _set_database_cameras(database, cameras, image_dir)
         match_features(database, len(cameras), per_image)
         rec = pycolmap.Reconstruction()
         with pycolmap.Database.open(database) as db:
