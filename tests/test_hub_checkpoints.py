@@ -174,7 +174,7 @@ def test_run_uses_both_2xplat_experts_at_224_and_matches_splat(cache, tiny_2xpla
 
 
 def test_the_table_is_in_poses_help():
-    assert "2xplat_large_dl3dv_lr.pt (geometry+appearance, large, licence not recorded)" in hub.table()
+    assert "2xplat_large_dl3dv_lr.pt (geometry+appearance, large, no licence stated; non-commercial" in hub.table()
     assert "da3_giant.safetensors (geometry, giant, CC-BY-NC-4.0)" in hub.table()
     result = runner.invoke(app, ["poses", "--help"], env={"COLUMNS": "2000"})
     assert result.exit_code == 0 and hub.table() in " ".join(result.output.split())
@@ -254,5 +254,30 @@ def test_the_weights_used_are_printed_and_recorded_with_their_sha256(cache, tiny
     assert f"sha256 {digest[:12]}" in result.output and "parameters" in result.output
     record = read_ply(ws / "scene.ply").metadata["stats"]["weights"]
     assert record["files"][0]["sha256"] == digest and record["files"][0]["variant"] == "large"
+    assert "non-commercial in practice" in record["files"][0]["licence"]
+    loaded = [line for line in result.output.splitlines() if " weights: " in line]
+    assert len(loaded) == 2 and all("non-commercial in practice (built on DA3-LARGE" in line for line in loaded)
     poses_record = json.loads((ws / "2xplat.json").read_text())
     assert digest in json.dumps(poses_record)
+
+
+@pytest.mark.parametrize("path,licence", [
+    ("hub/models--depth-anything--DA3-GIANT/snapshots/abc/model.safetensors", "CC-BY-NC-4.0"),
+    ("hub/models--depth-anything--DA3-BASE/snapshots/abc/model.safetensors", "Apache-2.0"),
+    ("hub/models--depth-anything--DA3-LARGE-1.1/snapshots/abc/model.safetensors",
+     "CC-BY-NC-4.0 (DA3 README; the hub card says Apache-2.0)"),
+    ("anywhere/2xplat_dl3dv_lr.pt", "no licence stated; non-commercial in practice (built on DA3-GIANT-1.1, "
+                                    "CC BY-NC 4.0)"),
+    ("anywhere/mvp.pt", "licence not stated"),
+    ("anywhere/model.safetensors", None),  # every DA3 repository names its file alike: no guess
+    ("hub/models--someone--else/snapshots/abc/model.safetensors", None),
+])
+def test_a_weight_file_is_identified_by_its_repository_not_its_bare_name(path, licence):
+    entry = hub.identify(path)
+    assert (entry.licence if entry else None) == licence
+
+
+@pytest.mark.parametrize("command", ["poses", "splat", "run"])
+def test_help_names_a_commercially_usable_choice(command):
+    result = runner.invoke(app, [command, "--help"], terminal_width=400)
+    assert result.exit_code == 0 and hub.COMMERCIAL_CHOICE in " ".join(result.output.split())

@@ -24,7 +24,8 @@ _EPILOG = (
     "Examples:  2xplat poses photos/ -o ws   |   2xplat poses photos/ -o ws --expert da3 --checkpoint "
     "depth-anything/DA3-SMALL --triangulate --ba --depth   |   2xplat poses photos/ -o ws --expert sfm "
     "--intrinsics 1200,1200,960,540 --text\n\n"
-    "Supported hub repositories (first file present is used; REPO:FILENAME picks one): " + hub.table()
+    "Supported hub repositories (first file present is used; REPO:FILENAME picks one): " + hub.table() + "\n\n"
+    + "Licences: each weight file's is printed when it loads and recorded in the outputs; " + hub.COMMERCIAL_CHOICE + "."
 )
 
 

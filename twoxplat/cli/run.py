@@ -8,14 +8,14 @@ from typing import Annotated, Optional
 import typer
 
 from twoxplat.cli import tables
-from twoxplat.experts import base
+from twoxplat.experts import base, hub
 from twoxplat.cli.common import (
     Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, precision_option, print_json, zero_or_at_least,
 )
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("run")
+    @app.command("run", epilog="Licences: each weight file's is printed when it loads and recorded in the outputs; " + hub.COMMERCIAL_CHOICE + ".")
     def run(
         images: Annotated[Path, typer.Argument(help="Folder of input images.")],
         output: Annotated[Path, typer.Option("-o", "--output", help="Workspace: sparse/0, scene.ply, renders/.")],

@@ -210,7 +210,7 @@ def weights_record(files: list[Path], module: nn.Module, expert: str) -> dict:
 
     entries = []
     for path in files:
-        known = next((f for r in hub.REPOS.values() for f in r.files if f.name == Path(path).name), None)
+        known = hub.identify(path)
         entries.append({"file": str(path), "sha256": file_sha256(path),
                         "variant": known.variant if known else None,
                         "licence": known.licence if known else None,

@@ -16,14 +16,20 @@ file explicitly. Unknown repositories fall back to the generic folder rules of
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 GEOMETRY, APPEARANCE = "geometry", "appearance"
 #: What a file holds: both experts (a 2Xplat checkpoint), one of them, or a layout the tool cannot load.
 ROLES = {"2xplat": (GEOMETRY, APPEARANCE), "mvp": (APPEARANCE,), "da3": (GEOMETRY,), "unsupported": ()}
 DEFAULT_REPO = "HwasikJeong/2Xplat"
-#: The 2Xplat checkpoints fine-tune DA3-L/G and presumably inherit their CC BY-NC 4.0 terms; their model card
-#: was not read (REFERENCE.md §3.6), so no licence is claimed for them.
-UNKNOWN = None
+#: The 2Xplat checkpoints state no licence, but fine-tune DA3-LARGE / DA3-GIANT-1.1, whose README grants CC BY-NC 4.0.
+TWOXPLAT_TERMS = "no licence stated; non-commercial in practice (built on DA3-{}, CC BY-NC 4.0)"
+NOT_STATED = "licence not stated"
+#: DA3-LARGE-1.1: the DA3 README says CC BY-NC 4.0, while its Hugging Face card says Apache-2.0.
+LARGE_11_TERMS = "CC-BY-NC-4.0 (DA3 README; the hub card says Apache-2.0)"
+#: Licences that allow commercial use, for the line that names a commercially usable choice.
+COMMERCIAL_CHOICE = ("commercially usable: the sfm and classical experts (no weights), or DA3-SMALL / DA3-BASE "
+                     "(Apache-2.0) for geometry")
 
 
 @dataclass(frozen=True)
@@ -31,7 +37,7 @@ class HubFile:
     name: str  #: file name in the repository
     role: str  #: a key of :data:`ROLES`
     variant: str  #: large | giant | small | base | v2 | mvp-224 | mvp-960
-    licence: str | None  #: None: not known
+    licence: str  #: as the publisher states it (or that it states none)
     note: str
 
 
@@ -50,18 +56,20 @@ def _da3(repo: str, variant: str, licence: str) -> HubRepo:
 
 REPOS: dict[str, HubRepo] = {r.repo_id: r for r in (
     HubRepo(DEFAULT_REPO, (
-        HubFile("2xplat_large_dl3dv_lr.pt", "2xplat", "large", UNKNOWN, "2Xplat-L, 224², both experts (default)"),
-        HubFile("2xplat_dl3dv_lr.pt", "2xplat", "giant", UNKNOWN, "2Xplat-G, 224², both experts"),
-        HubFile("mvp_dl3dv_lr.pt", "mvp", "mvp-224", UNKNOWN, "MVP at 224², the appearance expert's initial weights"),
+        HubFile("2xplat_large_dl3dv_lr.pt", "2xplat", "large", TWOXPLAT_TERMS.format("LARGE"),
+                "2Xplat-L, 224², both experts (default)"),
+        HubFile("2xplat_dl3dv_lr.pt", "2xplat", "giant", TWOXPLAT_TERMS.format("GIANT-1.1"),
+                "2Xplat-G, 224², both experts"),
+        HubFile("mvp_dl3dv_lr.pt", "mvp", "mvp-224", NOT_STATED, "MVP at 224², the appearance expert's initial weights"),
         HubFile("da3_large.safetensors", "da3", "large", "CC-BY-NC-4.0", "upstream DA3-L, the geometry expert's init"),
         HubFile("da3_giant.safetensors", "da3", "giant", "CC-BY-NC-4.0", "upstream DA3-G, the geometry expert's init"),
-        HubFile("2xplat_v2_hr.pt", "unsupported", "v2", UNKNOWN, "2Xplat v2: layout not published, not loadable"),
+        HubFile("2xplat_v2_hr.pt", "unsupported", "v2", NOT_STATED, "2Xplat v2: layout not published, not loadable"),
     )),
-    HubRepo("Gynjn/MVP", (HubFile("mvp.pt", "mvp", "mvp-960", UNKNOWN, "original MVP, 960x540, patch 8"),)),
+    HubRepo("Gynjn/MVP", (HubFile("mvp.pt", "mvp", "mvp-960", NOT_STATED, "original MVP, 960x540, patch 8"),)),
     _da3("depth-anything/DA3-SMALL", "small", "Apache-2.0"),
     _da3("depth-anything/DA3-BASE", "base", "Apache-2.0"),
     _da3("depth-anything/DA3-LARGE", "large", "CC-BY-NC-4.0"),
-    _da3("depth-anything/DA3-LARGE-1.1", "large", "CC-BY-NC-4.0"),
+    _da3("depth-anything/DA3-LARGE-1.1", "large", LARGE_11_TERMS),
     _da3("depth-anything/DA3-GIANT", "giant", "CC-BY-NC-4.0"),
     _da3("depth-anything/DA3-GIANT-1.1", "giant", "CC-BY-NC-4.0"),
 )}
@@ -77,6 +85,20 @@ def lookup(repo_id: str, filename: str) -> HubFile | None:
     """The table entry of ``filename`` in ``repo_id`` (None for unknown repositories or files)."""
     repo = REPOS.get(repo_id)
     return next((f for f in repo.files if f.name == filename), None) if repo else None
+
+
+def identify(path: str | Path) -> HubFile | None:
+    """The table entry of a weight file on disk: by its repository when the path lies in a Hugging Face cache
+    snapshot (``…/models--OWNER--NAME/snapshots/REV/FILE``), else by a file name that only one repository
+    publishes; None otherwise (e.g. a bare ``model.safetensors``, which every DA3 repository names alike)."""
+    path = Path(path)
+    for part in path.parts:
+        if part.startswith("models--"):
+            entry = lookup(part[len("models--"):].replace("--", "/", 1), path.name)
+            if entry is not None:
+                return entry
+    matches = [f for r in REPOS.values() for f in r.files if f.name == path.name]
+    return matches[0] if len(matches) == 1 else None
 
 
 def variants(repo_id: str, expert: str) -> list[str]:
@@ -115,8 +137,7 @@ def pick(repo_id: str, expert: str, present: set[str] | list[str],
 
 def describe(entry: HubFile) -> str:
     """``2xplat_large_dl3dv_lr.pt: 2Xplat-L, ... (licence ...)`` for log lines."""
-    licence = entry.licence or "licence not recorded"
-    return f"{entry.name}: {entry.note}; {licence}"
+    return f"{entry.name}: {entry.note}; {entry.licence}"
 
 
 def table() -> str:
@@ -124,6 +145,6 @@ def table() -> str:
     parts = []
     for repo in REPOS.values():
         files = "; ".join(f"{f.name} ({'+'.join(ROLES[f.role]) or 'not loadable'}, {f.variant}, "
-                          f"{f.licence or 'licence not recorded'})" for f in repo.files)
+                          f"{f.licence})" for f in repo.files)
         parts.append(f"{repo.repo_id}: {files}")
     return " | ".join(parts)
