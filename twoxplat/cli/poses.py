@@ -32,7 +32,9 @@ _EPILOG = (
 def register(app: typer.Typer) -> None:
     @app.command("poses", epilog=_EPILOG)
     def poses(
-        images: Annotated[Path, typer.Argument(help="Folder of input images (names sorted = capture order).")],
+        images: Annotated[Path, typer.Argument(help="Folder of input images (names sorted = capture order), or a "
+                                                     "video file (.mp4, .mov, .avi, .mkv, .webm, .m4v): its sharpest "
+                                                     "frames go to WORKSPACE/images and are matched in order.")],
         output: Annotated[Path, typer.Option("-o", "--output", help="Workspace; writes WORKSPACE/sparse/0.")],
         expert: Annotated[str, typer.Option(
             help=base.choices("geometry", "da3 when a checkpoint is found, else sfm; the choice is announced") + ". "
@@ -54,6 +56,11 @@ def register(app: typer.Typer) -> None:
             show_default="estimated")] = None,
         focal_prior: Annotated[bool, typer.Option(
             help="Use EXIF focal lengths as priors when the images have them.")] = True,
+        fps: Annotated[Optional[float], typer.Option(
+            help="Video input: frames kept per second of video (the sharpest of each window).",
+            show_default="3")] = None,
+        max_frames: Annotated[int, typer.Option(
+            help="Video input: at most this many frames (longer windows when the video is long).")] = 300,
         max_views: Annotated[Optional[int], typer.Option(
             min=2, help="Use at most this many images, evenly spaced over the sorted names.", show_default="all")] = None,
         resolution: Annotated[Optional[int], typer.Option(
@@ -100,7 +107,7 @@ def register(app: typer.Typer) -> None:
                 expert=expert, checkpoint=checkpoint, variant=variant, camera_mode=camera_mode,
                 intrinsics=None if intrinsics is None else parse_floats(
                     intrinsics, 4, "--intrinsics", "fx,fy,cx,cy in pixels"),
-                focal_prior=focal_prior, max_views=max_views, resolution=resolution, ref_view=ref_view,
+                focal_prior=focal_prior, fps=fps, max_frames=max_frames, max_views=max_views, resolution=resolution, ref_view=ref_view,
                 triangulate=triangulate, ba=ba, depth=depth, matcher=matcher, mapper=mapper, vocab_tree=vocab_tree,
                 threads=threads, text=text, overwrite=overwrite, seed=seed, device=device, precision=precision,
                 backend_log="info" if debug else "error" if quiet else "warning",

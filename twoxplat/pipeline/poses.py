@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -37,6 +37,8 @@ from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import check_text_names
 from twoxplat.io.images import image_size, list_images, write_image
 from twoxplat.io.layout import DEPTH, MODEL, model_file, output_name
+from twoxplat.io.video import check_options as check_video_options
+from twoxplat.io.video import extract_frames, is_video
 from twoxplat.runtime import PRECISIONS, check_device_name
 
 EXPERTS = ("auto", *base.names("geometry"))
@@ -57,6 +59,8 @@ class PosesConfig:
     #: (da3: they replace the predicted intrinsics after prediction; the poses are predicted without them)
     focal_prior: bool = True  #: use EXIF focal lengths as priors when the images have them
     max_views: int | None = None  #: evenly subsample the sorted images to at most this many
+    fps: float | None = None  #: video input: frames kept per second (None: twoxplat.io.video.DEFAULT_FPS)
+    max_frames: int = 300  #: video input: at most this many frames
     resolution: int | None = None  #: da3: network input side (long side or square side); sfm: largest SIFT side
     ref_view: str = "first"  #: first | middle: the image whose camera becomes the world frame
     triangulate: bool = False  #: multi-view points3D with tracks from the predicted cameras (sfm: always)
@@ -106,6 +110,10 @@ def _check_intrinsics(intrinsics: Sequence[float], size: tuple[int, int]) -> Non
         )
 
 
+#: Where the frames of a video input go, inside the workspace (COLMAP's layout: WS/images beside WS/sparse).
+VIDEO_FRAMES_DIR = "images"
+
+
 def validate(config: PosesConfig) -> None:
     """Refuse bad options (exit 2) and a missing vocabulary tree (exit 3) before any work."""
     for flag, value, allowed in (
@@ -115,6 +123,7 @@ def validate(config: PosesConfig) -> None:
     ):
         if value not in allowed:
             raise UsageError(f"--{flag} {value}: expected one of {', '.join(allowed)}")
+    check_video_options(config.fps, config.max_frames)
     if config.max_views is not None and config.max_views < 2:
         raise UsageError(f"--max-views {config.max_views}: need at least 2 views")
     if config.resolution is not None and config.resolution < 16:
@@ -220,6 +229,11 @@ def _write_depth(depth_dir: Path, depth: dict[str, np.ndarray], scale: float, ov
 def main(images: str | Path, workspace: str | Path, config: PosesConfig | None = None) -> dict:
     """Estimate the cameras of the images in ``images`` and write ``workspace/sparse/0``.
 
+    ``images`` may be a video file (:func:`twoxplat.io.video.is_video`): its sharpest frames are written to
+    ``workspace/images`` first (:func:`twoxplat.io.video.extract_frames`, ``fps`` and ``max_frames`` of the config;
+    a complete folder that stays there if the poses fail, replaced with ``overwrite``) and matched sequentially
+    unless ``matcher`` says otherwise; the summary's ``video`` then says what was taken.
+
     Returns a summary dict: ``model`` (folder), ``expert``, ``images`` (used), ``registered``, ``unregistered``
     (names), ``mean_reprojection_error_px``, ``precision`` (da3: ``fp32`` or ``bf16``; sfm: None), ``points3D``,
     ``reference_view``, ``frame``, ``depth`` (the depth folder or None), ``timings`` (s). Raises BadInputError (unusable image folder or checkpoint), UsageError,
@@ -233,6 +247,12 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
     validate(config)
     # Fail before minutes of work; only the model (and depth) folders are replaced, never the workspace.
     check_writable(model_dir, config.overwrite, is_dir=True, inputs=[image_dir], owned=model_file, by=MODEL)
+    video = None
+    if is_video(image_dir):  # frames into WS/images, then photos as usual, matched in order by default
+        video, image_dir = image_dir, workspace / VIDEO_FRAMES_DIR
+        extracted = extract_frames(video, image_dir, config.fps, config.max_frames, config.overwrite)
+        if config.matcher == "auto":
+            config = replace(config, matcher="sequential")
     depth_dir = workspace / DEPTH_DIR
     if config.depth:
         check_writable(depth_dir, config.overwrite, is_dir=True, inputs=[image_dir], owned=_depth_file, by=DEPTH)
@@ -288,6 +308,8 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         "frame": frame,
         "depth": str(depth_dir) if out.depth is not None else None,
         "timings": timings,
+        "video": None if video is None else {"file": str(video), "frames": str(image_dir),
+                                             **{k: v for k, v in extracted.items() if k != "frames"}},
     }
     options = asdict(config)
     options.pop("overwrite")

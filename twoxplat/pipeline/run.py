@@ -31,6 +31,7 @@ from twoxplat.experts.checkpoints import probe_file, resolve_checkpoint, sha256_
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import has_model, read_cameras
 from twoxplat.io.images import list_images
+from twoxplat.io.video import is_video
 from twoxplat.io.layout import MODEL, REFINED, RENDERS, model_file
 from twoxplat.pipeline import evaluate, poses, refine, render, splat
 from twoxplat.runtime import check_device_name, resolve_device
@@ -353,6 +354,9 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
     """Run every stage on the image folder ``images`` into ``workspace``; returns the summary (also ``run.json``)."""
     config = config or RunConfig()
     images, workspace = Path(images), Path(workspace)
+    if is_video(images):
+        raise UsageError(f"{images}: run takes photos; for a video, extract its frames and poses first "
+                         f"(2xplat poses {images} -o {workspace}), then 2xplat run {workspace}/images -o {workspace}")
     if not images.is_dir():
         raise bad_input(images, "image folder not found")
     names, poses_config, splat_config = _check(images, workspace, config)
