@@ -227,6 +227,15 @@ def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
     return S @ K
 
 
+def project_points(points: Tensor, w2c: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
+    """Pixel coordinates ``[N, 2]`` (corner origin, pixel centres at ``+0.5``) and camera z ``[N]`` of the world
+    ``points`` ``[N, 3]`` in one pinhole view: ``w2c`` ``[4, 4]`` OpenCV axes, ``K`` ``[3, 3]``. Points at or behind
+    the camera get finite pixels that mean nothing: test ``z > 0``."""
+    cam = points @ w2c[:3, :3].T + w2c[:3, 3]
+    z = cam[:, 2]
+    return cam[:, :2] / z.clamp_min(1e-9)[:, None] * K[[0, 1], [0, 1]] + K[:2, 2], z
+
+
 def scaled_size(width: int, height: int, resolution: int | None = None, downscale: float | None = None
                 ) -> tuple[int, int]:
     """``(width, height)`` of an image shown with ``resolution`` px on its long side, or with each side divided by

@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from twoxplat import console
-from twoxplat.cameras import Cameras, camera_centers, quat_wxyz_to_rotmat, scale_intrinsics
+from twoxplat.cameras import Cameras, camera_centers, project_points, quat_wxyz_to_rotmat, scale_intrinsics
 from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.experts.refinement.epa import image_loss, perturb_left
 from twoxplat.render.scene import render_gaussians
@@ -190,19 +190,17 @@ def optimize_gaussians(
                 progress = step / planned
                 if near is not None and config.prune_near_every and step and step % config.prune_near_every == 0:
                     keep = ~in_front_of_near(params["means"].detach(), cameras, near)
+                    pruned_near += int((~keep).sum())
                     if not keep.all():
-                        pruned_near += int((~keep).sum())
-                        params, optimizer = _prune(params, optimizer, lrs, keep)
-                        gaussians = gaussians.subset(keep)
-                        grad_sum, seen = grad_sum[keep], seen[keep]
+                        params, optimizer, gaussians, grad_sum, seen = _keep_rows(
+                            keep, params, optimizer, lrs, gaussians, grad_sum, seen)
                 if prune_points and progress >= prune_points[0]:
                     prune_points.pop(0)
                     keep = torch.sigmoid(_opacity_logit(params, opacity_key)) >= config.prune_opacity
+                    pruned += int((~keep).sum())
                     if not keep.all():
-                        pruned += int((~keep).sum())
-                        params, optimizer = _prune(params, optimizer, lrs, keep)
-                        gaussians = gaussians.subset(keep)
-                        grad_sum, seen = grad_sum[keep], seen[keep]
+                        params, optimizer, gaussians, grad_sum, seen = _keep_rows(
+                            keep, params, optimizer, lrs, gaussians, grad_sum, seen)
                 for group in optimizer.param_groups:
                     if group["name"] == "means":
                         group["lr"] = lrs["means"] * config.lr_means_final**progress
@@ -267,9 +265,7 @@ def in_front_of_near(means: Tensor, cameras: Cameras, near: Tensor) -> Tensor:
     out = torch.zeros(len(means), dtype=torch.bool, device=means.device)
     w2c, K = cameras.w2c.to(means), cameras.K.to(means)
     for v in range(len(cameras)):
-        cam = means @ w2c[v, :3, :3].T + w2c[v, :3, 3]
-        z = cam[:, 2]
-        uv = cam[:, :2] / z.clamp_min(1e-9)[:, None] * K[v, [0, 1], [0, 1]] + K[v, :2, 2]
+        uv, z = project_points(means, w2c[v], K[v])
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < float(cameras.width[v])) & (uv[:, 1] >= 0) & (
             uv[:, 1] < float(cameras.height[v]))
         out |= inside & (z > 0) & (z < float(near[v]))
@@ -353,9 +349,10 @@ def densify(params: dict[str, Tensor], optimizer: torch.optim.Adam, lrs: dict[st
     return rows, new_params, new_opt
 
 
-def _prune(params: dict[str, Tensor], optimizer: torch.optim.Adam, lrs: dict[str, float],
-           keep: Tensor) -> tuple[dict[str, Tensor], torch.optim.Adam]:
-    """Keep rows ``keep`` of every parameter; a new Adam continues from the kept rows of the moments."""
+def _keep_rows(keep: Tensor, params: dict[str, Tensor], optimizer: torch.optim.Adam, lrs: dict[str, float],
+               gaussians: Gaussians, *stats: Tensor) -> tuple:
+    """Rows ``keep`` of every parameter (a new Adam continues from the kept rows of the moments), of the Gaussians'
+    other fields and of each per-Gaussian statistic in ``stats``: ``(params, optimizer, gaussians, *stats)``."""
     new_params, states = {}, {}
     for group in optimizer.param_groups:
         old = group["params"][0]
@@ -369,4 +366,4 @@ def _prune(params: dict[str, Tensor], optimizer: torch.optim.Adam, lrs: dict[str
         group["lr"] = next(g["lr"] for g in optimizer.param_groups if g["name"] == group["name"])
         if group["name"] in states:
             new_opt.state[group["params"][0]] = states[group["name"]]
-    return new_params, new_opt
+    return (new_params, new_opt, gaussians.subset(keep), *(stat[keep] for stat in stats))

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from twoxplat.cameras import invert_se3, rotmat_to_quat_wxyz
+from twoxplat.cameras import invert_se3, project_points, rotmat_to_quat_wxyz
 from twoxplat.errors import ReconstructionError
 from twoxplat.gaussians import SH_C0, Gaussians
 
@@ -81,12 +81,9 @@ def _covered(points_world: Tensor, depth: Tensor, w2c: Tensor, K: Tensor, rel_to
     H, W = depth.shape
     if len(points_world) == 0:
         return torch.zeros(H, W, dtype=torch.bool)
-    cam = points_world @ w2c[:3, :3].T + w2c[:3, 3]
-    z = cam[:, 2]
-    front = z > 1e-9
-    u = (cam[:, 0] / z.clamp_min(1e-9) * K[0, 0] + K[0, 2]).floor().long()
-    v = (cam[:, 1] / z.clamp_min(1e-9) * K[1, 1] + K[1, 2]).floor().long()
-    ok = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    uv, z = project_points(points_world, w2c, K)
+    u, v = uv.floor().long().unbind(-1)
+    ok = (z > 1e-9) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     zbuf = torch.full((H * W,), float("inf"), dtype=depth.dtype)
     zbuf.scatter_reduce_(0, (v[ok] * W + u[ok]), z[ok].to(depth.dtype), reduce="amin")
     zbuf = -F.max_pool2d(-zbuf.reshape(1, 1, H, W), 3, stride=1, padding=1)[0, 0]
@@ -100,10 +97,8 @@ def free_space_violations(points: Tensor, depth: Tensor, mask: Tensor, w2c: Tens
     V, H, W = depth.shape
     bad = torch.zeros(len(points), dtype=torch.bool)
     for v in range(V):
-        cam = points @ w2c[v, :3, :3].T + w2c[v, :3, 3]
-        z = cam[:, 2]
-        u = (cam[:, 0] / z.clamp_min(1e-9) * K[v, 0, 0] + K[v, 0, 2]).floor().long()
-        y = (cam[:, 1] / z.clamp_min(1e-9) * K[v, 1, 1] + K[v, 1, 2]).floor().long()
+        uv, z = project_points(points, w2c[v], K[v])
+        u, y = uv.floor().long().unbind(-1)
         ok = (z > 1e-9) & (u >= 0) & (u < W) & (y >= 0) & (y < H)
         u, y = u.clamp(0, W - 1), y.clamp(0, H - 1)
         bad |= ok & mask[v][y, u] & (z < (1 - margin) * depth[v][y, u])

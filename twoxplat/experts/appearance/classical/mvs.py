@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from twoxplat import console
-from twoxplat.cameras import camera_centers, invert_se3
+from twoxplat.cameras import camera_centers, invert_se3, project_points
 from twoxplat.experts.appearance.classical.kernels import box_mean, pick_planes, sweep_costs
 from twoxplat.render.backends.cpu.jit import announce_compilation
 
@@ -96,9 +96,7 @@ def depth_range_from_points(points: Tensor, w2c: Tensor, K: Tensor, height: int,
     """
     out = []
     for v in range(len(w2c)):
-        cam = points @ w2c[v, :3, :3].T + w2c[v, :3, 3]
-        z = cam[:, 2]
-        uv = cam[:, :2] / z.clamp_min(1e-9)[:, None] * K[v, [0, 1], [0, 1]] + K[v, :2, 2]
+        uv, z = project_points(points, w2c[v], K[v])
         inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
         if int(inside.sum()) < 20:
             return None
@@ -324,9 +322,7 @@ def depth_error_against_points(depth: Tensor, mask: Tensor, points: np.ndarray |
     V, H, W = depth.shape
     errs, hits, total = [], 0, 0
     for v in range(V):
-        cam = pts @ w2c[v, :3, :3].float().T + w2c[v, :3, 3].float()
-        z = cam[:, 2]
-        uv = cam[:, :2] / z.clamp_min(1e-9)[:, None] * K[v, [0, 1], [0, 1]].float() + K[v, :2, 2].float()
+        uv, z = project_points(pts, w2c[v].float(), K[v].float())
         ui, vi = uv[:, 0].floor().long(), uv[:, 1].floor().long()
         inside = (z > 0) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
         ui, vi, z = ui[inside], vi[inside], z[inside]
