@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -46,34 +45,12 @@ def sharpness(frame: np.ndarray) -> float:
     return float(cv2.Laplacian(gray, cv2.CV_64F).var())
 
 
-@dataclass(frozen=True)
-class VideoInfo:
-    fps: float  #: frames per second as the container states it
-    frames: int  #: frame count as the container states it
-    width: int
-    height: int
-
-
-def probe(video: str | os.PathLike) -> VideoInfo:
-    """The stream's rate, length and size; :class:`BadInputError` when OpenCV cannot decode it."""
-    import cv2
-
-    cap = cv2.VideoCapture(str(video))
-    try:
-        ok, _ = cap.read() if cap.isOpened() else (False, None)
-        if not ok:
-            raise bad_input(video, "cannot decode a frame of this video (not a video, or a codec OpenCV lacks)")
-        return VideoInfo(float(cap.get(cv2.CAP_PROP_FPS)) or 30.0, int(cap.get(cv2.CAP_PROP_FRAME_COUNT)),
-                         int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
-    finally:
-        cap.release()
-
-
-def window_length(info: VideoInfo, fps: float, max_frames: int) -> int:
-    """Frames per window: ``round(info.fps / fps)``, at least 1, widened until at most ``max_frames`` windows."""
-    window = max(1, round(info.fps / fps))
-    if info.frames > 0 and math.ceil(info.frames / window) > max_frames:
-        window = math.ceil(info.frames / max_frames)
+def window_length(video_fps: float, video_frames: int, fps: float, max_frames: int) -> int:
+    """Frames per window: ``round(video_fps / fps)``, at least 1, widened until at most ``max_frames`` windows cover
+    the ``video_frames`` (0: unknown, not widened; the cap still holds)."""
+    window = max(1, round(video_fps / fps))
+    if video_frames > 0 and math.ceil(video_frames / window) > max_frames:
+        window = math.ceil(video_frames / max_frames)
     return window
 
 
@@ -95,14 +72,18 @@ def extract_frames(video: str | os.PathLike, output: str | os.PathLike, fps: flo
     check_options(fps, max_frames)
     fps = DEFAULT_FPS if fps is None else fps
     output = check_writable(output, overwrite, is_dir=True, inputs=[video], by=FRAMES)
-    info = probe(video)
-    window = window_length(info, fps, max_frames)
-    names: list[str] = []
     cap = cv2.VideoCapture(str(video))
-    decoded = 0
     try:
+        ok, frame = cap.read() if cap.isOpened() else (False, None)
+        if not ok:
+            raise bad_input(video, "cannot decode a frame of this video (not a video, or a codec OpenCV lacks)")
+        video_fps = float(cap.get(cv2.CAP_PROP_FPS)) or 30.0  # as the container states them
+        video_frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        window = window_length(video_fps, video_frames, fps, max_frames)
+        names: list[str] = []
+        decoded = 0
         with atomic_path(output, overwrite, is_dir=True, by=FRAMES) as tmp, \
-                console.progress("reading video", total=info.frames or None, unit="frames") as advance:
+                console.progress("reading video", total=video_frames or None, unit="frames") as advance:
             best: tuple[float, int, np.ndarray] | None = None
 
             def keep(candidate: tuple[float, int, np.ndarray]) -> None:
@@ -111,10 +92,7 @@ def extract_frames(video: str | os.PathLike, output: str | os.PathLike, fps: flo
                     raise bad_input(output, f"cannot write {name}")
                 names.append(name)
 
-            while len(names) < max_frames:
-                ok, frame = cap.read()
-                if not ok:
-                    break
+            while ok and len(names) < max_frames:
                 score = sharpness(frame)
                 if best is None or score > best[0]:
                     best = (score, decoded, frame)
@@ -123,6 +101,7 @@ def extract_frames(video: str | os.PathLike, output: str | os.PathLike, fps: flo
                 if decoded % window == 0:
                     keep(best)
                     best = None
+                ok, frame = cap.read()
             if best is not None and len(names) < max_frames:
                 keep(best)  # the last, shorter window
             if len(names) < 2:
@@ -130,5 +109,5 @@ def extract_frames(video: str | os.PathLike, output: str | os.PathLike, fps: flo
     finally:
         cap.release()
     console.log(f"{video}: kept the sharpest of every {window} frames: {len(names)} of {decoded} "
-                f"({info.fps:g} fps video) -> {output}")
-    return {"frames": names, "window": window, "video_fps": info.fps, "video_frames": decoded, "fps": fps}
+                f"({video_fps:g} fps video) -> {output}")
+    return {"frames": names, "window": window, "video_fps": video_fps, "video_frames": decoded, "fps": fps}
