@@ -25,7 +25,7 @@ _EPILOG = (
     "depth-anything/DA3-SMALL --triangulate --ba --depth   |   2xplat poses photos/ -o ws --expert sfm "
     "--intrinsics 1200,1200,960,540 --text\n\n"
     "Supported hub repositories (first file present is used; REPO:FILENAME picks one): " + hub.table() + "\n\n"
-    + "Licences: each weight file's is printed when it loads and recorded in the outputs; " + hub.COMMERCIAL_CHOICE + "."
+    + hub.LICENCE_NOTE
 )
 
 
@@ -107,7 +107,8 @@ def register(app: typer.Typer) -> None:
                 expert=expert, checkpoint=checkpoint, variant=variant, camera_mode=camera_mode,
                 intrinsics=None if intrinsics is None else parse_floats(
                     intrinsics, 4, "--intrinsics", "fx,fy,cx,cy in pixels"),
-                focal_prior=focal_prior, fps=fps, max_frames=max_frames, max_views=max_views, resolution=resolution, ref_view=ref_view,
+                focal_prior=focal_prior, fps=fps, max_frames=max_frames, max_views=max_views, resolution=resolution,
+                ref_view=ref_view,
                 triangulate=triangulate, ba=ba, depth=depth, matcher=matcher, mapper=mapper, vocab_tree=vocab_tree,
                 threads=threads, text=text, overwrite=overwrite, seed=seed, device=device, precision=precision,
                 backend_log="info" if debug else "error" if quiet else "warning",

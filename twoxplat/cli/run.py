@@ -15,7 +15,7 @@ from twoxplat.cli.common import (
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("run", epilog="Licences: each weight file's is printed when it loads and recorded in the outputs; " + hub.COMMERCIAL_CHOICE + ".")
+    @app.command("run", epilog=hub.LICENCE_NOTE)
     def run(
         images: Annotated[Path, typer.Argument(help="Folder of input images.")],
         output: Annotated[Path, typer.Option("-o", "--output", help="Workspace: sparse/0, scene.ply, renders/.")],

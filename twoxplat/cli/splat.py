@@ -26,7 +26,7 @@ def _views(value: str) -> str:
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("splat", no_args_is_help=True, epilog="Licences: each weight file's is printed when it loads and recorded in the outputs; " + hub.COMMERCIAL_CHOICE + ".")
+    @app.command("splat", no_args_is_help=True, epilog=hub.LICENCE_NOTE)
     def splat(
         images: Annotated[Path, typer.Argument(help="Folder of input images, named as in the COLMAP model.")],
         poses: Annotated[Path, typer.Option("--poses", help="COLMAP model (sparse/0 or a workspace); the .ply is "

@@ -30,6 +30,8 @@ LARGE_11_TERMS = "CC-BY-NC-4.0 (DA3 README; the hub card says Apache-2.0)"
 #: Licences that allow commercial use, for the line that names a commercially usable choice.
 COMMERCIAL_CHOICE = ("commercially usable: the sfm and classical experts (no weights), or DA3-SMALL / DA3-BASE "
                      "(Apache-2.0) for geometry")
+#: The ``--help`` line of the stages that may load weights.
+LICENCE_NOTE = f"Licences: each weight file's is printed when it loads and recorded in the outputs; {COMMERCIAL_CHOICE}."
 
 
 @dataclass(frozen=True)
