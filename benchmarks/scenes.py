@@ -23,13 +23,12 @@ import json
 import shutil
 from pathlib import Path
 
-import numpy as np
 import torch
-from PIL import Image
 
-from twoxplat.cameras import invert_se3
+from twoxplat.cameras import invert_se3, pixel_rays, scale_intrinsics
 from twoxplat.experts.geometry.sfm.reconstruct import SfMOptions, triangulate
 from twoxplat.io.colmap import read_model
+from twoxplat.io.images import load_image, write_image
 from twoxplat.synthetic.scene import ValueNoise
 
 REPO = Path(__file__).resolve().parents[1]
@@ -60,21 +59,16 @@ def lego_table(src: Path, out: Path, seed: int = 0) -> None:
     (out / "images").mkdir(parents=True)
     c2w = invert_se3(model.cameras.w2c.double())
     for i, name in enumerate(model.cameras.names):
-        rgb = torch.from_numpy(np.asarray(Image.open(src / "images" / name).convert("RGB"), dtype=np.float64) / 255)
+        rgb = torch.from_numpy(load_image(src / "images" / name)).double()
         H, W = rgb.shape[:2]
-        K = model.cameras.K[i].double()
-        # SUPERSAMPLE² rays per pixel: a real lens averages the far table's texture instead of aliasing it.
-        sub = (torch.arange(SUPERSAMPLE, dtype=torch.float64) + 0.5) / SUPERSAMPLE
-        v = (torch.arange(H, dtype=torch.float64)[:, None] + sub).reshape(-1)
-        u = (torch.arange(W, dtype=torch.float64)[:, None] + sub).reshape(-1)
-        v, u = torch.meshgrid(v, u, indexing="ij")
-        rays = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1).reshape(-1, 3)
-        dirs = rays @ c2w[i, :3, :3].T
-        table = table_colors(c2w[i, :3, 3].expand_as(dirs), dirs, noise)
+        # SUPERSAMPLE² rays per pixel (the pixel grid of intrinsics scaled by it): a real lens averages the far
+        # table's texture instead of aliasing it.
+        K = scale_intrinsics(model.cameras.K[i].double(), SUPERSAMPLE, SUPERSAMPLE)
+        origins, dirs = pixel_rays(c2w[i], K, H * SUPERSAMPLE, W * SUPERSAMPLE)
+        table = table_colors(origins.reshape(-1, 3), dirs.reshape(-1, 3), noise)
         table = table.reshape(H, SUPERSAMPLE, W, SUPERSAMPLE, 3).mean(dim=(1, 3))
         alpha = ((1 - rgb.amin(-1, keepdim=True)) / EDGE).clamp(0, 1)
-        composite = (rgb - (1 - alpha) * (1 - table)).clamp(0, 1)
-        Image.fromarray((composite.numpy() * 255 + 0.5).astype(np.uint8)).save(out / "images" / name)
+        write_image(out / "images" / name, (rgb - (1 - alpha) * (1 - table)).clamp(0, 1).float())
     shutil.copytree(src / "sparse", out / "sparse")
     shutil.copy(src / "split.json", out / "split.json")
 
