@@ -101,3 +101,12 @@ def test_run_on_a_video_says_how_to_do_it_in_two_steps(fox_video, tmp_path):
     assert done.exit_code == 0, done.output
     summary = json.loads((ws / "run.json").read_text())
     assert summary["stages"][0]["status"] == "provided" and (ws / "scene.ply").is_file()
+
+
+def test_the_cap_keeps_as_many_frames_as_it_allows():
+    """Windows are fractional: 402 frames under a cap of 400 give 400 windows (whole windows of 2 gave 201), and
+    30 fps asked at 7 fps keeps 7 per second, not 30 / round(30 / 7) = 7.5."""
+    assert video.window_length(30.0, 402, 30.0, 400) == pytest.approx(402 / 400)
+    assert len({int(i // video.window_length(30.0, 402, 30.0, 400)) for i in range(402)}) == 400
+    assert video.window_length(30.0, 1000, 7.0, 300) == pytest.approx(30 / 7)
+    assert video.window_length(9.0, 0, 3.0, 2) == 3.0  # frame count unknown: the rate alone

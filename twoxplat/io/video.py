@@ -1,8 +1,9 @@
 """Video input: the sharpest frame of every short window, written as an image folder so that the rest of the chain
 reads photos as usual (``WS/images/frame_000123.jpg``, the number being the frame's index in the video).
 
-The window is ``round(video fps / fps)`` frames (``fps`` defaults to :data:`DEFAULT_FPS`, a few frames per second of
-hand-held motion), widened so that at most ``max_frames`` windows cover the video. Sharpness is the variance of the
+A window is ``video fps / fps`` frames, fractional so that the rate is the one asked for (frame ``i`` is in window
+``floor(i / window)``; ``fps`` defaults to :data:`DEFAULT_FPS`, a few frames per second of hand-held motion), widened
+so that at most ``max_frames`` windows cover the video. Sharpness is the variance of the
 Laplacian of the grey image, the usual blur test; the first frame wins a tie, so a video gives the same frames every
 time. Decoding is OpenCV's.
 """
@@ -45,13 +46,13 @@ def sharpness(frame: np.ndarray) -> float:
     return float(cv2.Laplacian(gray, cv2.CV_64F).var())
 
 
-def window_length(video_fps: float, video_frames: int, fps: float, max_frames: int) -> int:
-    """Frames per window: ``round(video_fps / fps)``, at least 1, widened until at most ``max_frames`` windows cover
-    the ``video_frames`` (0: unknown, not widened; the cap still holds)."""
-    window = max(1, round(video_fps / fps))
-    if video_frames > 0 and math.ceil(video_frames / window) > max_frames:
-        window = math.ceil(video_frames / max_frames)
-    return window
+def window_length(video_fps: float, video_frames: int, fps: float, max_frames: int) -> float:
+    """Frames per window, fractional so that the rate is the one asked for: ``video_fps / fps``, at least 1, and
+    at least ``video_frames / max_frames`` so that no more than ``max_frames`` windows cover the video (a frame
+    count of 0, unknown, widens nothing; the cap on kept frames still holds). Frame ``i`` is in window
+    ``floor(i / window)``."""
+    window = max(1.0, video_fps / fps)
+    return max(window, video_frames / max_frames) if video_frames > 0 else window
 
 
 def check_options(fps: float | None, max_frames: int) -> None:
@@ -92,22 +93,23 @@ def extract_frames(video: str | os.PathLike, output: str | os.PathLike, fps: flo
                     raise bad_input(output, f"cannot write {name}")
                 names.append(name)
 
+            current = 0  # the window of the frame being read
             while ok and len(names) < max_frames:
+                if math.floor(decoded / window) != current:
+                    keep(best)
+                    best, current = None, math.floor(decoded / window)
                 score = sharpness(frame)
                 if best is None or score > best[0]:
                     best = (score, decoded, frame)
                 decoded += 1
                 advance()
-                if decoded % window == 0:
-                    keep(best)
-                    best = None
                 ok, frame = cap.read()
             if best is not None and len(names) < max_frames:
-                keep(best)  # the last, shorter window
+                keep(best)  # the last window (possibly shorter)
             if len(names) < 2:
                 raise bad_input(video, f"gives {len(names)} frame at --fps {fps:g}; poses need at least 2")
     finally:
         cap.release()
-    console.log(f"{video}: kept the sharpest of every {window} frames: {len(names)} of {decoded} "
+    console.log(f"{video}: kept the sharpest of every {window:.4g} frames: {len(names)} of {decoded} "
                 f"({video_fps:g} fps video) -> {output}")
     return {"frames": names, "window": window, "video_fps": video_fps, "video_frames": decoded, "fps": fps}
