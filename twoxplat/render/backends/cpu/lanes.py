@@ -5,8 +5,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 
-from twoxplat.render.backends.cpu.common import FASTMATH, F32, HALF, ONE, ZERO, TILE
+from twoxplat.render.backends.cpu.common import FASTMATH, F32, HALF, ZERO, TILE
 from twoxplat.render.backends.cpu.jit import njit
 
 # ----------------------------------------------------------------------------------------------- kernels
@@ -31,6 +34,20 @@ NL = np.uint64(TILE)  # unsigned lane/offset arithmetic: no negative-index wrapa
 NPIX = np.uint64(TILE * TILE)
 
 
+@intrinsic
+def _f32_from_bits(typingctx, bits):
+    """The float32 whose IEEE bits are the low 32 bits of the integer ``bits`` (an LLVM bitcast: it vectorises,
+    unlike ``ldexp``)."""
+    if not isinstance(bits, types.Integer):
+        return None
+
+    def codegen(context, builder, signature, args):
+        low = builder.trunc(args[0], ir.IntType(32)) if bits.bitwidth > 32 else args[0]
+        return builder.bitcast(low, ir.FloatType())
+
+    return types.float32(bits), codegen
+
+
 @njit(inline="always", fastmath=FASTMATH)
 def exp_neg(s):
     """float32 ``exp(-s)`` for ``s >= 0`` (arguments are clamped to [0, 30]), relative error below 1e-7."""
@@ -45,15 +62,7 @@ def exp_neg(s):
     p = p * x + _INV_FACT[2]
     p = p * x + _INV_FACT[1]
     p = p * x + _INV_FACT[0]
-    k = np.int32(n)  # 0 ≤ k ≤ 44: 2^-k from its bits, exact and branch-free
-    p *= F32(0.5) if k & 1 else ONE
-    p *= F32(0.25) if k & 2 else ONE
-    p *= F32(2.0**-4) if k & 4 else ONE
-    p *= F32(2.0**-8) if k & 8 else ONE
-    p *= F32(2.0**-16) if k & 16 else ONE
-    p *= F32(2.0**-32) if k & 32 else ONE
-    return p
-
+    return p * _f32_from_bits((127 - np.int32(n)) << 23)  # × 2^-n, 0 ≤ n ≤ 44: exact
 
 
 @njit(inline="always")
