@@ -1,8 +1,8 @@
 """COLMAP sparse models (text or binary, COLMAP 3 or 4 layouts) through pycolmap.
 
-Only undistorted pinhole cameras are used directly (PINHOLE, SIMPLE_PINHOLE). Models with lens distortion are
-refused with a hint to undistort first (``colmap image_undistorter`` or ``pycolmap.undistort_images``), because the
-renderer and both experts assume a pinhole camera.
+Only undistorted pinhole cameras are used directly (PINHOLE, SIMPLE_PINHOLE), because the renderer and both experts
+assume a pinhole camera. :func:`read_model` refuses models with lens distortion; the stages undistort them first
+(:mod:`twoxplat.io.undistort`) unless told not to.
 """
 
 from __future__ import annotations
@@ -80,8 +80,9 @@ def _pinhole_K(cam: pycolmap.Camera, cameras_file: Path, image_name: str) -> np.
     if name not in PINHOLE_MODELS:
         raise bad_input(
             cameras_file,
-            f"camera {cam.camera_id} of image {image_name!r} is {name}; only PINHOLE and SIMPLE_PINHOLE are "
-            "supported (undistort first, e.g. `colmap image_undistorter`)",
+            f"camera {cam.camera_id} of image {image_name!r} is {name}; only PINHOLE and SIMPLE_PINHOLE cameras are "
+            "used directly (undistort it: --undistort, the default of splat/render/refine/run, or `colmap "
+            "image_undistorter`)",
         )
     _check_intrinsics(cam, cameras_file, image_name)
     return np.asarray(cam.calibration_matrix(), dtype=np.float64)
@@ -217,6 +218,20 @@ def read_poses(path: str | Path) -> dict[str, torch.Tensor]:
     model_dir = find_model_dir(path)
     images = _registered(_open(model_dir), model_dir)
     return {im.name: torch.from_numpy(T) for im, T in zip(images, _checked_w2c(images, model_dir))}
+
+
+def distortion_models(path: str | Path) -> list[str]:
+    """The camera models with lens distortion used by the registered images of the model at ``path`` (sorted;
+    empty when every camera is PINHOLE or SIMPLE_PINHOLE). Raises :class:`BadInputError` as :func:`read_model`
+    for an unreadable model or a camera with a size or focal length <= 0 or non-finite parameters."""
+    model_dir = find_model_dir(path)
+    rec = _open(model_dir)
+    models = set()
+    for im in _registered(rec, model_dir):
+        cam = rec.cameras[im.camera_id]
+        _check_intrinsics(cam, _model_file(model_dir, "cameras"), im.name)
+        models.add(cam.model.name)
+    return sorted(models - set(PINHOLE_MODELS))
 
 
 def read_model(path: str | Path) -> SparseModel:

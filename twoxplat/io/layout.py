@@ -26,3 +26,4 @@ def model_file(relative: str) -> bool:
 #: The kinds of output folder, as their manifests name them: ``--overwrite`` replaces a folder of its own kind only.
 RENDERS, REFINED, MODEL, DEPTH, EXAMPLE = "renders", "refined", "colmap model", "depth maps", "example scene"
 FRAMES = "video frames"
+UNDISTORTED = "undistorted workspace"

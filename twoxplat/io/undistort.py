@@ -1,0 +1,144 @@
+"""Lens undistortion through pycolmap (COLMAP's ``image_undistorter``): distorted COLMAP models in, PINHOLE
+workspaces out.
+
+The renderer and both experts assume pinhole cameras. A model whose cameras have distortion (SIMPLE_RADIAL,
+RADIAL, OPENCV, FULL_OPENCV, OPENCV_FISHEYE, ...) is turned into an *undistorted workspace*: ``images/`` (the
+images resampled by pycolmap as if taken by the pinhole camera) and ``sparse/0`` (PINHOLE cameras, the same poses
+and 3D points, undistorted 2D observations) — COLMAP's ``image_undistorter`` output with the model in ``sparse/0``,
+the layout 3D Gaussian splatting trainers read. The world frame is unchanged: Gaussians made from the undistorted
+workspace belong to the original model's world too, but their renders are the undistorted images.
+
+A workspace records what it was made from (``source.json``: the model files and images, by size and modification
+time), so a stage run again on the same inputs reuses it instead of resampling every image once more.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from twoxplat import console
+from twoxplat.errors import bad_input
+from twoxplat.io.atomic import atomic_path, check_writable
+from twoxplat.io.colmap import distortion_models, find_model_dir
+from twoxplat.io.layout import UNDISTORTED
+
+SOURCE = "source.json"
+#: The undistorted workspace of ``2xplat poses`` and ``2xplat run``, inside their workspace.
+WORKSPACE_DIR = "undistorted"
+
+
+def beside(output: str | Path) -> Path:
+    """Where a stage writing ``output`` keeps the undistorted workspace it used: ``scene.ply`` ->
+    ``scene_undistorted/``, ``renders/`` -> ``renders_undistorted/``."""
+    output = Path(output)
+    return output.with_name(f"{output.stem}_undistorted")
+
+
+def _owned(relative: str) -> bool:
+    parts = Path(relative).parts
+    return relative == SOURCE or (len(parts) > 0 and parts[0] in ("images", "sparse"))
+
+
+def check_output(workspace: str | Path, overwrite: bool, may_reuse: bool = True) -> Path:
+    """Check before any work that :func:`undistort` can write ``workspace``; with ``may_reuse`` an existing one
+    that :func:`undistort` may find up to date passes too."""
+    reusable = may_reuse and _up_to_date_possible(Path(workspace))
+    return check_writable(workspace, overwrite or reusable, is_dir=True, owned=_owned, by=UNDISTORTED)
+
+
+def _up_to_date_possible(workspace: Path) -> bool:
+    """Whether ``workspace`` holds a source record (whether it is up to date is decided once the inputs are read)."""
+    return (workspace / SOURCE).is_file()
+
+
+def _source(model_dir: Path, images: Path | None, names: list[str]) -> dict:
+    def stamp(path: Path) -> list:
+        st = path.stat()
+        return [os.path.realpath(path), st.st_size, st.st_mtime_ns]
+
+    files = sorted(p for p in model_dir.iterdir() if p.is_file())
+    return {"model": [stamp(p) for p in files],
+            "images": None if images is None else [stamp(images / n) for n in names]}
+
+
+def undistort(model: str | Path, images: str | Path | None, workspace: str | Path, overwrite: bool = False) -> Path:
+    """Write the undistorted workspace of ``model`` into ``workspace`` (atomically); returns it.
+
+    With ``images`` (the folder the model's image names are relative to) every registered image is resampled
+    (``pycolmap.undistort_images``, COLMAP's default options: the largest pinhole image without blank borders);
+    without, only the model is written (the cameras ``pycolmap.undistort_camera`` gives, the same ones), enough for
+    rendering. An up-to-date workspace made from the same files is reused; another existing one is replaced only
+    with ``overwrite``. Raises :class:`BadInputError` naming a missing image.
+    """
+    model_dir, workspace = find_model_dir(model), Path(workspace)
+    images = None if images is None else Path(images)
+    rec = pycolmap.Reconstruction(str(model_dir))
+    names = sorted(im.name for im in rec.images.values() if im.has_pose)
+    if images is not None:
+        for name in names:
+            if not (images / name).is_file():
+                raise bad_input(images / name, f"image of the model {model_dir} not found (needed to undistort it)")
+    source = _source(model_dir, images, names)
+    try:
+        if json.loads((workspace / SOURCE).read_text()) == json.loads(json.dumps(source)):
+            console.log(f"undistortion: {workspace} is up to date, reused")
+            return workspace
+    except (OSError, ValueError):
+        pass
+    models = ", ".join(distortion_models(model_dir)) or "pinhole"
+    with atomic_path(workspace, overwrite=overwrite, is_dir=True, owned=_owned, by=UNDISTORTED) as tmp:
+        sparse = tmp / "sparse" / "0"
+        if images is None:
+            _undistort_cameras(rec).write_binary(str(_mkdir(sparse)))
+        else:
+            pycolmap.undistort_images(str(tmp / "colmap"), str(model_dir), str(images), image_names=names)
+            shutil.move(tmp / "colmap" / "images", tmp / "images")
+            shutil.move(tmp / "colmap" / "sparse", sparse)
+            shutil.rmtree(tmp / "colmap")  # stereo/ and scripts for COLMAP's patch-match: not ours to keep
+        (tmp / SOURCE).write_text(json.dumps(source, indent=1) + "\n")
+    what = f"{len(names)} images and their model" if images is not None else "the cameras"
+    console.log(f"undistorted {what} ({models} -> PINHOLE, pycolmap) into {workspace}")
+    return workspace
+
+
+def _mkdir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _undistort_cameras(rec: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
+    """``rec`` (in place) with every camera replaced by its undistorted PINHOLE camera and every 2D observation
+    moved to where that camera sees it (what ``pycolmap.undistort_images`` does to the model)."""
+    options = pycolmap.UndistortCameraOptions()
+    pinholes = {cid: pycolmap.undistort_camera(options, cam) for cid, cam in rec.cameras.items()}
+    for im in rec.images.values():  # before the cameras are replaced: rec.cameras hands out references
+        cam, pinhole = rec.cameras[im.camera_id], pinholes[im.camera_id]
+        for point in im.points2D:
+            ray = cam.cam_from_img(point.xy)
+            point.xy = pinhole.img_from_cam(np.array([ray[0], ray[1], 1.0]))
+    for cid, pinhole in pinholes.items():
+        pinhole.camera_id = cid
+        rec.cameras[cid] = pinhole
+    return rec
+
+
+def pinhole_inputs(model: str | Path, images: str | Path | None, output: str | Path, enabled: bool,
+                   overwrite: bool) -> tuple[Path, Path | None, Path | None]:
+    """What a stage writing ``output`` reads: ``(model, images, undistorted workspace or None)``.
+
+    A model with lens distortion is undistorted (``enabled``) into :func:`beside` ``(output)`` and its workspace's
+    ``sparse/0`` and ``images`` are returned instead (``images`` None: cameras only); a pinhole model, or any with
+    ``enabled`` off (which :func:`twoxplat.io.colmap.read_model` then refuses, naming the camera), is returned as
+    given.
+    """
+    model, images = Path(model), None if images is None else Path(images)
+    if not enabled or not distortion_models(model):
+        return model, images, None
+    workspace = undistort(model, images, check_output(beside(output), overwrite), overwrite)
+    return workspace / "sparse" / "0", None if images is None else workspace / "images", workspace
