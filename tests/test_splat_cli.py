@@ -111,17 +111,18 @@ def _model_with(tmp_path: Path, camera: pycolmap.Camera, register: bool) -> Path
     return model
 
 
-@pytest.mark.parametrize("camera_model,params,register,message", [
-    ("PINHOLE", [40.0, 40.0, 24.0, 18.0], False, "no registered images"),  # a model without registered images
-    ("SIMPLE_RADIAL", [40.0, 24.0, 18.0, 0.1], True, "SIMPLE_RADIAL"),  # an unsupported camera model
+@pytest.mark.parametrize("camera_model,params,register,options,message", [
+    ("PINHOLE", [40.0, 40.0, 24.0, 18.0], False, (), "no registered images"),  # a model without registered images
+    # a camera with distortion, which the stage is told not to undistort
+    ("SIMPLE_RADIAL", [40.0, 24.0, 18.0, 0.1], True, ("--no-undistort",), "SIMPLE_RADIAL"),
 ])
-def test_unusable_model(scene, tmp_path, camera_model, params, register, message):
+def test_unusable_model(scene, tmp_path, camera_model, params, register, options, message):
     camera = pycolmap.Camera(camera_id=1, model=camera_model, width=48, height=36, params=params)
     model = _model_with(tmp_path, camera, register=register)
     out = tmp_path / "bad.ply"
-    result = _splat(scene, out, "--expert", "classical", poses=model)
+    result = _splat(scene, out, "--expert", "classical", *options, poses=model)
     assert result.exit_code == EXIT_BAD_INPUT and message in result.output
-    assert _nothing_written(out)
+    assert _nothing_written(out) and not (tmp_path / "bad_undistorted").exists()
 
 
 def test_unknown_context_view_name(scene, tmp_path):

@@ -42,6 +42,14 @@ typer.rich_utils.rich_format_error = _one_line_usage_error
 Seed = Annotated[int, typer.Option("--seed", help="Random seed; the same seed gives the same outputs on CPU.")]
 Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace existing outputs (otherwise refuse). (default: off)")]
 Device = Annotated[str, typer.Option("--device", help="auto | cpu | cuda | cuda:N.")]
+Fps = Annotated[Optional[float], typer.Option(
+    "--fps", help="Video input: frames kept per second of video (the sharpest of each window).", show_default="3")]
+MaxFrames = Annotated[int, typer.Option(
+    "--max-frames", help="Video input: at most this many frames (longer windows when the video is long).")]
+Undistort = Annotated[bool, typer.Option(
+    "--undistort/--no-undistort",
+    help="A model with lens distortion (SIMPLE_RADIAL, OPENCV, fisheye...) is undistorted through pycolmap into "
+         "OUTPUT_undistorted/ (images/ + PINHOLE sparse/0) and used from there; with --no-undistort it is refused.")]
 Debug = Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors. (default: off)")]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors on stderr. (default: off)")]
 Json = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout. (default: off)")]

@@ -8,8 +8,8 @@ from typing import Annotated, Optional
 import typer
 
 from twoxplat.cli.common import (
-    MAX_RESOLUTION, Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Vgg16Weights, background_option,
-    check_range, execute, precision_option, print_json, zero_or_at_least,
+    MAX_RESOLUTION, Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Undistort, Vgg16Weights,
+    background_option, check_range, execute, precision_option, print_json, zero_or_at_least,
 )
 
 _EPILOG = (
@@ -73,6 +73,7 @@ def register(app: typer.Typer) -> None:
         renders: Annotated[bool, typer.Option("--renders/--no-renders", help="Write OUT/renders/*.png.")] = True,
         backend: Annotated[str, typer.Option(help="Rasterizer: auto | cpu | gsplat.")] = "auto",
         precision: precision_option("The LPIPS network of the mse+lpips loss") = "auto",
+        undistort: Undistort = True,
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
@@ -87,7 +88,7 @@ def register(app: typer.Typer) -> None:
                 iterations=iters, lr=lr, loss=loss, lpips_weight=lpips_weight, size=size or None, frame=frame,
                 budget_s=budget_s, with_poses=with_poses, pose_lr=pose_lr, background=background_option(background),
                 lpips_weights=lpips_weights, vgg_weights=vgg_weights, write_renders=renders, backend=backend,
-                precision=precision, device=device, overwrite=overwrite, seed=seed,
+                precision=precision, undistort=undistort, device=device, overwrite=overwrite, seed=seed,
             )
             return stage.main(ply, poses, images, output, config)
 

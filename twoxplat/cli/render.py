@@ -7,7 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from twoxplat.cli.common import Debug, Device, Json, Overwrite, Quiet, Seed, background_option, execute, print_json
+from twoxplat.cli.common import (Debug, Device, Json, Overwrite, Quiet, Seed, Undistort, background_option, execute,
+                                 print_json)
 
 
 def register(app: typer.Typer) -> None:
@@ -31,6 +32,7 @@ def register(app: typer.Typer) -> None:
         rasterize_mode: Annotated[str, typer.Option(
             help="auto (as the .ply was fitted: its header says; else classic) | classic | antialiased (gsplat's "
                  "modes).")] = "auto",
+        undistort: Undistort = True,
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
@@ -43,7 +45,8 @@ def register(app: typer.Typer) -> None:
             config = stage.RenderConfig(
                 names=[n for n in names.split(",") if n] if names else None, depth=depth, alpha=alpha,
                 background=background_option(background), backend=backend, resolution=resolution,
-                downscale=downscale, rasterize_mode=rasterize_mode, device=device, overwrite=overwrite,
+                downscale=downscale, rasterize_mode=rasterize_mode, undistort=undistort, device=device,
+                overwrite=overwrite,
             )
             return stage.main(ply, poses, output, config)
 

@@ -33,6 +33,7 @@ from twoxplat.errors import MissingWeightsError, UsageError, bad_input
 from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import MANIFEST, Owned, atomic_path, check_writable
 from twoxplat.io.colmap import find_model_dir, read_model, write_model
+from twoxplat.io.undistort import pinhole_inputs
 from twoxplat.io.images import load_image, size_mismatch, write_image
 from twoxplat.io.preprocess import load_views
 from twoxplat.io.layout import REFINED, model_file
@@ -97,6 +98,8 @@ class RefineConfig:
     write_renders: bool = True
     precision: str = "auto"  #: the LPIPS network of mse+lpips: auto (bf16 on CUDA, fp32 on CPU) | fp32 | bf16
     backend: str = "auto"
+    #: a model with lens distortion is undistorted (pycolmap) into OUTPUT_undistorted/ and used from there
+    undistort: bool = True
     device: str = "auto"
     overwrite: bool = False
     seed: int = 0
@@ -307,13 +310,16 @@ def run_gaussians(gaussians: Gaussians, cameras: Cameras, views: list[str], imag
 def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfig | None = None) -> dict[str, Any]:
     """Refine ``ply`` against ``images`` seen by the COLMAP model ``poses``; write the workspace ``output``.
 
-    Returns the summary (also stored under ``"refine"`` in ``output/2xplat.json``). Raises UsageError,
+    A model with lens distortion is undistorted first (:func:`twoxplat.io.undistort.pinhole_inputs`); the written
+    model is then the undistorted one. Returns the summary (also stored under ``"refine"`` in
+    ``output/2xplat.json``). Raises UsageError,
     BadInputError or OutputExistsError before any work; nothing is written on an error.
     """
     config = config or RefineConfig()
     _validate(config)
     ply, poses, images, output = Path(ply), Path(poses), Path(images), Path(output)
     gaussians = read_ply(ply)
+    poses, images, undistorted = pinhole_inputs(poses, images, output, config.undistort, config.overwrite)
     model = read_model(poses)
     cameras = model.cameras
     targets = choose_targets(gaussians, cameras, config, poses)
@@ -333,7 +339,7 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
         "mode": config.mode, "input": str(ply), "poses": str(poses), "images": str(images), "output": str(output),
         "targets": targets, "size": config.size or "stored", "seed": config.seed,
         "background": list(config.background), "versions": {"twoxplat": __version__, "torch": torch.__version__},
-        **record, "total_seconds": timing["seconds"],
+        **record, "total_seconds": timing["seconds"], "undistorted": None if undistorted is None else str(undistorted),
     }
     with atomic_path(output, overwrite=config.overwrite, is_dir=True, owned=ours, by=REFINED) as tmp:
         write_model(out_cams, tmp / MODEL, points=model.points, colors=model.colors)

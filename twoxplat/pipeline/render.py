@@ -15,6 +15,7 @@ from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.layout import RENDERS, output_name
 from twoxplat.io.colmap import find_model_dir, read_cameras
 from twoxplat.io.images import write_image
+from twoxplat.io.undistort import pinhole_inputs
 from twoxplat.io.ply import read_ply
 from twoxplat.render import RASTERIZE_MODES, pick_backend
 from twoxplat.render.scene import fitted_mode, render_gaussians
@@ -31,6 +32,8 @@ class RenderConfig:
     resolution: int | None = None  #: long side of the written images in pixels (aspect kept); None: the model's size
     downscale: float | None = None  #: each side divided by this (> 0; 2: half size), instead of ``resolution``
     rasterize_mode: str = "auto"  #: auto (as the .ply was fitted, classic if it does not say) | classic | antialiased
+    #: a model with lens distortion: render its undistorted cameras (model written to OUTPUT_undistorted/sparse/0)
+    undistort: bool = True
     device: str = "auto"
     overwrite: bool = False
 
@@ -52,7 +55,8 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
 
     The images have the cameras' stored size, or the size that ``resolution`` / ``downscale`` give
     (:meth:`~twoxplat.cameras.Cameras.scaled`: intrinsics scaled with the pixel grid). Returns a summary dict
-    (``images``, ``gaussians``, ``seconds``, ``output``, ``sizes`` [[width, height], ...] written). An existing
+    (``images``, ``gaussians``, ``seconds``, ``output``, ``sizes`` [[width, height], ...] written, ``undistorted``:
+    where the undistorted cameras of a model with lens distortion were written, else None). An existing
     ``output`` is replaced (with ``overwrite``) only when it holds nothing but files 2xplat wrote there (its
     manifest).
     """
@@ -64,6 +68,7 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
     # of PNG photos would otherwise look like old renders.
     # the model folder itself, not the workspace it may be given as (WS/renders beside WS/sparse/0 is fine)
     output = check_writable(output, config.overwrite, is_dir=True, inputs=[ply, find_model_dir(poses)], by=RENDERS)
+    poses, _, undistorted = pinhole_inputs(poses, None, output, config.undistort, config.overwrite)
     cameras = read_cameras(poses)
     if config.names:
         missing = [n for n in config.names if n not in cameras.names]
@@ -104,4 +109,5 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
     console.log(f"rendered {views} of {len(gaussians)} Gaussians into {output}")
     sizes = sorted({(int(w), int(h)) for w, h in zip(cameras.width, cameras.height)})
     return {"output": str(output), "images": len(cameras), "gaussians": len(gaussians), "seconds": timing["seconds"],
-            "sizes": [list(s) for s in sizes], "rasterize_mode": mode}
+            "sizes": [list(s) for s in sizes], "rasterize_mode": mode,
+            "undistorted": None if undistorted is None else str(undistorted)}

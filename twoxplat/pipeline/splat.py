@@ -24,6 +24,7 @@ from twoxplat.errors import MissingWeightsError, ReconstructionError, UsageError
 from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import check_writable
 from twoxplat.io.colmap import read_model
+from twoxplat.io.undistort import pinhole_inputs
 from twoxplat.experts import base
 from twoxplat.experts.appearance.mvp.run import DEFAULT_MVP_CHECKPOINT, find_checkpoint
 from twoxplat.io.images import list_images
@@ -62,6 +63,8 @@ class SplatConfig:
     precision: str = "auto"  #: mvp: auto | fp32 | bf16 (:func:`twoxplat.runtime.resolve_precision`); classical: unused
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  #: classical: colour behind the Gaussians when fitting
     rasterize_mode: str = "antialiased"  #: classical: fit in gsplat's classic or antialiased mode (in the .ply)
+    #: a model with lens distortion is undistorted (pycolmap) into OUTPUT_undistorted/ and used from there
+    undistort: bool = True
     seed: int = 0
     device: str = "auto"
     overwrite: bool = False
@@ -203,7 +206,9 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     """Predict Gaussians for the context views of ``poses`` from ``images`` and write them to ``output`` (.ply).
 
     Returns a summary: ``output``, ``expert``, ``gaussians``, ``pruned``, ``context_views``, ``seconds`` per stage,
-    and the expert's own stats. The .ply header holds the same facts without the timings and free memory
+    the expert's own stats and ``undistorted``: the workspace a model with lens distortion was undistorted into
+    (:func:`twoxplat.io.undistort.pinhole_inputs`; the Gaussians are fitted to its images, in the same world frame),
+    else None. The .ply header holds the same facts without the timings and free memory
     (:data:`RUNTIME_STATS`), so the same inputs and seed give the same bytes. Nothing is written when anything fails.
     """
     config = config or SplatConfig()
@@ -214,6 +219,7 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     check_writable(output, config.overwrite)
     timings: dict[str, float] = {}
     start = time.perf_counter()
+    poses, images, undistorted = pinhole_inputs(poses, images, output, config.undistort, config.overwrite)
     model = read_model(poses)
     context = select_context_views(model.cameras, config.views, poses)
     check_images_match(images, model.cameras, context, poses)
@@ -234,6 +240,7 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     gaussians.metadata = {
         "producer": "2xplat splat", "expert": expert, "context_views": context, "seed": config.seed,
         "frame": "world frame of the input COLMAP model", "options": _options(config, resolution, checkpoint),
+        **({"cameras": f"PINHOLE, undistorted: {undistorted.name}/sparse/0"} if undistorted else {}),
         MODE_KEY: stats.get("rasterize_mode", "classic"),
         "stats": _jsonable(_reproducible(stats)),
     }
@@ -246,6 +253,7 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     return {
         "output": str(output), "expert": expert, "gaussians": len(gaussians), "pruned": pruned,
         "context_views": context, "resolution": stats["resolution"], "seconds": timings, "stats": _jsonable(stats),
+        "undistorted": None if undistorted is None else str(undistorted),
     }
 
 
