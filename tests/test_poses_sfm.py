@@ -54,6 +54,8 @@ def run(request, data_dir, tmp_path_factory):
     return {
         "scene": scene, "workspace": workspace, "summary": summary, "names": expected_names, "size": size,
         "text": "--text" in extra, "focal_tol": focal_tol, "global": "global" in extra,
+        # COLMAP's default camera model, or a fixed PINHOLE camera for known intrinsics
+        "camera_model": "PINHOLE" if "--intrinsics" in extra else "SIMPLE_RADIAL",
         "metrics": json.loads(metrics_path.read_text())["poses"],
         "reference": data_dir / scene / "sparse" / "0",
     }
@@ -71,13 +73,17 @@ def test_model_layout_names_cameras_and_frame(run):
     model_dir = run["workspace"] / "sparse" / "0"
     ext = ".txt" if run["text"] else ".bin"
     assert {p.name for p in model_dir.iterdir()} >= {f"cameras{ext}", f"images{ext}", f"points3D{ext}"}
-    model = read_model(model_dir)
+    rec = pycolmap.Reconstruction(str(model_dir))
+    assert {c.model_name for c in rec.cameras.values()} == {run["camera_model"]}
+    assert {(c.width, c.height) for c in rec.cameras.values()} == {tuple(run["size"])}
+    # a model with distortion comes with the PINHOLE workspace undistorted from it, as image_undistorter writes it
+    undistorted = run["workspace"] / "undistorted"
+    assert undistorted.exists() == (run["camera_model"] != "PINHOLE")
+    model = read_model(undistorted / "sparse" / "0" if undistorted.exists() else model_dir)
     cams = model.cameras
     assert cams.names == run["names"]  # exactly the folder's names, in order
     assert set(model.camera_ids) == {1}  # one shared camera by default
-    rec = pycolmap.Reconstruction(str(model_dir))
-    assert {c.model_name for c in rec.cameras.values()} == {"PINHOLE"}
-    assert (cams.width == run["size"][0]).all() and (cams.height == run["size"][1]).all()
+    assert all((undistorted / "images" / n).is_file() for n in cams.names) or not undistorted.exists()
     np.testing.assert_allclose(cams.w2c[0].numpy(), np.eye(4), atol=1e-9)  # world = first image
     assert float((cams.centers - cams.centers[0]).norm(dim=-1).max()) == pytest.approx(1.0, abs=1e-9)
     # Real multi-view tracks, so that COLMAP's bundle adjuster can refine the model.
@@ -85,9 +91,10 @@ def test_model_layout_names_cameras_and_frame(run):
 
 
 def test_focal_length_matches_the_ground_truth(run):
-    est = read_model(run["workspace"]).cameras.K[0]
+    est = next(iter(pycolmap.Reconstruction(str(run["workspace"] / "sparse" / "0")).cameras.values()))
     gt = read_model(run["reference"]).cameras.K[0]
-    assert float(est[0, 0]) == pytest.approx(float(gt[0, 0]), rel=run["focal_tol"])
+    assert est.model_name == run["camera_model"]
+    assert est.params[0] == pytest.approx(float(gt[0, 0]), rel=run["focal_tol"])
 
 
 def test_poses_match_the_ground_truth(run):

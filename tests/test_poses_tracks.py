@@ -79,7 +79,7 @@ def test_same_seed_same_model_with_per_image_cameras_and_sequential_matching(fox
         model = tmp_path / run / "sparse" / "0"
         files.append({p.name: p.read_bytes() for p in sorted(model.iterdir())})
     assert files[0] == files[1]
-    model = read_model(tmp_path / "a")
+    model = read_model(tmp_path / "a" / "undistorted")
     assert len(set(model.camera_ids)) == len(model.camera_ids) == 4  # the noise image does not register
     assert summary["mean_reprojection_error_px"] < 1.0
     record = json.loads((tmp_path / "a" / "2xplat.json").read_text())["poses"]

@@ -8,13 +8,17 @@ from typing import Annotated, Optional
 import typer
 
 from twoxplat.cli.common import (
-    MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, precision_option, print_json,
+    MAX_RESOLUTION, Debug, Device, Fps, Json, MaxFrames, Overwrite, Quiet, Seed, execute, parse_floats,
+    precision_option, print_json,
 )
 from twoxplat.experts import base, hub
 
 _EPILOG = (
-    "Output: WORKSPACE/sparse/0 with PINHOLE cameras at the images' stored resolution, w2c with OpenCV axes "
-    "(COLMAP cam_from_world); world = the reference image's camera, scale: farthest camera centre at distance 1. "
+    "Output: WORKSPACE/sparse/0 with cameras at the images' stored resolution (sfm: --camera-model, SIMPLE_RADIAL "
+    "by default; da3: PINHOLE), w2c with OpenCV axes (COLMAP cam_from_world); world = the reference image's camera, "
+    "scale: farthest camera centre at distance 1. A model with lens distortion is also written undistorted "
+    "(pycolmap, as COLMAP's image_undistorter) to WORKSPACE/undistorted/images + sparse/0 (PINHOLE): pass those to "
+    "splat, or to any 3DGS trainer. "
     "WORKSPACE/2xplat.json records the expert, options, seed, frame and timings. "
     "da3: one forward pass of the Depth Anything 3 geometry expert (--precision: by default fp32 on the CPU, bf16 "
     "autocast on CUDA); its peak memory is estimated and printed first, and a run that cannot fit is refused "
@@ -54,13 +58,18 @@ def register(app: typer.Typer) -> None:
             help="Known fx,fy,cx,cy in pixels of the stored images, held fixed. da3: they replace the predicted "
                  "intrinsics after prediction (the poses are still predicted without them).",
             show_default="estimated")] = None,
+        camera_model: Annotated[Optional[str], typer.Option(
+            help="sfm: the COLMAP camera model to estimate: SIMPLE_PINHOLE | PINHOLE | SIMPLE_RADIAL | RADIAL | "
+                 "OPENCV | SIMPLE_RADIAL_FISHEYE | RADIAL_FISHEYE | OPENCV_FISHEYE. da3 predicts pinhole cameras.",
+            show_default="SIMPLE_RADIAL, PINHOLE with --intrinsics")] = None,
+        undistort: Annotated[bool, typer.Option(
+            "--undistort/--no-undistort",
+            help="Also write WORKSPACE/undistorted (images + PINHOLE sparse/0) when the model has lens "
+                 "distortion.")] = True,
         focal_prior: Annotated[bool, typer.Option(
             help="Use EXIF focal lengths as priors when the images have them.")] = True,
-        fps: Annotated[Optional[float], typer.Option(
-            help="Video input: frames kept per second of video (the sharpest of each window).",
-            show_default="3")] = None,
-        max_frames: Annotated[int, typer.Option(
-            help="Video input: at most this many frames (longer windows when the video is long).")] = 300,
+        fps: Fps = None,
+        max_frames: MaxFrames = 300,
         max_views: Annotated[Optional[int], typer.Option(
             min=2, help="Use at most this many images, evenly spaced over the sorted names.", show_default="all")] = None,
         resolution: Annotated[Optional[int], typer.Option(
@@ -105,6 +114,7 @@ def register(app: typer.Typer) -> None:
 
             config = stage.PosesConfig(
                 expert=expert, checkpoint=checkpoint, variant=variant, camera_mode=camera_mode,
+                camera_model=camera_model, undistort=undistort,
                 intrinsics=None if intrinsics is None else parse_floats(
                     intrinsics, 4, "--intrinsics", "fx,fy,cx,cy in pixels"),
                 focal_prior=focal_prior, fps=fps, max_frames=max_frames, max_views=max_views, resolution=resolution,

@@ -2,8 +2,11 @@
 
 Output contract (the same for every backend):
 
-* PINHOLE cameras at the images' stored (original) resolution, one shared or one per image; image names exactly
-  as listed in the folder (relative POSIX paths); binary unless ``text``.
+* Cameras at the images' stored (original) resolution, one shared or one per image; image names exactly as listed
+  in the folder (relative POSIX paths); binary unless ``text``. PINHOLE, except for the sfm expert's default
+  ``camera_model`` SIMPLE_RADIAL (COLMAP's): a model with lens distortion is also written undistorted
+  (``undistort``, :mod:`twoxplat.io.undistort`) as ``WORKSPACE/undistorted/{images,sparse/0}``, the PINHOLE
+  workspace the other stages (and 3DGS trainers) read.
 * Poses are world-to-camera with OpenCV axes (COLMAP ``cam_from_world``). With ``ref_view="first"`` the world
   frame is the first image's camera (its pose is the identity) and the scale is set so that the camera centre
   farthest from it is at distance 1. SfM's own frame and scale are arbitrary, so nothing is lost.
@@ -32,11 +35,15 @@ from twoxplat import __version__, console
 from twoxplat.errors import MissingWeightsError, UsageError, bad_input
 from twoxplat.experts import base
 from twoxplat.experts.geometry.da3.run import ENV_DA3_CHECKPOINT, find_checkpoint
-from twoxplat.experts.geometry.sfm.reconstruct import CAMERA_MODES, MAPPERS, MATCHERS, registered_centers
+from twoxplat.experts.geometry.sfm.reconstruct import (CAMERA_MODELS, CAMERA_MODES, MAPPERS, MATCHERS,
+                                                       registered_centers)
 from twoxplat.io.atomic import atomic_path, check_writable
-from twoxplat.io.colmap import check_text_names
+from twoxplat.io.colmap import PINHOLE_MODELS, check_text_names, distortion_models
 from twoxplat.io.images import image_size, list_images, write_image
 from twoxplat.io.layout import DEPTH, MODEL, model_file, output_name
+from twoxplat.io.undistort import WORKSPACE_DIR as UNDISTORTED_DIR
+from twoxplat.io.undistort import check_output as check_undistorted
+from twoxplat.io.undistort import undistort
 from twoxplat.io.video import check_options as check_video_options
 from twoxplat.io.video import extract_frames, is_video
 from twoxplat.runtime import PRECISIONS, check_device_name
@@ -57,6 +64,9 @@ class PosesConfig:
     camera_mode: str = "auto"  #: auto | single | per-image
     intrinsics: tuple[float, float, float, float] | None = None  #: known fx, fy, cx, cy at the stored size
     #: (da3: they replace the predicted intrinsics after prediction; the poses are predicted without them)
+    #: sfm: the COLMAP camera model estimated (None: SIMPLE_RADIAL; PINHOLE with intrinsics); da3: pinhole only
+    camera_model: str | None = None
+    undistort: bool = True  #: also write WORKSPACE/undistorted when the model has lens distortion
     focal_prior: bool = True  #: use EXIF focal lengths as priors when the images have them
     max_views: int | None = None  #: evenly subsample the sorted images to at most this many
     fps: float | None = None  #: video input: frames kept per second (None: twoxplat.io.video.DEFAULT_FPS)
@@ -124,6 +134,12 @@ def validate(config: PosesConfig) -> None:
         if value not in allowed:
             raise UsageError(f"--{flag} {value}: expected one of {', '.join(allowed)}")
     check_video_options(config.fps, config.max_frames)
+    if config.camera_model is not None:
+        if config.camera_model not in CAMERA_MODELS:
+            raise UsageError(f"--camera-model {config.camera_model}: expected one of {', '.join(CAMERA_MODELS)}")
+        if config.intrinsics is not None and config.camera_model not in PINHOLE_MODELS:
+            raise UsageError(f"--camera-model {config.camera_model} with --intrinsics: known intrinsics are a "
+                             "PINHOLE camera (fx, fy, cx, cy), held fixed")
     if config.max_views is not None and config.max_views < 2:
         raise UsageError(f"--max-views {config.max_views}: need at least 2 views")
     if config.resolution is not None and config.resolution < 16:
@@ -236,7 +252,9 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
 
     Returns a summary dict: ``model`` (folder), ``expert``, ``images`` (used), ``registered``, ``unregistered``
     (names), ``mean_reprojection_error_px``, ``precision`` (da3: ``fp32`` or ``bf16``; sfm: None), ``points3D``,
-    ``reference_view``, ``frame``, ``depth`` (the depth folder or None), ``timings`` (s). Raises BadInputError (unusable image folder or checkpoint), UsageError,
+    ``reference_view``, ``frame``, ``depth`` (the depth folder or None), ``camera_models`` (COLMAP's names),
+    ``undistorted`` (the undistorted workspace of a model with lens distortion, or None), ``timings`` (s).
+    Raises BadInputError (unusable image folder or checkpoint), UsageError,
     OutputExistsError, MissingWeightsError, NotAvailableError, OutOfMemoryError or ReconstructionError; nothing is
     written then.
     """
@@ -253,6 +271,9 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         extracted = extract_frames(video, image_dir, config.fps, config.max_frames, config.overwrite)
         if config.matcher == "auto":
             config = replace(config, matcher="sequential")
+    undistorted_dir = workspace / UNDISTORTED_DIR
+    if config.undistort:
+        check_undistorted(undistorted_dir, config.overwrite, may_reuse=False)  # made anew from the new model
     depth_dir = workspace / DEPTH_DIR
     if config.depth:
         check_writable(depth_dir, config.overwrite, is_dir=True, inputs=[image_dir], owned=_depth_file, by=DEPTH)
@@ -271,6 +292,9 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
     if config.intrinsics is not None:
         _check_intrinsics(config.intrinsics, size)
     expert, checkpoint = choose_expert(config)
+    if expert == "da3" and config.camera_model not in (None, *PINHOLE_MODELS):
+        raise UsageError(f"--camera-model {config.camera_model}: the da3 expert predicts pinhole cameras (use "
+                         "--expert sfm to estimate lens distortion)")
     if config.depth and expert == "sfm":
         raise UsageError("--depth needs the DA3 expert with its depth head (--expert da3 --checkpoint with an "
                          "upstream DA3 file); classical SfM gives no depth maps")
@@ -292,6 +316,9 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
             rec.write_binary(str(tmp))
     if out.depth is not None:
         _write_depth(depth_dir, out.depth, scale, config.overwrite)
+    undistorted = None
+    if config.undistort and distortion_models(model_dir):
+        undistorted = undistort(model_dir, image_dir, undistorted_dir, config.overwrite)
     timings = {**out.stats.get("timings", {}), "write": time.perf_counter() - write_start}
     timings["total"] = time.perf_counter() - start
     unregistered = [n for n in names if n not in set(registered)]
@@ -307,6 +334,8 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         "reference_view": ref,
         "frame": frame,
         "depth": str(depth_dir) if out.depth is not None else None,
+        "camera_models": sorted({rec.cameras[rec.find_image_with_name(n).camera_id].model.name for n in registered}),
+        "undistorted": None if undistorted is None else str(undistorted),
         "timings": timings,
         "video": None if video is None else {"file": str(video), "frames": str(image_dir),
                                              **{k: v for k, v in extracted.items() if k != "frames"}},

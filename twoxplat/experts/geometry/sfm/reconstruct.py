@@ -48,6 +48,9 @@ COLLAPSE_DISTANCE_RATIO = 0.01
 MATCHERS = ("auto", "exhaustive", "sequential")
 MAPPERS = ("incremental", "global")
 CAMERA_MODES = ("auto", "single", "per-image")
+#: Camera models SfM can estimate (COLMAP's names; the first two have no distortion).
+CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_RADIAL_FISHEYE",
+                 "RADIAL_FISHEYE", "OPENCV_FISHEYE")
 GLOBAL_NEEDS_FOCAL_PRIOR = (
     "--mapper global needs a focal prior (--intrinsics, or EXIF focal lengths with --focal-prior): without one "
     "GLOMAP collapses the camera centres; use --mapper incremental"
@@ -65,8 +68,10 @@ class SfMOptions:
 
     Attributes:
         camera_mode: ``single`` (one shared camera, the ``auto`` choice) or ``per-image``.
-        intrinsics: known ``(fx, fy, cx, cy)`` in pixels of the stored images, held fixed; None to estimate
-            a pinhole focal length with the principal point at the image centre.
+        intrinsics: known ``(fx, fy, cx, cy)`` in pixels of the stored images, held fixed (a PINHOLE camera); None
+            to estimate a ``camera_model`` with the principal point at the image centre.
+        camera_model: the COLMAP camera model estimated without ``intrinsics`` (:data:`CAMERA_MODELS`;
+            SIMPLE_RADIAL, COLMAP's default, models the lens distortion of most photos).
         focal_prior: trust EXIF focal lengths as priors (COLMAP's default). The global mapper needs one.
         matcher: ``exhaustive``, ``sequential`` (names sorted in capture order) or ``auto`` (exhaustive up to
             :data:`MAX_EXHAUSTIVE_IMAGES` images).
@@ -82,6 +87,7 @@ class SfMOptions:
 
     camera_mode: str = "auto"
     intrinsics: tuple[float, float, float, float] | None = None
+    camera_model: str = "SIMPLE_RADIAL"
     focal_prior: bool = True
     matcher: str = "auto"
     sequential_overlap: int = 10
@@ -215,8 +221,8 @@ def _extract_in_batches(database: Path, image_dir: Path, names: list[str], mode:
 def extract_features(database: Path, image_dir: Path, names: Sequence[str], options: SfMOptions) -> None:
     """SIFT keypoints of ``image_dir/name`` for every name into ``database``, with their cameras.
 
-    Known intrinsics give fixed PINHOLE cameras; otherwise SIMPLE_PINHOLE (one focal length, principal point at
-    the centre), initialised from EXIF or COLMAP's 1.2 × max(W, H). Raises :class:`BadInputError` naming an image
+    Known intrinsics give fixed PINHOLE cameras; otherwise ``options.camera_model`` cameras (principal point at
+    the centre, no distortion), their focal length initialised from EXIF or COLMAP's 1.2 × max(W, H). Raises :class:`BadInputError` naming an image
     that does not decode completely (:func:`twoxplat.io.images.verify_images`) or that pycolmap could not read.
     """
     # pycolmap extracts features from a truncated JPEG without complaint; refuse what every other stage refuses.
@@ -226,7 +232,7 @@ def extract_features(database: Path, image_dir: Path, names: Sequence[str], opti
         reader.camera_model = "PINHOLE"
         reader.camera_params = ",".join(repr(float(v)) for v in options.intrinsics)
     else:
-        reader.camera_model = "SIMPLE_PINHOLE"
+        reader.camera_model = options.camera_model
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = _num_threads(options.num_threads)
     extraction.sift.max_num_features = options.max_num_features
@@ -354,14 +360,13 @@ def map_largest(
 
 
 def to_pinhole(rec: pycolmap.Reconstruction) -> None:
-    """Turn every SIMPLE_PINHOLE camera of ``rec`` into the equivalent PINHOLE camera (in place)."""
+    """Turn every SIMPLE_PINHOLE camera of ``rec`` into the equivalent PINHOLE camera (in place); cameras with
+    distortion stay as they are."""
     for cam in rec.cameras.values():
         if cam.model_name == "SIMPLE_PINHOLE":
             f, cx, cy = cam.params
             cam.model = pycolmap.CameraModelId.PINHOLE
             cam.params = [f, f, cx, cy]
-        elif cam.model_name != "PINHOLE":
-            raise ValueError(f"camera {cam.camera_id} is {cam.model_name}; expected a pinhole camera")
 
 
 def registered_names(rec: pycolmap.Reconstruction) -> set[str]:
@@ -399,7 +404,8 @@ def check_camera_spread(rec: pycolmap.Reconstruction, names: Sequence[str]) -> N
 def reconstruct(image_dir: str | Path, names: Sequence[str], options: SfMOptions | None = None) -> SfMResult:
     """Classical SfM of ``image_dir/name`` for ``names`` (all of one size); keeps the largest model.
 
-    Returns an :class:`SfMResult` whose reconstruction has PINHOLE cameras. Raises :class:`ReconstructionError`
+    Returns an :class:`SfMResult` whose reconstruction has ``options.camera_model`` cameras (PINHOLE for a
+    pinhole model). Raises :class:`ReconstructionError`
     when fewer than :data:`MIN_REGISTERED` images register or the model is degenerate, :class:`UsageError` for
     ``mapper="global"`` without focal priors.
     """

@@ -18,6 +18,7 @@ class SfMExpertOptions:
 
     camera_mode: str = "auto"
     intrinsics: tuple[float, float, float, float] | None = None
+    camera_model: str | None = None  #: None: SIMPLE_RADIAL, or PINHOLE with intrinsics
     focal_prior: bool = True
     resolution: int | None = None  #: largest image side SIFT works at (None: COLMAP's default)
     matcher: str = "auto"
@@ -40,7 +41,8 @@ def run(image_dir: Path, names: list[str], size: tuple[int, int], config: SfMExp
                     "(--triangulate / --ba add nothing)")
     options = SfMOptions(
         camera_mode="single" if config.camera_mode == "auto" else config.camera_mode,
-        intrinsics=config.intrinsics, focal_prior=config.focal_prior, matcher=config.matcher,
+        intrinsics=config.intrinsics, camera_model=config.camera_model or "SIMPLE_RADIAL",
+        focal_prior=config.focal_prior, matcher=config.matcher,
         vocab_tree=config.vocab_tree, mapper=config.mapper, max_image_size=config.resolution, seed=config.seed,
         num_threads=config.threads, log_level=config.backend_log,
     )
@@ -54,6 +56,7 @@ def run(image_dir: Path, names: list[str], size: tuple[int, int], config: SfMExp
     stats = {
         "matcher": result.matcher, "mapper": result.mapper, "verified_pairs": result.num_pairs,
         "models": result.num_models, "camera_mode": options.camera_mode,
+        "camera_model": "PINHOLE" if config.intrinsics else options.camera_model,
         "intrinsics": "given (fixed)" if config.intrinsics else "estimated (principal point at the centre)",
         "mean_reprojection_error_px": result.mean_reprojection_error,
         "mean_track_length": float(result.reconstruction.compute_mean_track_length()),
