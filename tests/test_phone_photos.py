@@ -41,7 +41,11 @@ def test_rotated_phone_photos_run_end_to_end_in_the_stored_grid(phone_folder, tm
     camera = next(iter(pycolmap.Reconstruction(str(ws / "sparse" / "0")).cameras.values()))
     stored = load_image(phone_folder / "IMG_4026.jpg").shape[:2]
     assert (camera.height, camera.width) == stored == (378, 504)
-    assert load_image(ws / "heldout" / "IMG_4026.png").shape[:2] == stored
+    # SfM's SIMPLE_RADIAL camera is undistorted for the splat: a pinhole camera of about the stored grid (the
+    # largest one without blank borders), still landscape, and what the held-out views are rendered at
+    pinhole = next(iter(pycolmap.Reconstruction(str(ws / "undistorted" / "sparse" / "0")).cameras.values()))
+    assert pinhole.model_name == "PINHOLE" and abs(pinhole.width - 504) <= 8 and abs(pinhole.height - 378) <= 8
+    assert load_image(ws / "heldout" / "IMG_4026.png").shape[:2] == (pinhole.height, pinhole.width)
     scores = json.loads((ws / "metrics.json").read_text())["images"]["per_image"]
     assert len(scores) == 2 and all(np.isfinite(s["psnr"]) for s in scores)
 

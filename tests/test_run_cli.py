@@ -173,7 +173,7 @@ def test_an_interrupted_run_keeps_the_record_of_the_poses_it_computed(example, t
         first = _run(images, ws, "--geometry", "sfm")
     assert first.exit_code == 130, first.output
     if when == "in-the-splat":
-        assert _stages(ws) == [("poses", "computed")]
+        assert _stages(ws) == [("poses", "computed"), ("undistort", "computed")]  # SfM's SIMPLE_RADIAL camera
         _bump_mtime(images / "0003.png")
         changed = _run(images, ws, "--geometry", "sfm")
         assert changed.exit_code == 4, changed.output
@@ -215,7 +215,7 @@ def test_a_copied_workspace_matches_its_own_outputs_and_still_sees_changed_image
     shutil.copytree(ws, copy, symlinks=True, copy_function=shutil.copy2 if keep_times else shutil.copyfile)
     again = _run(images, copy, "--geometry", "sfm")
     assert again.exit_code == 0, again.output
-    assert _stages(copy) == [("poses", "reused"), ("splat", "reused"), ("render", "reused")]
+    assert _stages(copy) == [("poses", "reused"), ("undistort", "reused"), ("splat", "reused"), ("render", "reused")]
     _bump_mtime(images / "0003.png")  # the copy's model is run's own, not "provided": its images are compared
     changed = _run(images, copy, "--geometry", "sfm")
     assert changed.exit_code == 4 and "changed: images" in _error(changed)

@@ -90,17 +90,22 @@ def test_poses_on_a_video(fox_video, tmp_path):
     assert runner.invoke(app, ["poses", str(path), "-o", str(ws), "--overwrite"]).exit_code == 0
 
 
-def test_run_on_a_video_says_how_to_do_it_in_two_steps(fox_video, tmp_path):
+def test_run_on_a_video_extracts_the_frames_then_runs_the_chain(fox_video, tmp_path):
     path, sharp = fox_video
     ws = tmp_path / "ws"
-    result = runner.invoke(app, ["run", str(path), "-o", str(ws)])
-    assert result.exit_code == 2 and f"2xplat poses {path} -o {ws}" in " ".join(result.output.split())
-    assert not ws.exists()
-    assert runner.invoke(app, ["poses", str(path), "-o", str(ws)]).exit_code == 0
-    done = runner.invoke(app, ["run", str(ws / "images"), "-o", str(ws), "--iterations", "2"])
-    assert done.exit_code == 0, done.output
+    result = runner.invoke(app, ["run", str(path), "-o", str(ws), "--iterations", "2", "--holdout", "4"])
+    assert result.exit_code == 0, result.output
     summary = json.loads((ws / "run.json").read_text())
-    assert summary["stages"][0]["status"] == "provided" and (ws / "scene.ply").is_file()
+    stages = [(r["stage"], r["status"]) for r in summary["stages"]]
+    assert stages[:2] == [("frames", "computed"), ("poses", "computed")] and summary["video"] == str(path)
+    assert sorted(p.name for p in (ws / "images").iterdir() if p.suffix == ".jpg") == [f"frame_{i:06d}.jpg" for i in sharp]
+    assert json.loads((ws / "2xplat.json").read_text())["poses"]["options"]["matcher"] == "sequential"
+    assert (ws / "scene.ply").is_file() and json.loads((ws / "metrics.json").read_text())["images"]["per_image"]
+    again = runner.invoke(app, ["run", str(path), "-o", str(ws), "--iterations", "2", "--holdout", "4"])
+    assert again.exit_code == 0, again.output
+    assert all(r["status"] == "reused" for r in json.loads((ws / "run.json").read_text())["stages"])
+    other = runner.invoke(app, ["run", str(path), "-o", str(ws), "--iterations", "2", "--holdout", "4", "--fps", "1"])
+    assert other.exit_code == 4 and "changed: fps" in other.output  # new frames only with --overwrite
 
 
 def test_the_cap_keeps_as_many_frames_as_it_allows():

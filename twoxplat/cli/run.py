@@ -10,14 +10,16 @@ import typer
 from twoxplat.cli import tables
 from twoxplat.experts import base, hub
 from twoxplat.cli.common import (
-    Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, precision_option, print_json, zero_or_at_least,
+    Debug, Device, Fps, Json, MaxFrames, Overwrite, Quiet, Seed, Undistort, check_range, execute, precision_option,
+    print_json, zero_or_at_least,
 )
 
 
 def register(app: typer.Typer) -> None:
     @app.command("run", epilog=hub.LICENCE_NOTE)
     def run(
-        images: Annotated[Path, typer.Argument(help="Folder of input images.")],
+        images: Annotated[Path, typer.Argument(help="Folder of input images, or a video (its frames go to "
+                                                    "WORKSPACE/images).")],
         output: Annotated[Path, typer.Option("-o", "--output", help="Workspace: sparse/0, scene.ply, renders/.")],
         geometry: Annotated[str, typer.Option(help="Poses expert: " + base.choices("geometry", "as in poses") + ".")] = "auto",
         geometry_checkpoint: Annotated[Optional[str], typer.Option(
@@ -47,10 +49,13 @@ def register(app: typer.Typer) -> None:
             min=16, help="Splat working resolution (pixels, as `2xplat splat --resolution`).",
             show_default="the appearance expert's: 224 mvp; classical the images' long side, at most 512")] = None,
         precision: precision_option("The learned experts (da3 poses, mvp splat)", "SfM and the classical splat ignore it.") = "auto",
+        fps: Fps = None,
+        max_frames: MaxFrames = 300,
+        undistort: Undistort = True,
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
-        """Run the whole chain on a folder of photos into a workspace.
+        """Run the whole chain on a folder of photos (or a video) into a workspace.
 
         A stage whose output exists is reused only when it was made from the same inputs and options (recorded in
         WORKSPACE/run.json); if they differ the run stops (exit 4) unless --overwrite, which recomputes it.
@@ -62,8 +67,8 @@ def register(app: typer.Typer) -> None:
             result = stage.main(images, output, stage.RunConfig(
                 geometry=geometry, geometry_checkpoint=geometry_checkpoint, appearance=appearance,
                 appearance_checkpoint=appearance_checkpoint, variant=variant, holdout=holdout, refine=refine, budget_s=budget_s,
-                iterations=iterations, resolution=resolution, precision=precision, seed=seed, device=device,
-                overwrite=overwrite))
+                iterations=iterations, resolution=resolution, precision=precision, fps=fps, max_frames=max_frames,
+                undistort=undistort, seed=seed, device=device, overwrite=overwrite))
             tables.print_run(result)  # on stderr, also with --json
             return result
 

@@ -1,8 +1,11 @@
-"""The whole chain: images -> poses (sparse/0) -> splat (scene.ply) -> optional refine -> renders, held-out scores.
+"""The whole chain: images (or a video) -> poses (sparse/0) -> splat (scene.ply) -> optional refine -> renders,
+held-out scores.
 
-Workspace ``WS/``: ``sparse/0`` (cameras), ``2xplat.json`` (the poses record), ``scene.ply``, ``renders/`` (every
-camera), ``refined/`` (with ``refine``), ``heldout/`` + ``metrics.json`` (with ``holdout``), ``run.json`` (this
-summary). Only these names are written; other files in the workspace (e.g. ``WS/images``) are left alone.
+Workspace ``WS/``: ``images/`` (the frames, for a video input), ``sparse/0`` (cameras), ``2xplat.json`` (the poses
+record), ``undistorted/`` (images + PINHOLE ``sparse/0``, when the model has lens distortion: every later stage
+reads these, :mod:`twoxplat.io.undistort`), ``scene.ply``, ``renders/`` (every camera), ``refined/`` (with
+``refine``), ``heldout/`` + ``metrics.json`` (with ``holdout``), ``run.json`` (this summary). Only these names are
+written; other files in the workspace (e.g. ``WS/images`` of photos) are left alone.
 
 A stage is reused when its output exists and ``run.json`` recorded it from the same inputs (the files' resolved
 paths, sizes and modification times; the workspace's own files relative to it, so a copied workspace still matches)
@@ -29,20 +32,25 @@ from twoxplat import console
 from twoxplat.errors import OutputExistsError, TwoxplatError, UsageError, bad_input
 from twoxplat.experts.checkpoints import probe_file, resolve_checkpoint, sha256_file
 from twoxplat.io.atomic import atomic_path, check_writable
-from twoxplat.io.colmap import has_model, read_cameras
+from twoxplat.io.colmap import distortion_models, has_model, read_poses
 from twoxplat.io.images import list_images
-from twoxplat.io.video import is_video
+from twoxplat.io.undistort import WORKSPACE_DIR as UNDISTORTED_DIR
+from twoxplat.io.undistort import check_output as check_undistorted
+from twoxplat.io.undistort import undistort
+from twoxplat.io.video import check_options as check_video_options
+from twoxplat.io.video import extract_frames, is_video
 from twoxplat.io.layout import MODEL, REFINED, RENDERS, model_file
 from twoxplat.pipeline import evaluate, poses, refine, render, splat
 from twoxplat.runtime import check_device_name, resolve_device
 
 RECORD = "run.json"
 #: Each stage's outputs, relative to the workspace, in the order the stages run.
-OUTPUTS = {"poses": ("sparse/0",), "splat": ("scene.ply",), "refine": ("refined",), "render": ("renders",),
-           "eval": ("metrics.json", "heldout")}
+OUTPUTS = {"frames": ("images",), "poses": ("sparse/0",), "undistort": (UNDISTORTED_DIR,), "splat": ("scene.ply",),
+           "refine": ("refined",), "render": ("renders",), "eval": ("metrics.json", "heldout")}
 #: The stages whose outputs each stage reads.
-USES = {"splat": ("poses",), "refine": ("poses", "splat"), "render": ("poses", "splat"),
-        "eval": ("poses", "splat", "refine")}
+USES = {"poses": ("frames",), "undistort": ("poses",), "splat": ("poses", "undistort"),
+        "refine": ("poses", "undistort", "splat"), "render": ("poses", "undistort", "splat"),
+        "eval": ("poses", "undistort", "splat", "refine")}
 #: ``unfinished``: a run wrote it and then failed or was interrupted, so what is there is of unknown origin.
 STATUSES = ("computed", "reused", "provided", "unfinished")
 
@@ -61,6 +69,9 @@ class RunConfig:
     iterations: int | None = None  #: classical splat: optimisation steps (None: the expert's schedule)
     resolution: int | None = None  #: splat working resolution (None: the appearance expert's default)
     precision: str = "auto"  #: da3 poses and mvp splat: auto | fp32 | bf16 (auto: bf16 on CUDA, fp32 elsewhere)
+    fps: float | None = None  #: video input: frames kept per second (None: twoxplat.io.video.DEFAULT_FPS)
+    max_frames: int = 300  #: video input: at most this many frames
+    undistort: bool = True  #: undistort a model with lens distortion into WS/undistorted and use that
     seed: int = 0
     device: str = "auto"
     overwrite: bool = False
@@ -113,6 +124,8 @@ def _exists(workspace: Path, stage: str) -> bool:
     """Whether ``stage``'s output is there (a model folder needs its model files; eval needs both its outputs)."""
     if stage == "poses":
         return has_model(workspace / "sparse" / "0")
+    if stage == "undistort":
+        return has_model(workspace / UNDISTORTED_DIR / "sparse" / "0")
     if stage == "refine":
         return has_model(workspace / "refined" / "sparse" / "0")
     return all((workspace / out).exists() for out in OUTPUTS[stage])
@@ -279,8 +292,8 @@ def _check(images: Path, workspace: Path, config: RunConfig) -> tuple[list[str],
     _check_outputs(workspace, images, names, config)
     common = {"seed": config.seed, "device": config.device, "overwrite": True}
     poses_config = poses.PosesConfig(expert=config.geometry, checkpoint=config.geometry_checkpoint,
-                                     variant=config.variant,
-                                     precision=config.precision, **common)
+                                     variant=config.variant, precision=config.precision,
+                                     undistort=False, **common)  # run undistorts as a stage of its own
     with _named_as_in_run({"--expert": "--geometry", "--checkpoint": "--geometry-checkpoint"}):
         poses.validate(poses_config)
         poses_config.expert, poses_config.checkpoint = poses.choose_expert(poses_config)
@@ -288,7 +301,8 @@ def _check(images: Path, workspace: Path, config: RunConfig) -> tuple[list[str],
     schedule = {k: v for k, v in (("iterations", config.iterations), ("budget_s", config.budget_s)) if v is not None}
     splat_config = splat.SplatConfig(expert=config.appearance, checkpoint=config.appearance_checkpoint,
                                      variant=config.variant,
-                                     resolution=config.resolution, precision=config.precision, **schedule, **common)
+                                     resolution=config.resolution, precision=config.precision,
+                                     undistort=config.undistort, **schedule, **common)
     with _named_as_in_run({"--expert": "--appearance", "--checkpoint": "--appearance-checkpoint"}):
         splat.validate(splat_config)
         splat_config.expert, splat_config.checkpoint = splat.resolve_expert(splat_config)
@@ -315,6 +329,7 @@ def _check_outputs(workspace: Path, images: Path, names: list[str], config: RunC
         unchecked.append(model_dir)
     else:
         check_writable(model_dir, True, is_dir=True, inputs=[images], owned=model_file, by=MODEL)
+    check_undistorted(workspace / UNDISTORTED_DIR, True)
     check_writable(workspace / "scene.ply", True, inputs=[images])
     check_writable(workspace / "renders", True, is_dir=True, inputs=[images], by=RENDERS)  # manifest only
     if config.holdout:
@@ -338,7 +353,8 @@ def _check_outputs(workspace: Path, images: Path, names: list[str], config: RunC
 def _check_order(workspace: Path, config: RunConfig) -> None:
     """A missing output is made anew, and then every existing output made from it is refused: say so before any
     work (a predictable refusal after a long stage wastes it)."""
-    chain = ["poses", "splat", *(["refine"] if config.refine else []), "render", *(["eval"] if config.holdout else [])]
+    chain = ["poses", *(["undistort"] if _exists(workspace, "undistort") else []), "splat",
+             *(["refine"] if config.refine else []), "render", *(["eval"] if config.holdout else [])]
     for i, upstream in enumerate(chain):
         if _exists(workspace, upstream):
             continue
@@ -351,17 +367,26 @@ def _check_order(workspace: Path, config: RunConfig) -> None:
 
 
 def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict[str, Any]:
-    """Run every stage on the image folder ``images`` into ``workspace``; returns the summary (also ``run.json``)."""
+    """Run every stage on the image folder (or video) ``images`` into ``workspace``; returns the summary (also
+    ``run.json``). A video's frames are extracted first (``fps``, ``max_frames``; :func:`twoxplat.io.video.
+    extract_frames`) into ``WS/images`` and matched in order by the sfm expert."""
     config = config or RunConfig()
     images, workspace = Path(images), Path(workspace)
-    if is_video(images):
-        raise UsageError(f"{images}: run takes photos; for a video, extract its frames and poses first "
-                         f"(2xplat poses {images} -o {workspace}), then 2xplat run {workspace}/images -o {workspace}")
-    if not images.is_dir():
+    summary: dict[str, Any] = {"workspace": str(workspace)}
+    stages = _Stages(workspace, config.overwrite, summary)
+    video = images if is_video(images) else None
+    if video is not None:
+        check_video_options(config.fps, config.max_frames)
+        images = workspace / "images"
+        stages("frames", {"video": fingerprint(video), "fps": config.fps, "max_frames": config.max_frames},
+               lambda: extract_frames(video, images, config.fps, config.max_frames, overwrite=True))
+        summary["video"] = str(video)
+    elif not images.is_dir():
         raise bad_input(images, "image folder not found")
     names, poses_config, splat_config = _check(images, workspace, config)
-    summary: dict[str, Any] = {"workspace": str(workspace), "images": len(names)}
-    stages = _Stages(workspace, config.overwrite, summary)
+    if video is not None and poses_config.matcher == "auto":
+        poses_config.matcher = "sequential"  # frames in capture order, as poses does for a video
+    summary["images"] = len(names)
     model_dir, ply = workspace / "sparse" / "0", workspace / "scene.ply"
     options = {"seed": config.seed, "device": config.device}
 
@@ -371,7 +396,21 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
     stages("poses", {"images": fingerprint(*(images / n for n in names)), "weights": _weights(poses_config.checkpoint),
                      "options": _options(poses_config)},
            lambda: poses.main(images, workspace, poses_config), provided=True)
-    registered = read_cameras(model_dir).names
+    registered = list(read_poses(model_dir))  # any camera model; sorted by name
+    if config.undistort and distortion_models(model_dir):  # every later stage reads the undistorted workspace
+        undistorted = workspace / UNDISTORTED_DIR
+        stages("undistort", {"model": own(model_dir), "images": fingerprint(*(images / n for n in registered))},
+               lambda: undistort(model_dir, images, undistorted, overwrite=True))
+        model_dir, images = undistorted / "sparse" / "0", undistorted / "images"
+        summary["undistorted"] = str(undistorted)
+
+        def image_files(subset: list[str]) -> list[list]:
+            return own(*(images / n for n in subset))
+    else:
+        stages.remove_earlier("undistort")
+
+        def image_files(subset: list[str]) -> list[list]:
+            return fingerprint(*(images / n for n in subset))
     wanted = held_out(names, config.holdout)
     test = [n for n in wanted if n in registered]
     if len(test) < len(wanted):  # an unregistered view has no camera to render it from: it cannot be scored
@@ -385,7 +424,7 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
                         f"{len(test)}")
     summary.update(registered=len(registered), context_views=len(context), held_out=test)
     splat_config.views = ",".join(context)
-    stages("splat", {"model": own(model_dir), "images": fingerprint(*(images / n for n in context)),
+    stages("splat", {"model": own(model_dir), "images": image_files(context),
                      "weights": _weights(splat_config.checkpoint), "options": _options(splat_config)},
            lambda: splat.main(images, model_dir, ply, splat_config))
 
@@ -394,19 +433,19 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
         refined = workspace / "refined"
         stages("refine", {"ply": own(ply), "model": own(model_dir), "targets": test, "options": options},
                lambda: refine.main(ply, model_dir, images, refined, refine.RefineConfig(
-                   targets=test, seed=config.seed, device=config.device, overwrite=True)))
+                   targets=test, undistort=config.undistort, seed=config.seed, device=config.device, overwrite=True)))
         scored_model = refined / "sparse" / "0"
     renders = workspace / "renders"
     stages("render", {"ply": own(ply), "model": own(model_dir)},
-           lambda: render.main(ply, model_dir, renders, render.RenderConfig(device=config.device, overwrite=True)))
+           lambda: render.main(ply, model_dir, renders, render.RenderConfig(undistort=config.undistort,
+                                                                             device=config.device, overwrite=True)))
 
     if test:
         scored, metrics_path = workspace / "heldout", workspace / "metrics.json"
-        stages("eval", {"ply": own(ply), "model": own(scored_model),
-                        "images": fingerprint(*(images / n for n in test)), "options": options},
+        stages("eval", {"ply": own(ply), "model": own(scored_model), "images": image_files(test), "options": options},
                lambda: (
-                   render.main(ply, scored_model, scored, render.RenderConfig(names=test, device=config.device,
-                                                                             overwrite=True)),
+                   render.main(ply, scored_model, scored, render.RenderConfig(
+                       names=test, undistort=config.undistort, device=config.device, overwrite=True)),
                    evaluate.main(scored, images, output=metrics_path, config=evaluate.EvalConfig(
                        device=config.device, overwrite=True, seed=config.seed))))
         image_metrics = json.loads(metrics_path.read_text())["images"]["summary"]
