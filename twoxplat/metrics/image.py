@@ -21,14 +21,35 @@ SSIM_PROTOCOL = (
     "positions and over channels"
 )
 PSNR_PROTOCOL = "-10 log10(mean squared error over c, h, w), both images clamped to [0, 1]"
+#: What ``mask`` changes (``eval --masks``).
+MASKED_PROTOCOL = {
+    "psnr": "the mean squared error over the kept pixels only (and c)",
+    "ssim": "the SSIM map averaged over the valid window positions whose centre pixel is kept (and c)",
+}
 
 
-def psnr(pred: Tensor, gt: Tensor) -> Tensor:
-    """Peak signal-to-noise ratio in dB ``[...]`` of ``[..., 3, H, W]`` images, both clamped to ``[0, 1]``.
+def masked_mean(values: Tensor, mask: Tensor | None) -> Tensor:
+    """Mean ``[...]`` of ``values`` ``[..., C, H, W]`` over c, h, w; with ``mask`` (``[..., H, W]`` bool, True = kept)
+    over the kept pixels only (0 when none is kept, so that a loss stays finite)."""
+    if mask is None:
+        return values.mean(dim=(-3, -2, -1))
+    weight = mask.to(values.device, values.dtype)[..., None, :, :].expand_as(values)
+    return (values * weight).sum(dim=(-3, -2, -1)) / weight.sum(dim=(-3, -2, -1)).clamp_min(1)
+
+
+def fill_masked(pred: Tensor, gt: Tensor, mask: Tensor) -> Tensor:
+    """``gt`` ``[..., C, H, W]`` with its masked pixels (``mask`` ``[..., H, W]`` False) set to the render's (detached):
+    windowed and learned metrics (SSIM windows, LPIPS) then see no difference there."""
+    return torch.where(mask.to(gt.device)[..., None, :, :], gt, pred.detach().to(gt.dtype))
+
+
+def psnr(pred: Tensor, gt: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Peak signal-to-noise ratio in dB ``[...]`` of ``[..., 3, H, W]`` images, both clamped to ``[0, 1]``; with
+    ``mask`` ``[..., H, W]`` (bool, True = kept) over the kept pixels only.
 
     Identical images give ``inf``.
     """
-    mse = (pred.clamp(0, 1) - gt.clamp(0, 1)).square().mean(dim=(-3, -2, -1))
+    mse = masked_mean((pred.clamp(0, 1) - gt.clamp(0, 1)).square(), mask)
     return -10.0 * torch.log10(mse)
 
 
@@ -55,8 +76,10 @@ def _blur_valid(x: Tensor, taps: list[float]) -> Tensor:
     return out
 
 
-def ssim(pred: Tensor, gt: Tensor, data_range: float = 1.0) -> Tensor:
-    """Structural similarity ``[...]`` of ``[..., C, H, W]`` images, skimage/pixelSplat form (see SSIM_PROTOCOL).
+def ssim(pred: Tensor, gt: Tensor, data_range: float = 1.0, mask: Tensor | None = None) -> Tensor:
+    """Structural similarity ``[...]`` of ``[..., C, H, W]`` images, skimage/pixelSplat form (see SSIM_PROTOCOL);
+    with ``mask`` ``[..., H, W]`` (bool, True = kept) the map is averaged over the window positions whose centre
+    pixel is kept (:data:`MASKED_PROTOCOL`).
 
     Computed in float64. Images must be at least 11 px on each side.
     """
@@ -77,7 +100,10 @@ def ssim(pred: Tensor, gt: Tensor, data_range: float = 1.0) -> Tensor:
     cov_xy = cov_norm * (m_xy - mu_x * mu_y)
     c1, c2 = (SSIM_K1 * data_range) ** 2, (SSIM_K2 * data_range) ** 2
     s = ((2 * mu_x * mu_y + c1) * (2 * cov_xy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2))
-    return s.mean(dim=(-3, -2, -1)).reshape(lead)
+    if mask is not None:  # the valid positions are the pixels 5 px or more inside the border
+        r = SSIM_WIN_SIZE // 2
+        mask = mask.reshape(-1, H, W)[:, r : H - r, r : W - r]
+    return masked_mean(s, mask).reshape(lead)
 
 
 def finite_or_none(value: float) -> float | None:
