@@ -44,7 +44,7 @@ from twoxplat.cameras import (
     se3_exp,
 )
 from twoxplat.gaussians import Gaussians
-from twoxplat.metrics.image import ssim
+from twoxplat.metrics.image import fill_masked, masked_mean, ssim
 
 VARIANTS = ("2xplat", "yonosplat")
 LOSSES = ("mse", "mse+lpips", "l1+ssim")
@@ -155,16 +155,22 @@ def image_loss(
     perceptual: Perceptual | None = None,
     lpips_weight: float = LPIPS_WEIGHT,
     ssim_weight: float = 0.2,
+    masks: Sequence[Tensor] | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Photometric loss of renders vs images, both sequences of ``[3, H_i, W_i]`` in ``[0, 1]``.
 
     ``mse``: mean squared error; ``mse+lpips``: + ``lpips_weight``·LPIPS (``perceptual`` required);
     ``l1+ssim``: ``(1-λ)·L1 + λ·(1-SSIM)``. The loss is the mean over views of the per-view loss (for equal sizes
-    this is the official mean over all pixels). Returns ``(loss [], per-view MSE [T] detached)``.
+    this is the official mean over all pixels). ``masks`` (optional, ``[H_i, W_i]`` bool, True = kept): the masked
+    pixels weigh nothing, means are over the kept pixels, and SSIM and LPIPS see the render there in both images
+    (:func:`~twoxplat.metrics.image.fill_masked`). Returns ``(loss [], per-view MSE [T] detached)``.
     """
     per_view, mses = [], []
-    for pred, gt in zip(preds, targets):
-        mse = (pred - gt).square().mean()
+    for i, (pred, gt) in enumerate(zip(preds, targets)):
+        mask = None if masks is None else masks[i]
+        if mask is not None:
+            gt = fill_masked(pred, gt, mask)
+        mse = masked_mean((pred - gt).square(), mask)
         mses.append(mse.detach())
         if kind == "mse":
             value = mse
@@ -173,8 +179,8 @@ def image_loss(
                 raise ValueError("loss mse+lpips needs a perceptual model")
             value = mse + lpips_weight * perceptual(pred[None], gt[None])[0]
         elif kind == "l1+ssim":
-            value = (1 - ssim_weight) * (pred - gt).abs().mean()
-            value = value + ssim_weight * (1 - ssim(pred, gt).to(pred.dtype))
+            value = (1 - ssim_weight) * masked_mean((pred - gt).abs(), mask)
+            value = value + ssim_weight * (1 - ssim(pred, gt, mask=mask).to(pred.dtype))
         else:
             raise ValueError(f"loss must be one of {LOSSES}, got {kind!r}")
         per_view.append(value)
@@ -183,7 +189,7 @@ def image_loss(
 
 # ---------------------------------------------------------------------------------------------------- EPA
 def optimize_poses(render: Renderer, w2c_init: Tensor, targets: Sequence[Tensor], config: EPAConfig | None = None,
-                   perceptual: Perceptual | None = None) -> EPAResult:
+                   perceptual: Perceptual | None = None, masks: Sequence[Tensor] | None = None) -> EPAResult:
     """Align ``T`` cameras to their images with a frozen scene.
 
     Args:
@@ -192,6 +198,7 @@ def optimize_poses(render: Renderer, w2c_init: Tensor, targets: Sequence[Tensor]
         targets: T ground-truth images ``[3, H_i, W_i]`` in ``[0, 1]``.
         config: variant, iterations, lr, loss (:class:`EPAConfig`; defaults are the variant's official ones).
         perceptual: LPIPS-like model for the ``mse+lpips`` loss.
+        masks: optional ``[H_i, W_i]`` bool per target (True = kept): masked pixels count nowhere (:func:`image_loss`).
     Returns:
         :class:`EPAResult` with the final poses and the renders re-rendered from them.
     """
@@ -202,7 +209,7 @@ def optimize_poses(render: Renderer, w2c_init: Tensor, targets: Sequence[Tensor]
         raise ValueError(f"{w2c_init.shape[0]} cameras but {len(targets)} target images")
 
     def loss_of(preds: list[Tensor]) -> tuple[Tensor, Tensor]:
-        return image_loss(preds, targets, c.loss, perceptual, c.lpips_weight, c.ssim_weight)
+        return image_loss(preds, targets, c.loss, perceptual, c.lpips_weight, c.ssim_weight, masks)
 
     start = time.perf_counter()
     losses: list[float] = []
@@ -294,8 +301,10 @@ def align_cameras(
     perceptual: Perceptual | None = None,
     background: Sequence[float] | None = (1.0, 1.0, 1.0),
     backend: str = "auto",
+    masks: Sequence[Tensor] | None = None,
 ) -> tuple[Cameras, EPAResult]:
-    """EPA of every camera in ``cameras`` against ``images`` (T ``[3, H_i, W_i]`` at the cameras' sizes).
+    """EPA of every camera in ``cameras`` against ``images`` (T ``[3, H_i, W_i]`` at the cameras' sizes), the
+    pixels outside ``masks`` (optional, ``[H_i, W_i]`` bool each, True = kept) ignored.
 
     The pose parameters live in ``normalization``'s frame when given (see :func:`gaussian_renderer`), else in the
     world frame. Returns the aligned cameras (world frame, float64, intrinsics unchanged) and the
@@ -311,7 +320,8 @@ def align_cameras(
     if normalization is not None:
         w2c = invert_se3(normalization.apply(invert_se3(w2c)[None])[0])
     images = [img.to(device=gaussians.means.device, dtype=dtype) for img in images]
-    result = optimize_poses(render, w2c.to(device=gaussians.means.device, dtype=dtype), images, config, perceptual)
+    result = optimize_poses(render, w2c.to(device=gaussians.means.device, dtype=dtype), images, config, perceptual,
+                            masks)
     aligned = result.w2c.double().cpu()
     if normalization is not None:
         aligned = invert_se3(normalization.invert(invert_se3(aligned)[None])[0])

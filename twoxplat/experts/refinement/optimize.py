@@ -36,6 +36,8 @@ from twoxplat import console
 from twoxplat.cameras import Cameras, camera_centers, project_points, quat_wxyz_to_rotmat, scale_intrinsics
 from twoxplat.gaussians import SH_C0, Gaussians
 from twoxplat.experts.refinement.epa import image_loss, perturb_left
+from twoxplat.io.masks import kept
+from twoxplat.metrics.image import fill_masked, masked_mean
 from twoxplat.render.scene import render_gaussians
 
 LOSSES = ("l1+ssim", "mse", "mse+lpips")
@@ -110,8 +112,9 @@ def camera_extent(cameras: Cameras) -> float:
     return max(1.1 * float((centers - centers.mean(0)).norm(dim=-1).max()), 1e-6)
 
 
-def box_ssim(x: Tensor, y: Tensor, window: int = 7) -> Tensor:
-    """Mean SSIM of ``[C, H, W]`` images with a uniform ``window²`` window (float32, "same" size, edge-clipped).
+def box_ssim(x: Tensor, y: Tensor, window: int = 7, mask: Tensor | None = None) -> Tensor:
+    """Mean SSIM of ``[C, H, W]`` images with a uniform ``window²`` window (float32, "same" size, edge-clipped); with
+    ``mask`` ``[H, W]`` (bool, True = kept) the mean over the kept pixels of the SSIM map.
 
     A training loss only: the box window is several times cheaper to differentiate on a CPU than the 11-tap
     Gaussian of the reported metric (:func:`twoxplat.metrics.image.ssim`).
@@ -126,7 +129,7 @@ def box_ssim(x: Tensor, y: Tensor, window: int = 7) -> Tensor:
     cxy = mxy - mx * my
     c1, c2 = 0.01**2, 0.03**2
     s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
-    return s.mean()
+    return s.mean() if mask is None else masked_mean(s, mask)
 
 
 def optimize_gaussians(
@@ -137,6 +140,7 @@ def optimize_gaussians(
     generator: torch.Generator | None = None,
     perceptual=None,
     near: Tensor | None = None,
+    masks: Sequence[Tensor] | None = None,
 ) -> tuple[Gaussians, Cameras, dict]:
     """Fit ``gaussians`` to ``images`` (``[3, H_i, W_i]`` in ``[0, 1]`` at the cameras' sizes) seen by ``cameras``.
 
@@ -150,6 +154,9 @@ def optimize_gaussians(
     MVS sweep's near plane). Every ``prune_near_every`` steps, Gaussians that some camera sees (centre inside its
     image) nearer than its bound are removed: floaters that cover a context view's pixels from close by, which the
     photometric loss alone keeps, and which sit in front of novel views.
+
+    ``masks`` (optional): per image ``[H_i, W_i]`` bool, True = kept (:mod:`twoxplat.io.masks`); masked pixels weigh
+    nothing in the loss, which is normalised by the kept pixels, at every coarse level too.
     """
     if config.iterations < 0 or (config.budget_s is not None and not config.budget_s > 0):
         raise ValueError(f"iterations must be >= 0 and budget_s None or > 0, got {config.iterations}, "
@@ -170,8 +177,11 @@ def optimize_gaussians(
     pose_opt = torch.optim.Adam([tau], lr=config.pose_lr) if config.with_poses else None
     twist_scale = torch.tensor([extent] * 3 + [1.0] * 3, device=device)
     full = [img.to(device, torch.float32) for img in images]
-    levels = [(until, _level(full, cameras.K, factor, device)) for until, factor in config.levels if factor > 1]
-    levels.append((math.inf, (full, cameras.K.to(device, torch.float32))))  # (until, (targets, intrinsics))
+    full_masks = None if masks is None else [m.to(device) for m in masks]
+    levels = [(until, _level(full, cameras.K, factor, device, full_masks)) for until, factor in config.levels
+              if factor > 1]
+    # (until, (targets, intrinsics, masks or None))
+    levels.append((math.inf, (full, cameras.K.to(device, torch.float32), full_masks)))
 
     prune_points = sorted(config.prune_at)
     grad_sum = torch.zeros(len(gaussians), device=device)
@@ -207,8 +217,8 @@ def optimize_gaussians(
                 if not order:
                     order = torch.randperm(len(cameras), generator=generator).tolist()
                 v = order.pop()
-                targets, K = next(level for until, level in levels if progress < until)
-                gt = targets[v]
+                targets, K, level_masks = next(level for until, level in levels if progress < until)
+                gt, mask = targets[v], None if level_masks is None else level_masks[v]
                 view_w2c = perturb_left(w2c[v : v + 1], tau[v : v + 1] * twist_scale) if pose_opt else w2c[v : v + 1]
                 view = Cameras([cameras.names[v]], view_w2c, K[v : v + 1], torch.tensor([gt.shape[-1]]),
                                torch.tensor([gt.shape[-2]]))
@@ -217,7 +227,7 @@ def optimize_gaussians(
                                        render_mode="RGB", backend=config.backend,
                                        rasterize_mode=config.rasterize_mode, meta=meta if config.densify_every else None)
                 pred = out["rgb"][0].permute(2, 0, 1)
-                loss = _loss(pred, gt, config, perceptual)
+                loss = _loss(pred, gt, config, perceptual, mask)
                 optimizer.zero_grad(set_to_none=True)
                 if pose_opt:
                     pose_opt.zero_grad(set_to_none=True)
@@ -272,20 +282,28 @@ def in_front_of_near(means: Tensor, cameras: Cameras, near: Tensor) -> Tensor:
     return out
 
 
-def _level(full: list[Tensor], K: Tensor, factor: int, device: torch.device) -> tuple[list[Tensor], Tensor]:
-    """Targets box-downsampled by ``factor`` and the intrinsics ``[V, 3, 3]`` of their pixel grids."""
+def _level(full: list[Tensor], K: Tensor, factor: int, device: torch.device, masks: list[Tensor] | None
+           ) -> tuple[list[Tensor], Tensor, list[Tensor] | None]:
+    """Targets box-downsampled by ``factor``, the intrinsics ``[V, 3, 3]`` of their pixel grids and the ``masks``
+    ``[H, W]`` on those grids (:func:`twoxplat.io.masks.kept` of the same pooling; None without masks)."""
     small = [F.avg_pool2d(img[None], factor)[0] for img in full]
     Ks = torch.stack([scale_intrinsics(K[v], s.shape[-1] / f.shape[-1], s.shape[-2] / f.shape[-2])
                       for v, (s, f) in enumerate(zip(small, full))])
-    return small, Ks.to(device, torch.float32)
+    small_masks = None if masks is None else [kept(F.avg_pool2d(m[None].float(), factor)[0]) for m in masks]
+    return small, Ks.to(device, torch.float32), small_masks
 
 
-def _loss(pred: Tensor, gt: Tensor, config: OptimizeConfig, perceptual) -> Tensor:
+def _loss(pred: Tensor, gt: Tensor, config: OptimizeConfig, perceptual, mask: Tensor | None = None) -> Tensor:
+    """The step's loss of ``pred`` against ``gt`` ``[3, H, W]``, over the pixels ``mask`` ``[H, W]`` keeps (all when
+    None; the render stands in for the target elsewhere, so that SSIM windows see no masked content)."""
     if config.loss != "l1+ssim":
-        return image_loss([pred], [gt], config.loss, perceptual, config.lpips_weight)[0]
-    loss = (1 - config.ssim_weight) * (pred - gt).abs().mean()
+        return image_loss([pred], [gt], config.loss, perceptual, config.lpips_weight,
+                          masks=None if mask is None else [mask])[0]
+    if mask is not None:
+        gt = fill_masked(pred, gt, mask)
+    loss = (1 - config.ssim_weight) * masked_mean((pred - gt).abs(), mask)
     if config.ssim_weight > 0:
-        loss = loss + config.ssim_weight * (1 - box_ssim(pred, gt))
+        loss = loss + config.ssim_weight * (1 - box_ssim(pred, gt, mask=mask))
     return loss
 
 
