@@ -53,6 +53,14 @@ def precision_option(networks: str, ignored: str = "") -> Any:
     return Annotated[str, typer.Option("--precision", help=(
         f"{networks}: auto | fp32 | bf16 (autocast, on the CPU too: faster there than fp32, less exact)."
         + (f" {ignored}" if ignored else "")), show_default="auto: bf16 on CUDA, fp32 on CPU")]
+def masks_option(use: str) -> Any:
+    """The ``--masks DIR`` option type of a command; ``use`` says what the command does with the masks."""
+    return Annotated[Optional[Path], typer.Option("--masks", help=(
+        "Folder of masks, one per image: DIR/<image name>.png (COLMAP's convention: IMG_1.jpg -> IMG_1.jpg.png), "
+        f"the image's stored size; black = ignored, any other value (white) = kept. {use} A missing, unreadable, "
+        "wrongly sized or all-black mask is exit 3."), show_default="none: every pixel counts")]
+
+
 LpipsWeights = Annotated[Optional[Path], typer.Option(
     "--lpips-weights", help="LPIPS v0.1 VGG heads vgg.pth, file or folder (default: $TWOXPLAT_LPIPS_WEIGHTS, "
     "else an installed lpips package's copy).", show_default=False)]

@@ -9,7 +9,8 @@ import typer
 
 from twoxplat.experts import base, hub
 from twoxplat.cli.common import (
-    MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, precision_option, print_json,
+    MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, masks_option, precision_option,
+    print_json,
 )
 
 #: The classical expert's step schedule (twoxplat.experts.refinement.optimize.CLASSICAL_STEPS, which imports torch: kept in step by
@@ -73,6 +74,8 @@ def register(app: typer.Typer) -> None:
         rasterize_mode: Annotated[str, typer.Option(
             help="Classical: fit the Gaussians in gsplat's classic or antialiased mode (recorded in the .ply; "
                  "render uses the same by default).")] = "antialiased",
+        masks: masks_option("Classical: masked pixels place no Gaussian and weigh nothing in the optimisation. mvp: "
+                            "not used (the network sees whole images; a warning says so).") = None,
         precision: precision_option("mvp", "The classical expert ignores it.") = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
@@ -94,7 +97,7 @@ def register(app: typer.Typer) -> None:
                 expert=expert, checkpoint=checkpoint, variant=variant, views=views, resolution=resolution,
                 prune_opacity=prune_opacity, vdo=vdo, max_gaussians=max_gaussians, optimise=optimise,
                 iterations=iterations, budget_s=budget_s, mvs_scale=mvs_scale, rasterize_mode=rasterize_mode,
-                precision=precision, seed=seed,
+                masks=None if masks is None else str(masks), precision=precision, seed=seed,
                 device=device, overwrite=overwrite,
             )
             return stage.main(images, poses, output, config)

@@ -62,6 +62,9 @@ class SplatConfig:
     precision: str = "auto"  #: mvp: auto | fp32 | bf16 (:func:`twoxplat.runtime.resolve_precision`); classical: unused
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  #: classical: colour behind the Gaussians when fitting
     rasterize_mode: str = "antialiased"  #: classical: fit in gsplat's classic or antialiased mode (in the .ply)
+    #: classical: folder of keep masks, DIR/<image name>.png (:mod:`twoxplat.io.masks`): masked pixels place no
+    #: Gaussian and weigh nothing in the fit. mvp: not used (the network sees whole images; a warning says so).
+    masks: str | None = None
     seed: int = 0
     device: str = "auto"
     overwrite: bool = False
@@ -202,8 +205,8 @@ def heldout_psnr(gaussians: Gaussians, images: Path, cameras: Cameras, resolutio
 def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = None) -> dict:
     """Predict Gaussians for the context views of ``poses`` from ``images`` and write them to ``output`` (.ply).
 
-    Returns a summary: ``output``, ``expert``, ``gaussians``, ``pruned``, ``context_views``, ``seconds`` per stage,
-    and the expert's own stats. The .ply header holds the same facts without the timings and free memory
+    Returns a summary: ``output``, ``expert``, ``gaussians``, ``pruned``, ``context_views``, ``masks`` (the mask
+    folder or None), ``seconds`` per stage, and the expert's own stats. The .ply header holds the same facts without the timings and free memory
     (:data:`RUNTIME_STATS`), so the same inputs and seed give the same bytes. Nothing is written when anything fails.
     """
     config = config or SplatConfig()
@@ -218,6 +221,9 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     context = select_context_views(model.cameras, config.views, poses)
     check_images_match(images, model.cameras, context, poses)
     expert, checkpoint = resolve_expert(config)
+    if config.masks is not None and expert == "mvp":
+        console.warn(f"--masks {config.masks}: not used by the mvp expert (its network sees the whole images); "
+                     "the classical expert honours masks")
     cams = model.cameras.select_names(context)
     entry = base.get("appearance", expert)
     resolution = config.resolution or entry.load().DEFAULT_RESOLUTION
@@ -245,7 +251,8 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
                 f"{config.prune_opacity:g})")
     return {
         "output": str(output), "expert": expert, "gaussians": len(gaussians), "pruned": pruned,
-        "context_views": context, "resolution": stats["resolution"], "seconds": timings, "stats": _jsonable(stats),
+        "context_views": context, "resolution": stats["resolution"], "masks": gaussians.metadata["options"]["masks"],
+        "seconds": timings, "stats": _jsonable(stats),
     }
 
 
@@ -255,6 +262,7 @@ def _options(config: SplatConfig, resolution: int, checkpoint: str | None) -> di
     options.pop("overwrite")
     options["resolution"] = resolution
     options["checkpoint"] = checkpoint
+    options["masks"] = None if config.masks is None else str(config.masks)
     return options
 
 

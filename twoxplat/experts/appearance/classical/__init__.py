@@ -12,6 +12,9 @@
    Gaussians that a context view sees nearer than its MVS near plane: a fixed schedule of
    :data:`twoxplat.experts.refinement.optimize.CLASSICAL_STEPS` steps, optionally capped by a wall-clock budget.
 
+With masks (``splat --masks``), masked pixels place no Gaussian (neither matched nor filled nor on the shell) and
+weigh nothing in the optimisation.
+
 Everything runs in the world frame of the input cameras, so the Gaussians need no transform on export.
 """
 
@@ -28,6 +31,7 @@ from twoxplat.cameras import Cameras, camera_centers, scale_intrinsics
 from twoxplat.experts.appearance.classical.init import gaussians_from_depths
 from twoxplat.experts.appearance.classical.mvs import MVSConfig, fill_depth, plane_sweep_mvs, textured, to_gray
 from twoxplat.gaussians import Gaussians
+from twoxplat.io.masks import kept
 from twoxplat.experts.refinement.optimize import CLASSICAL, OptimizeConfig, optimize_gaussians
 
 
@@ -75,8 +79,11 @@ def classical_gaussians(
     points: Tensor | None = None,
     config: ClassicalConfig | None = None,
     generator: torch.Generator | None = None,
+    masks: Tensor | None = None,
 ) -> tuple[Gaussians, dict]:
-    """Gaussians for the context views ``images`` ``[V, 3, H, W]`` in ``[0, 1]`` seen by ``cameras`` (K at H × W).
+    """Gaussians for the context views ``images`` ``[V, 3, H, W]`` in ``[0, 1]`` seen by ``cameras`` (K at H × W);
+    ``masks`` ``[V, H, W]`` bool (optional, True = kept): no Gaussian starts from a masked pixel, and masked pixels
+    weigh nothing in the optimisation.
 
     ``points`` ``[P, 3]`` (optional sparse world points) bound the MVS depth range. Returns the Gaussians (SH degree
     0, the cameras' world frame) and stats: ``mvs_seconds``, ``init_seconds``, ``optimise`` (see
@@ -93,6 +100,10 @@ def classical_gaussians(
     K_small = scale_intrinsics(cameras.K, w / W, h / H)
     depth_maps = plane_sweep_mvs(small, cameras.w2c, K_small, config.mvs, points)
     mvs_seconds = time.perf_counter() - start
+    # The mask on the MVS grid, pooled as the images were: a masked pixel keeps no depth and gets no guess.
+    keep = (torch.ones_like(depth_maps.mask) if masks is None
+            else kept(F.interpolate(masks[:, None].float(), size=(h, w), mode="area")[:, 0]))
+    depth_maps.mask &= keep
 
     start = time.perf_counter()
     fills = []
@@ -100,7 +111,7 @@ def classical_gaussians(
         # Textureless pixels (sky, backdrop) get no interpolated guess: a wrong finite depth there would occlude
         # other views.
         interpolated = torch.stack([fill_depth(depth_maps.depth[v], depth_maps.mask[v]) for v in range(len(cameras))])
-        fills.append((interpolated, textured(to_gray(small), config.mvs.min_texture), 1.0))
+        fills.append((interpolated, textured(to_gray(small), config.mvs.min_texture) & keep, 1.0))
     if config.far_shell:
         # The background is smooth (or it would have matched): every SHELL_STRIDE-th pixel with a wider footprint
         # covers it, and pixels that already show the render background need nothing (lego's white backdrop).
@@ -108,7 +119,7 @@ def classical_gaussians(
         grid = torch.zeros_like(depth_maps.mask)
         grid[:, ::SHELL_STRIDE, ::SHELL_STRIDE] = True
         background = torch.tensor(config.optimizer.background, dtype=small.dtype)[None, :, None, None]
-        visible = (small - background).abs().amax(1) > BACKGROUND_TOLERANCE
+        visible = ((small - background).abs().amax(1) > BACKGROUND_TOLERANCE) & keep
         fills.append((shell[:, None, None].expand_as(depth_maps.depth), grid & visible, float(SHELL_STRIDE)))
     gaussians = gaussians_from_depths(
         small, cameras.w2c.float(), K_small.float(), depth_maps.depth, depth_maps.mask,
@@ -121,7 +132,8 @@ def classical_gaussians(
         "initial_gaussians": len(gaussians),
     }
     if config.optimise:
-        gaussians, _, stats["optimise"] = optimize_gaussians(gaussians, list(images), cameras, config.optimizer,
-                                                             generator, near=depth_maps.depth_range[:, 0])
+        gaussians, _, stats["optimise"] = optimize_gaussians(
+            gaussians, list(images), cameras, config.optimizer, generator, near=depth_maps.depth_range[:, 0],
+            masks=None if masks is None else list(masks))
         del stats["optimise"]["loss_curve"]
     return gaussians, stats

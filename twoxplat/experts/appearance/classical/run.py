@@ -16,6 +16,7 @@ from twoxplat.errors import UsageError
 from twoxplat.experts.appearance import classical
 from twoxplat.experts.base import AppearanceResult, check_gaussian_count
 from twoxplat.experts.refinement.optimize import CLASSICAL
+from twoxplat.io.masks import load_view_masks
 from twoxplat.io.preprocess import load_views, working_size
 from twoxplat.runtime import resolve_device
 
@@ -49,6 +50,7 @@ class ClassicalOptions:
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
     rasterize_mode: str = "antialiased"
     max_gaussians: int = 5_000_000
+    masks: str | None = None  #: folder of keep masks (:mod:`twoxplat.io.masks`), resized with the working images
     seed: int = 0
     device: str = "auto"
 
@@ -56,11 +58,13 @@ class ClassicalOptions:
 def run(images: Path, cams: Cameras, points, config: ClassicalOptions, checkpoint: str | None, resolution: int
         ) -> AppearanceResult:
     """Classical Gaussians of the context views ``cams`` (world frame) from images whose long side is
-    ``resolution`` (never upsampled); ``points`` ``[P, 3]`` bound the MVS depth range (``checkpoint``: unused)."""
+    ``resolution`` (never upsampled), the pixels outside ``config.masks`` ignored; ``points`` ``[P, 3]`` bound the MVS
+    depth range (``checkpoint``: unused)."""
     start = time.perf_counter()
     h, w = working_size(int(cams.height.max()), int(cams.width.max()), resolution)
     check_mvs_grid(h, w, config.mvs_scale)
     views = load_views(images, cams, (h, w), square_crop=False)
+    masks = None if config.masks is None else load_view_masks(config.masks, views)
     h, w = views.images.shape[-2:]
     work = Cameras(cams.names, cams.w2c, views.K, torch.full((len(cams),), w), torch.full((len(cams),), h))
     timings = {"load": time.perf_counter() - start}
@@ -76,7 +80,7 @@ def run(images: Path, cams: Cameras, points, config: ClassicalOptions, checkpoin
     )
     pts = torch.from_numpy(points) if points is not None and len(points) else None
     generator = torch.Generator().manual_seed(config.seed)
-    gaussians, stats = classical.classical_gaussians(views.images, work, pts, expert_config, generator)
+    gaussians, stats = classical.classical_gaussians(views.images, work, pts, expert_config, generator, masks)
     timings.update({"mvs": stats["mvs_seconds"], "init": stats["init_seconds"]})
     if "optimise" in stats:
         timings["optimise"] = stats["optimise"]["seconds"]
