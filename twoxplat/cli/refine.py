@@ -9,7 +9,7 @@ import typer
 
 from twoxplat.cli.common import (
     MAX_RESOLUTION, Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Vgg16Weights, background_option,
-    check_range, execute, precision_option, print_json, zero_or_at_least,
+    check_range, execute, masks_option, precision_option, print_json, zero_or_at_least,
 )
 
 _EPILOG = (
@@ -68,6 +68,8 @@ def register(app: typer.Typer) -> None:
             help="gaussians --with-poses: Adam lr of the per-step camera twists (rad; camera-extent units; > 0).",
             callback=check_range(0, lo_open=True))] = 1e-3,
         background: Annotated[str, typer.Option(help="Background RGB, each channel in [0, 1].")] = "1,1,1",
+        masks: masks_option("Masked pixels count in no loss (EPA or the Gaussian optimisation), nor in the "
+                            "reported PSNR.") = None,
         lpips_weights: LpipsWeights = None,
         vgg_weights: Vgg16Weights = None,
         renders: Annotated[bool, typer.Option("--renders/--no-renders", help="Write OUT/renders/*.png.")] = True,
@@ -86,7 +88,8 @@ def register(app: typer.Typer) -> None:
                 mode=mode, targets=[n for n in targets.split(",") if n] if targets else None, epa=epa,
                 iterations=iters, lr=lr, loss=loss, lpips_weight=lpips_weight, size=size or None, frame=frame,
                 budget_s=budget_s, with_poses=with_poses, pose_lr=pose_lr, background=background_option(background),
-                lpips_weights=lpips_weights, vgg_weights=vgg_weights, write_renders=renders, backend=backend,
+                masks=None if masks is None else str(masks), lpips_weights=lpips_weights, vgg_weights=vgg_weights,
+                write_renders=renders, backend=backend,
                 precision=precision, device=device, overwrite=overwrite, seed=seed,
             )
             return stage.main(ply, poses, images, output, config)

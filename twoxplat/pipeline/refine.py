@@ -34,6 +34,7 @@ from twoxplat.gaussians import Gaussians
 from twoxplat.io.atomic import MANIFEST, Owned, atomic_path, check_writable
 from twoxplat.io.colmap import find_model_dir, read_model, write_model
 from twoxplat.io.images import load_image, size_mismatch, write_image
+from twoxplat.io.masks import check_folder, load_mask, load_view_masks
 from twoxplat.io.preprocess import load_views
 from twoxplat.io.layout import REFINED, model_file
 from twoxplat.io.ply import read_ply, write_ply
@@ -92,6 +93,8 @@ class RefineConfig:
     with_poses: bool = False  #: gaussians: optimise every camera jointly with the Gaussians
     pose_lr: float = 1e-3  #: gaussians + poses: Adam lr of the per-step camera twists (rad; extent units)
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    #: folder of keep masks, DIR/<image name>.png (:mod:`twoxplat.io.masks`): masked pixels count in no loss
+    masks: str | None = None
     lpips_weights: Path | None = None
     vgg_weights: Path | None = None
     write_renders: bool = True
@@ -127,13 +130,15 @@ def choose_targets(gaussians: Gaussians, cameras: Cameras, config: RefineConfig,
     return targets
 
 
-def load_working_views(images: Path, cameras: Cameras, size: int | None) -> tuple[list[Tensor], Cameras]:
-    """Images ``[3, H, W]`` in [0, 1] and the cameras at the working resolution (``size²`` crop or stored)."""
+def load_working_views(images: Path, cameras: Cameras, size: int | None, masks: str | Path | None = None
+                       ) -> tuple[list[Tensor], Cameras, list[Tensor] | None]:
+    """Images ``[3, H, W]`` in [0, 1] and the cameras at the working resolution (``size²`` crop or stored), and the
+    keep masks ``[H, W]`` bool of ``masks`` on the same grids (None without a mask folder)."""
     if size:
         views = load_views(images, cameras, size)
         working = replace(cameras, K=views.K, width=torch.full((len(cameras),), size, dtype=torch.int64),
                           height=torch.full((len(cameras),), size, dtype=torch.int64))
-        return list(views.images), working
+        return list(views.images), working, None if masks is None else list(load_view_masks(masks, views))
     out = []
     for i, name in enumerate(cameras.names):
         pixels = load_image(images / name)
@@ -141,7 +146,10 @@ def load_working_views(images: Path, cameras: Cameras, size: int | None) -> tupl
         if pixels.shape[:2] != expected:
             raise size_mismatch(images / name, (pixels.shape[1], pixels.shape[0]), (expected[1], expected[0]))
         out.append(torch.from_numpy(pixels).permute(2, 0, 1).contiguous())
-    return out, cameras
+    if masks is None:
+        return out, cameras, None
+    folder = check_folder(masks)
+    return out, cameras, [torch.from_numpy(load_mask(folder, n, img.shape[1:])) for n, img in zip(cameras.names, out)]
 
 
 def load_perceptual(loss: str, config: RefineConfig, device: torch.device):
@@ -196,7 +204,7 @@ def run_epa(gaussians: Gaussians, cameras: Cameras, targets: list[str], images: 
             device: torch.device) -> tuple[Cameras, list[Tensor], dict]:
     """Align ``targets``; returns all cameras (targets replaced), the final renders and the record."""
     target_cams = cameras.select_names(targets)
-    gt, working = load_working_views(images, target_cams, config.size)
+    gt, working, masks = load_working_views(images, target_cams, config.size, config.masks)
     epa = EPAConfig(variant=config.epa, iterations=100 if config.iterations is None else config.iterations,
                     lr=config.lr, loss=config.loss, lpips_weight=config.lpips_weight)
     requested = epa.resolved().loss
@@ -210,7 +218,7 @@ def run_epa(gaussians: Gaussians, cameras: Cameras, targets: list[str], images: 
             console.warn("fewer than 2 context cameras: the EPA frame is normalised by every camera of the model")
         norm = parameter_frame(config.epa, cameras.select_names(frame_views).c2w)
     g = gaussians.to(device, torch.float32)
-    aligned, result = align_cameras(g, working, gt, epa, norm, perceptual, config.background, config.backend)
+    aligned, result = align_cameras(g, working, gt, epa, norm, perceptual, config.background, config.backend, masks)
     w2c = cameras.w2c.clone()
     for i, name in enumerate(targets):
         w2c[cameras.index(name)] = aligned.w2c[i]
@@ -219,7 +227,8 @@ def run_epa(gaussians: Gaussians, cameras: Cameras, targets: list[str], images: 
     with torch.no_grad():  # the losses before any step, per target
         before = render_gaussians(g, working, background=config.background, render_mode="RGB",
                                   backend=config.backend, device=device)["rgb"]
-        mse0 = [float((b.permute(2, 0, 1) - t.to(b)).square().mean()) for b, t in zip(before, gt)]
+        _, mse0 = image_loss([b.permute(2, 0, 1) for b in before], [t.to(before) for t in gt], masks=masks)
+        mse0 = mse0.tolist()
     rot, dist = pose_change(target_cams.w2c, aligned.w2c)
     extent = _extent(cameras)
     per_view = [
@@ -259,7 +268,7 @@ def run_gaussians(gaussians: Gaussians, cameras: Cameras, views: list[str], imag
                   device: torch.device) -> tuple[Gaussians, Cameras, list[Tensor], dict]:
     """Post-optimise on ``views``; returns the Gaussians, all cameras, final renders and the record."""
     cams = cameras.select_names(views)
-    gt, working = load_working_views(images, cams, config.size)
+    gt, working, masks = load_working_views(images, cams, config.size, config.masks)
     post = replace(
         POST_OPTIMIZATION, iterations=POST_OPTIMIZATION.iterations if config.iterations is None else config.iterations,
         budget_s=config.budget_s, loss=config.loss or POST_OPTIMIZATION.loss,
@@ -271,7 +280,7 @@ def run_gaussians(gaussians: Gaussians, cameras: Cameras, views: list[str], imag
     requested = post.loss
     post = replace(post, loss=used_loss)
     generator = torch.Generator().manual_seed(config.seed)
-    refined, new_working, stats = optimize_gaussians(gaussians, gt, working, post, generator, perceptual)
+    refined, new_working, stats = optimize_gaussians(gaussians, gt, working, post, generator, perceptual, masks=masks)
     refined = refined.to(device, torch.float32)
     w2c = cameras.w2c.clone()
     for i, name in enumerate(views):
@@ -281,7 +290,7 @@ def run_gaussians(gaussians: Gaussians, cameras: Cameras, views: list[str], imag
         renders = render_gaussians(refined, new_working, background=config.background, render_mode="RGB",
                                    backend=config.backend, device=device)["rgb"]
         renders = [r.permute(2, 0, 1) for r in renders]
-        _, mse = image_loss(renders, [t.to(r) for t, r in zip(gt, renders)])
+        _, mse = image_loss(renders, [t.to(r) for t, r in zip(gt, renders)], masks=masks)
     rot, dist = pose_change(cams.w2c, new_working.w2c.double())
     record = {
         "post_optimisation": {
@@ -332,6 +341,7 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
     summary = {
         "mode": config.mode, "input": str(ply), "poses": str(poses), "images": str(images), "output": str(output),
         "targets": targets, "size": config.size or "stored", "seed": config.seed,
+        "masks": None if config.masks is None else str(config.masks),
         "background": list(config.background), "versions": {"twoxplat": __version__, "torch": torch.__version__},
         **record, "total_seconds": timing["seconds"],
     }
@@ -340,7 +350,7 @@ def main(ply: Path, poses: Path, images: Path, output: Path, config: RefineConfi
         if refined is not None:
             refined = replace(refined, metadata={**gaussians.metadata, "refine": {
                 "mode": "gaussians", "iterations": record["iterations"], "with_poses": config.with_poses,
-                "seed": config.seed}})
+                "seed": config.seed, "masks": summary["masks"]}})
             write_ply(tmp / "scene.ply", refined)
         if config.write_renders:
             for name, img in zip(targets, renders):
