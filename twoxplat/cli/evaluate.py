@@ -9,7 +9,8 @@ import typer
 
 from twoxplat.cli import tables
 from twoxplat.cli.common import (
-    MAX_RESOLUTION, Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Vgg16Weights, execute, print_json,
+    MAX_RESOLUTION, Debug, Device, Json, LpipsWeights, Overwrite, Quiet, Seed, Vgg16Weights, execute, masks_option,
+    print_json,
 )
 
 
@@ -24,6 +25,9 @@ def register(app: typer.Typer) -> None:
         reference: Annotated[Optional[Path], typer.Option(
             "--reference", help="Reference COLMAP model, matched to --poses by image name (needed with --poses).")] = None,
         output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Write the metrics JSON here (default: none, only printed).")] = None,
+        masks: masks_option("With --images: masks of the ground-truth images. PSNR over the kept pixels, SSIM "
+                            "averaged over the kept pixels of its map, LPIPS with the masked pixels of the ground truth "
+                            "set to the render's; the JSON records \"masked\": true and the folder.") = None,
         lpips_weights: LpipsWeights = None,
         vgg_weights: Vgg16Weights = None,
         lpips: Annotated[bool, typer.Option("--lpips/--no-lpips", help="Compute LPIPS-VGG when weights exist.")] = True,
@@ -94,7 +98,8 @@ def register(app: typer.Typer) -> None:
 
             config = stage.EvalConfig(
                 lpips_weights=lpips_weights, vgg_weights=vgg_weights, lpips=lpips, resolution=resolution,
-                downscale=downscale, device=device, overwrite=overwrite, seed=seed,
+                downscale=downscale, masks=None if masks is None else str(masks), device=device,
+                overwrite=overwrite, seed=seed,
             )
             result = stage.main(renders, images, poses, reference, output, config)
             if not json_out:

@@ -23,7 +23,8 @@ from twoxplat.cameras import invert_se3, scaled_size
 from twoxplat.errors import MissingWeightsError, UsageError, bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import find_model_dir, read_poses
-from twoxplat.io.images import list_images, load_image
+from twoxplat.io.images import image_size, list_images, load_image
+from twoxplat.io.masks import KEEP_RULE, check_folder, kept, load_mask
 from twoxplat.io.preprocess import RESIZE_FILTER, resize_area
 from twoxplat.metrics import image as image_metrics
 from twoxplat.metrics import pose as pose_metrics
@@ -39,6 +40,9 @@ class EvalConfig:
     lpips: bool = True  #: compute LPIPS when its weights are found
     resolution: int | None = None  #: score at this long side (both images resized, RESIZE_FILTER; never upsampled)
     downscale: float | None = None  #: or with each side of the ground truth divided by this (>= 1)
+    #: folder of keep masks of the ground-truth images, DIR/<image name>.png (:mod:`twoxplat.io.masks`): PSNR and SSIM
+    #: over the kept pixels; LPIPS of the images with the masked pixels of the ground truth set to the render's
+    masks: str | None = None
     device: str = "auto"
     overwrite: bool = False
     seed: int = 0
@@ -88,9 +92,11 @@ def _stats(values: list[float]) -> dict[str, float | None]:
     }
 
 
-def _scored_pair(render: Path, image: Path, config: EvalConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def _scored_pair(render: Path, image: Path, config: EvalConfig, mask: np.ndarray | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """The render and its ground truth as ``[3, H, W]`` float32 at the size they are scored at: the image's own,
-    or :func:`~twoxplat.cameras.scaled_size` of it (both resized with :func:`resize_area`, never upsampled)."""
+    or :func:`~twoxplat.cameras.scaled_size` of it (both resized with :func:`resize_area`, never upsampled), and the
+    image's keep ``mask`` (stored size, ``[h, w]`` bool) at that size (None without one)."""
     pred, gt = load_image(render), load_image(image)
     (h, w), (ph, pw) = gt.shape[:2], pred.shape[:2]
     if config.resolution is None and config.downscale is None:
@@ -108,7 +114,10 @@ def _scored_pair(render: Path, image: Path, config: EvalConfig) -> tuple[torch.T
             raise bad_input(render, f"render is {pw}x{ph}, smaller than the {tw}x{th} it is scored at; render it "
                             "larger or score at a lower --resolution")
         pred, gt = resize_area(pred, tw, th), resize_area(gt, tw, th)
-    return torch.from_numpy(pred).permute(2, 0, 1), torch.from_numpy(gt).permute(2, 0, 1)
+        if mask is not None:
+            mask = kept(resize_area(mask.astype(np.float32)[..., None], tw, th)[..., 0])
+    return (torch.from_numpy(pred).permute(2, 0, 1), torch.from_numpy(gt).permute(2, 0, 1),
+            None if mask is None else torch.from_numpy(mask))
 
 
 def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str, Any]:
@@ -129,16 +138,21 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str
         except MissingWeightsError as exc:
             lpips_reason = str(exc)
             console.warn(f"LPIPS is not computed: {lpips_reason}")
+    masks = None if config.masks is None else check_folder(config.masks)
     per_image, sizes = [], set()
     with torch.no_grad():
         for pred_name, gt_name in console.track(pairs, "image metrics", unit="images"):
-            pred, gt = _scored_pair(renders / pred_name, images / gt_name, config)
+            stored = None if masks is None else load_mask(masks, gt_name, image_size(images / gt_name)[::-1])
+            pred, gt, mask = _scored_pair(renders / pred_name, images / gt_name, config, stored)
             sizes.add((gt.shape[2], gt.shape[1]))
             row = {
                 "name": gt_name, "render": pred_name,
-                "psnr": float(image_metrics.psnr(pred, gt)), "ssim": float(image_metrics.ssim(pred, gt)),
-                "lpips": None,
+                "psnr": float(image_metrics.psnr(pred, gt, mask)),
+                "ssim": float(image_metrics.ssim(pred, gt, mask=mask)), "lpips": None,
             }
+            if mask is not None:
+                row["kept_fraction"] = float(mask.float().mean())
+                gt = image_metrics.fill_masked(pred, gt, mask)  # LPIPS sees no difference where masked
             if lpips_model is not None:
                 row["lpips"] = float(lpips_model(pred[None].to(device), gt[None].to(device))[0])
             per_image.append(row)
@@ -150,6 +164,7 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str
         row["psnr"] = image_metrics.finite_or_none(row["psnr"])
     return {
         "renders": str(renders), "ground_truth": str(images), "count": len(per_image),
+        "masked": masks is not None, "masks": None if masks is None else str(masks),
         "resolution": [list(s) for s in sorted(sizes)],
         "scale": None if config.resolution is None and config.downscale is None else {
             "resolution": config.resolution, "downscale": config.downscale, "filter": RESIZE_FILTER},
@@ -165,6 +180,11 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str
             "std": "population standard deviation over images",
             "resolution": "[width, height] of the evaluated images",
             "scale": "null: the stored size; else the long side or factor both images were resized to first",
+            "masks": None if masks is None else {
+                "files": KEEP_RULE, **image_metrics.MASKED_PROTOCOL,
+                "lpips": "on the images with the masked pixels of the ground truth set to the render's",
+                "kept_fraction": "per image: the fraction of kept pixels at the evaluated size",
+            },
         },
         "summary": summary,
         "per_image": per_image,
@@ -282,7 +302,7 @@ def main(
     if output is not None:
         # Every image of the two folders may be read: -o naming one of them must not replace it.
         files = [Path(folder) / n for folder in (renders, images) if folder is not None for n in list_images(folder)]
-        check_writable(output, config.overwrite, inputs=[renders, images, poses, reference, *files])
+        check_writable(output, config.overwrite, inputs=[renders, images, poses, reference, config.masks, *files])
     metrics: dict[str, Any] = {"seed": config.seed, "versions": _versions(), "timings": {}}
     if renders is not None:
         with console.stage("image metrics") as timing:
