@@ -8,7 +8,8 @@ from typing import Annotated, Optional
 import typer
 
 from twoxplat.cli.common import (
-    MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, execute, parse_floats, precision_option, print_json,
+    MAX_RESOLUTION, Debug, Device, Json, Overwrite, Quiet, Seed, execute, masks_option, parse_floats, precision_option,
+    print_json,
 )
 from twoxplat.experts import base, hub
 
@@ -94,6 +95,8 @@ def register(app: typer.Typer) -> None:
         text: Annotated[bool, typer.Option(
             "--text", help="Write the text format instead of binary (image names must not contain whitespace). "
                            "(default: off)")] = False,
+        masks: masks_option("sfm: no SIFT feature is extracted from masked pixels (pycolmap's mask_path). da3: the "
+                            "network sees whole images (a warning says so); only --triangulate / --ba use them.") = None,
         precision: precision_option("da3", "sfm ignores it.") = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
@@ -110,7 +113,7 @@ def register(app: typer.Typer) -> None:
                 focal_prior=focal_prior, fps=fps, max_frames=max_frames, max_views=max_views, resolution=resolution,
                 ref_view=ref_view,
                 triangulate=triangulate, ba=ba, depth=depth, matcher=matcher, mapper=mapper, vocab_tree=vocab_tree,
-                threads=threads, text=text, overwrite=overwrite, seed=seed, device=device, precision=precision,
+                masks=None if masks is None else str(masks), threads=threads, text=text, overwrite=overwrite, seed=seed, device=device, precision=precision,
                 backend_log="info" if debug else "error" if quiet else "warning",
             )
             return stage.main(images, output, config)

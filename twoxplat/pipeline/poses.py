@@ -37,6 +37,7 @@ from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import check_text_names
 from twoxplat.io.images import image_size, list_images, write_image
 from twoxplat.io.layout import DEPTH, MODEL, model_file, output_name
+from twoxplat.io.masks import check_masks
 from twoxplat.io.video import check_options as check_video_options
 from twoxplat.io.video import extract_frames, is_video
 from twoxplat.runtime import PRECISIONS, check_device_name
@@ -69,6 +70,10 @@ class PosesConfig:
     matcher: str = "auto"  #: sfm: auto | exhaustive | sequential
     mapper: str = "incremental"  #: sfm: incremental | global (global needs a focal prior)
     vocab_tree: Path | None = None  #: sfm: vocabulary tree enabling loop detection in sequential matching
+    #: folder of keep masks, DIR/<image name>.png (:mod:`twoxplat.io.masks`): sfm (and da3's --triangulate / --ba)
+    #: extract no SIFT feature from masked pixels (pycolmap's mask_path); the da3 network sees whole images (a
+    #: warning says so)
+    masks: str | None = None
     text: bool = False  #: write the text format instead of binary
     overwrite: bool = False
     seed: int = 0
@@ -236,7 +241,8 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
 
     Returns a summary dict: ``model`` (folder), ``expert``, ``images`` (used), ``registered``, ``unregistered``
     (names), ``mean_reprojection_error_px``, ``precision`` (da3: ``fp32`` or ``bf16``; sfm: None), ``points3D``,
-    ``reference_view``, ``frame``, ``depth`` (the depth folder or None), ``timings`` (s). Raises BadInputError (unusable image folder or checkpoint), UsageError,
+    ``reference_view``, ``frame``, ``depth`` (the depth folder or None), ``masks`` (the mask folder or None),
+    ``timings`` (s). Raises BadInputError (unusable image folder or checkpoint), UsageError,
     OutputExistsError, MissingWeightsError, NotAvailableError, OutOfMemoryError or ReconstructionError; nothing is
     written then.
     """
@@ -268,6 +274,8 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
     if len(names) < all_names:
         console.log(f"--max-views {config.max_views}: using {len(names)} of {all_names} images, evenly spaced")
     size = _common_size(image_dir, names)
+    if config.masks is not None:
+        check_masks(config.masks, image_dir, names)  # pycolmap would silently use an image whose mask is missing
     if config.intrinsics is not None:
         _check_intrinsics(config.intrinsics, size)
     expert, checkpoint = choose_expert(config)
@@ -307,6 +315,7 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         "reference_view": ref,
         "frame": frame,
         "depth": str(depth_dir) if out.depth is not None else None,
+        "masks": None if config.masks is None else str(config.masks),
         "timings": timings,
         "video": None if video is None else {"file": str(video), "frames": str(image_dir),
                                              **{k: v for k, v in extracted.items() if k != "frames"}},

@@ -54,6 +54,7 @@ class DA3Options:
     precision: str = "auto"
     matcher: str = "auto"  # matcher, vocab_tree, threads, backend_log: the SIFT tracks of triangulate / ba
     vocab_tree: Path | None = None
+    masks: str | None = None  #: not seen by the network; the SIFT features of triangulate / ba avoid masked pixels
     threads: int = 1
     backend_log: str = "warning"
     seed: int = 0
@@ -212,8 +213,8 @@ def _tracks_for(cameras: "Cameras", image_dir: Path, config: DA3Options, timings
     if config.ba and not config.triangulate:
         console.log("da3: --ba needs tracks: triangulating SIFT matches first")
     start = time.perf_counter()
-    options = SfMOptions(matcher=config.matcher, vocab_tree=config.vocab_tree, seed=config.seed,
-                         num_threads=config.threads, log_level=config.backend_log)
+    options = SfMOptions(matcher=config.matcher, vocab_tree=config.vocab_tree, mask_path=config.masks,
+                         seed=config.seed, num_threads=config.threads, log_level=config.backend_log)
     rec = triangulate(cameras, image_dir, options)
     timings["triangulate"] = time.perf_counter() - start
     if rec.num_points3D() == 0:
@@ -298,6 +299,10 @@ def run(
     from twoxplat.runtime import resolve_device, resolve_precision, timed_forward
 
     device = resolve_device(config.device)
+    if config.masks is not None:
+        console.warn(f"--masks {config.masks}: the da3 network predicts the cameras from the whole images (masks "
+                     "only keep the SIFT features of --triangulate / --ba out of masked pixels); use --expert sfm "
+                     "for masked poses")
     timings: dict[str, float] = {}
     start = time.perf_counter()
     geometry, preset, upstream = _load_geometry(checkpoint, config.depth)

@@ -75,6 +75,8 @@ class SfMOptions:
         mapper: ``incremental`` or ``global`` (GLOMAP, only with a focal prior).
         max_image_size: SIFT works at most at this image side (keypoints are mapped back); None: COLMAP default.
         max_num_features: SIFT features per image.
+        mask_path: a folder of keep masks, ``<name>.png`` per image (:mod:`twoxplat.io.masks`, checked by the caller):
+            no feature is extracted where the mask is black (COLMAP's ``ImageReaderOptions.mask_path``).
         seed: seeds every RANSAC and the mapper.
         num_threads: CPU threads (-1: one, which keeps a seed reproducible; more is faster but not bit-stable).
         log_level: pycolmap's own log, ``info``, ``warning`` or ``error``.
@@ -89,6 +91,7 @@ class SfMOptions:
     mapper: str = "incremental"
     max_image_size: int | None = None
     max_num_features: int = 8192
+    mask_path: str | Path | None = None
     seed: int = 0
     num_threads: int = -1
     log_level: str = "warning"
@@ -222,6 +225,8 @@ def extract_features(database: Path, image_dir: Path, names: Sequence[str], opti
     # pycolmap extracts features from a truncated JPEG without complaint; refuse what every other stage refuses.
     verify_images(image_dir, names)
     reader = pycolmap.ImageReaderOptions()
+    if options.mask_path is not None:
+        reader.mask_path = str(options.mask_path)
     if options.intrinsics is not None:
         reader.camera_model = "PINHOLE"
         reader.camera_params = ",".join(repr(float(v)) for v in options.intrinsics)

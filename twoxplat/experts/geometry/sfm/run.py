@@ -23,6 +23,7 @@ class SfMExpertOptions:
     matcher: str = "auto"
     mapper: str = "incremental"
     vocab_tree: Path | None = None
+    masks: str | None = None
     threads: int = 1
     backend_log: str = "warning"
     triangulate: bool = False
@@ -41,7 +42,8 @@ def run(image_dir: Path, names: list[str], size: tuple[int, int], config: SfMExp
     options = SfMOptions(
         camera_mode="single" if config.camera_mode == "auto" else config.camera_mode,
         intrinsics=config.intrinsics, focal_prior=config.focal_prior, matcher=config.matcher,
-        vocab_tree=config.vocab_tree, mapper=config.mapper, max_image_size=config.resolution, seed=config.seed,
+        vocab_tree=config.vocab_tree, mapper=config.mapper, max_image_size=config.resolution,
+        mask_path=config.masks, seed=config.seed,
         num_threads=config.threads, log_level=config.backend_log,
     )
     ignored = [f"--device {config.device}"] if config.device.startswith("cuda") else []
@@ -55,6 +57,7 @@ def run(image_dir: Path, names: list[str], size: tuple[int, int], config: SfMExp
         "matcher": result.matcher, "mapper": result.mapper, "verified_pairs": result.num_pairs,
         "models": result.num_models, "camera_mode": options.camera_mode,
         "intrinsics": "given (fixed)" if config.intrinsics else "estimated (principal point at the centre)",
+        "masks": None if config.masks is None else str(config.masks),
         "mean_reprojection_error_px": result.mean_reprojection_error,
         "mean_track_length": float(result.reconstruction.compute_mean_track_length()),
         "timings": result.timings,
