@@ -10,7 +10,8 @@ import typer
 from twoxplat.cli import tables
 from twoxplat.experts import base, hub
 from twoxplat.cli.common import (
-    Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, precision_option, print_json, zero_or_at_least,
+    Debug, Device, Json, Overwrite, Quiet, Seed, check_range, execute, masks_option, precision_option, print_json,
+    zero_or_at_least,
 )
 
 
@@ -46,6 +47,8 @@ def register(app: typer.Typer) -> None:
         resolution: Annotated[Optional[int], typer.Option(
             min=16, help="Splat working resolution (pixels, as `2xplat splat --resolution`).",
             show_default="the appearance expert's: 224 mvp; classical the images' long side, at most 512")] = None,
+        masks: masks_option("Handed to every stage: poses (sfm features), splat (classical), refine and the "
+                            "held-out scores (masked PSNR/SSIM).") = None,
         precision: precision_option("The learned experts (da3 poses, mvp splat)", "SfM and the classical splat ignore it.") = "auto",
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
@@ -62,7 +65,7 @@ def register(app: typer.Typer) -> None:
             result = stage.main(images, output, stage.RunConfig(
                 geometry=geometry, geometry_checkpoint=geometry_checkpoint, appearance=appearance,
                 appearance_checkpoint=appearance_checkpoint, variant=variant, holdout=holdout, refine=refine, budget_s=budget_s,
-                iterations=iterations, resolution=resolution, precision=precision, seed=seed, device=device,
+                iterations=iterations, resolution=resolution, masks=None if masks is None else str(masks), precision=precision, seed=seed, device=device,
                 overwrite=overwrite))
             tables.print_run(result)  # on stderr, also with --json
             return result

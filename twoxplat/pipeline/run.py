@@ -33,6 +33,7 @@ from twoxplat.io.colmap import has_model, read_cameras
 from twoxplat.io.images import list_images
 from twoxplat.io.video import is_video
 from twoxplat.io.layout import MODEL, REFINED, RENDERS, model_file
+from twoxplat.io.masks import check_masks, mask_path
 from twoxplat.pipeline import evaluate, poses, refine, render, splat
 from twoxplat.runtime import check_device_name, resolve_device
 
@@ -60,6 +61,9 @@ class RunConfig:
     budget_s: float | None = None  #: classical splat: optional wall-clock cap of the optimisation, seconds
     iterations: int | None = None  #: classical splat: optimisation steps (None: the expert's schedule)
     resolution: int | None = None  #: splat working resolution (None: the appearance expert's default)
+    #: folder of keep masks, DIR/<image name>.png (:mod:`twoxplat.io.masks`), handed to poses, splat, refine and eval
+    #: (the held-out scores are masked)
+    masks: str | None = None
     precision: str = "auto"  #: da3 poses and mvp splat: auto | fp32 | bf16 (auto: bf16 on CUDA, fp32 elsewhere)
     seed: int = 0
     device: str = "auto"
@@ -277,7 +281,9 @@ def _check(images: Path, workspace: Path, config: RunConfig) -> tuple[list[str],
     if config.holdout and len(names) - len(held_out(names, config.holdout)) < 2:
         raise UsageError(f"--holdout {config.holdout}: {len(names)} images leave fewer than 2 for the splat")
     _check_outputs(workspace, images, names, config)
-    common = {"seed": config.seed, "device": config.device, "overwrite": True}
+    if config.masks is not None:
+        check_masks(config.masks, images, names)
+    common = {"seed": config.seed, "device": config.device, "overwrite": True, "masks": config.masks}
     poses_config = poses.PosesConfig(expert=config.geometry, checkpoint=config.geometry_checkpoint,
                                      variant=config.variant,
                                      precision=config.precision, **common)
@@ -363,13 +369,17 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
     summary: dict[str, Any] = {"workspace": str(workspace), "images": len(names)}
     stages = _Stages(workspace, config.overwrite, summary)
     model_dir, ply = workspace / "sparse" / "0", workspace / "scene.ply"
-    options = {"seed": config.seed, "device": config.device}
+    options = {"seed": config.seed, "device": config.device, "masks": config.masks}
 
     def own(*paths: Path) -> list[list]:
         return fingerprint(*paths, base=workspace)
 
-    stages("poses", {"images": fingerprint(*(images / n for n in names)), "weights": _weights(poses_config.checkpoint),
-                     "options": _options(poses_config)},
+    def masks_of(views: list[str]) -> list[list]:
+        """The mask files of ``views``, an input of every stage that reads them (none without masks)."""
+        return [] if config.masks is None else fingerprint(*(mask_path(config.masks, n) for n in views))
+
+    stages("poses", {"images": fingerprint(*(images / n for n in names)), "masks": masks_of(names),
+                     "weights": _weights(poses_config.checkpoint), "options": _options(poses_config)},
            lambda: poses.main(images, workspace, poses_config), provided=True)
     registered = read_cameras(model_dir).names
     wanted = held_out(names, config.holdout)
@@ -386,15 +396,17 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
     summary.update(registered=len(registered), context_views=len(context), held_out=test)
     splat_config.views = ",".join(context)
     stages("splat", {"model": own(model_dir), "images": fingerprint(*(images / n for n in context)),
-                     "weights": _weights(splat_config.checkpoint), "options": _options(splat_config)},
+                     "masks": masks_of(context), "weights": _weights(splat_config.checkpoint),
+                     "options": _options(splat_config)},
            lambda: splat.main(images, model_dir, ply, splat_config))
 
     scored_model = model_dir
     if test and config.refine:
         refined = workspace / "refined"
-        stages("refine", {"ply": own(ply), "model": own(model_dir), "targets": test, "options": options},
+        stages("refine", {"ply": own(ply), "model": own(model_dir), "targets": test, "masks": masks_of(test),
+                          "options": options},
                lambda: refine.main(ply, model_dir, images, refined, refine.RefineConfig(
-                   targets=test, seed=config.seed, device=config.device, overwrite=True)))
+                   targets=test, masks=config.masks, seed=config.seed, device=config.device, overwrite=True)))
         scored_model = refined / "sparse" / "0"
     renders = workspace / "renders"
     stages("render", {"ply": own(ply), "model": own(model_dir)},
@@ -403,12 +415,13 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
     if test:
         scored, metrics_path = workspace / "heldout", workspace / "metrics.json"
         stages("eval", {"ply": own(ply), "model": own(scored_model),
-                        "images": fingerprint(*(images / n for n in test)), "options": options},
+                        "images": fingerprint(*(images / n for n in test)), "masks": masks_of(test),
+                        "options": options},
                lambda: (
                    render.main(ply, scored_model, scored, render.RenderConfig(names=test, device=config.device,
                                                                              overwrite=True)),
                    evaluate.main(scored, images, output=metrics_path, config=evaluate.EvalConfig(
-                       device=config.device, overwrite=True, seed=config.seed))))
+                       masks=config.masks, device=config.device, overwrite=True, seed=config.seed))))
         image_metrics = json.loads(metrics_path.read_text())["images"]["summary"]
         summary["metrics"] = {k: v["mean"] for k, v in image_metrics.items()}
     else:  # the earlier scores are of another splat, or of views this run trains on
