@@ -209,9 +209,9 @@ def test_the_default_is_the_fixed_schedule(monkeypatch, synthetic_scene, tmp_pat
     seen = {}
     real = classical.classical_gaussians
 
-    def spy(images, cameras, points, config, generator):
+    def spy(images, cameras, points, config, generator, masks=None):
         seen["optimiser"] = config.optimizer
-        return real(images, cameras, points, replace(config, optimise=False), generator)
+        return real(images, cameras, points, replace(config, optimise=False), generator, masks)
 
     monkeypatch.setattr(classical, "classical_gaussians", spy)
     scene, _ = synthetic_scene

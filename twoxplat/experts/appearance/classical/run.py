@@ -80,7 +80,7 @@ def run(images: Path, cams: Cameras, points, config: ClassicalOptions, checkpoin
     )
     pts = torch.from_numpy(points) if points is not None and len(points) else None
     generator = torch.Generator().manual_seed(config.seed)
-    gaussians, stats = classical.classical_gaussians(views.images, work, pts, expert_config, generator, masks)
+    gaussians, stats = classical.classical_gaussians(views.images, work, pts, expert_config, generator, masks=masks)
     timings.update({"mvs": stats["mvs_seconds"], "init": stats["init_seconds"]})
     if "optimise" in stats:
         timings["optimise"] = stats["optimise"]["seconds"]
