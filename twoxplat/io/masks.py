@@ -72,14 +72,13 @@ def load_mask(folder: str | os.PathLike, name: str, size: tuple[int, int]) -> np
     return keep
 
 
-def check_masks(folder: str | os.PathLike, image_dir: str | os.PathLike, names: Sequence[str]) -> Path:
+def check_masks(folder: str | os.PathLike, image_dir: str | os.PathLike, names: Sequence[str]) -> None:
     """Check the mask of every image ``image_dir/name`` (sizes from the image headers) before a stage that lets
-    another library read them (pycolmap); returns ``folder``. Errors as :func:`load_mask`."""
+    another library read them (pycolmap) or before the first stage of ``run``. Errors as :func:`load_mask`."""
     folder = check_folder(folder)
     for name in track(names, "checking masks", unit="masks"):
         width, height = image_size(Path(image_dir) / name)
         load_mask(folder, name, (height, width))
-    return folder
 
 
 def kept(coverage: np.ndarray | Tensor) -> np.ndarray | Tensor:
