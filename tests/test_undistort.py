@@ -222,3 +222,25 @@ def test_a_pinhole_camera_model_needs_no_undistortion(fox_sfm, tmp_path):
     rec = pycolmap.Reconstruction(str(tmp_path / "ws" / "sparse" / "0"))
     assert {c.model_name for c in rec.cameras.values()} == {"PINHOLE"}
     assert not (tmp_path / "ws" / "undistorted").exists()
+
+
+def test_masks_are_undistorted_with_their_images(distorted_scene, tmp_path):
+    root, camera = distorted_scene
+    masks = tmp_path / "masks"
+    keep = np.ones((H, W), np.float32)
+    keep[:, : W // 3] = 0.0  # the left third ignored
+    for name in ("0000.png", "0001.png", "0002.png"):
+        write_image(masks / f"{name}.png", keep)
+    result = runner.invoke(app, ["splat", str(root / "images"), "--poses", str(root), "-o", str(tmp_path / "s.ply"),
+                                 "--expert", "classical", "--iterations", "2", "--masks", str(masks)])
+    assert result.exit_code == 0, result.output
+    ws = tmp_path / "s_undistorted"
+    pinhole = pycolmap.Reconstruction(str(ws / "sparse" / "0")).cameras[1]
+    undistorted = load_image(ws / "masks" / "0001.png.png")[..., 0] > 0.5
+    assert undistorted.shape == (pinhole.height, pinhole.width)
+    # every kept pixel comes from the kept part of the distorted mask, and nearly all of that part is kept
+    u, v = _grid(pinhole)
+    x, y = _rays(pinhole, u, v)
+    source = camera.img_from_cam(np.stack([x.ravel(), y.ravel(), np.ones(x.size)], -1))[:, 0].reshape(x.shape)
+    assert (source[undistorted] >= W // 3 - 1).all()
+    assert undistorted[source >= W // 3 + 1].mean() > 0.99

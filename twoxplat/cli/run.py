@@ -10,8 +10,8 @@ import typer
 from twoxplat.cli import tables
 from twoxplat.experts import base, hub
 from twoxplat.cli.common import (
-    Debug, Device, Fps, Json, MaxFrames, Overwrite, Quiet, Seed, Undistort, check_range, execute, precision_option,
-    print_json, zero_or_at_least,
+    Debug, Device, Fps, Json, MaxFrames, Overwrite, Quiet, Seed, Undistort, check_range, execute, masks_option,
+    precision_option, print_json, zero_or_at_least,
 )
 
 
@@ -48,6 +48,8 @@ def register(app: typer.Typer) -> None:
         resolution: Annotated[Optional[int], typer.Option(
             min=16, help="Splat working resolution (pixels, as `2xplat splat --resolution`).",
             show_default="the appearance expert's: 224 mvp; classical the images' long side, at most 512")] = None,
+        masks: masks_option("Handed to every stage: poses (sfm features), splat (classical), refine and the "
+                            "held-out scores (masked PSNR/SSIM).") = None,
         precision: precision_option("The learned experts (da3 poses, mvp splat)", "SfM and the classical splat ignore it.") = "auto",
         fps: Fps = None,
         max_frames: MaxFrames = 300,
@@ -67,8 +69,9 @@ def register(app: typer.Typer) -> None:
             result = stage.main(images, output, stage.RunConfig(
                 geometry=geometry, geometry_checkpoint=geometry_checkpoint, appearance=appearance,
                 appearance_checkpoint=appearance_checkpoint, variant=variant, holdout=holdout, refine=refine, budget_s=budget_s,
-                iterations=iterations, resolution=resolution, precision=precision, fps=fps, max_frames=max_frames,
-                undistort=undistort, seed=seed, device=device, overwrite=overwrite))
+                iterations=iterations, resolution=resolution, masks=None if masks is None else str(masks),
+                precision=precision, fps=fps, max_frames=max_frames, undistort=undistort, seed=seed, device=device,
+                overwrite=overwrite))
             tables.print_run(result)  # on stderr, also with --json
             return result
 

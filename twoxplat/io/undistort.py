@@ -5,7 +5,8 @@ The renderer and both experts assume pinhole cameras. A model whose cameras have
 RADIAL, OPENCV, FULL_OPENCV, OPENCV_FISHEYE, ...) is turned into an *undistorted workspace*: ``images/`` (the
 images resampled by pycolmap as if taken by the pinhole camera) and ``sparse/0`` (PINHOLE cameras, the same poses
 and 3D points, undistorted 2D observations) — COLMAP's ``image_undistorter`` output with the model in ``sparse/0``,
-the layout 3D Gaussian splatting trainers read. The world frame is unchanged: Gaussians made from the undistorted
+the layout 3D Gaussian splatting trainers read. Masks (``--masks``, :mod:`twoxplat.io.masks`) are undistorted with
+their images into ``masks/``: a pixel stays kept only where every distorted pixel it is interpolated from is. The world frame is unchanged: Gaussians made from the undistorted
 workspace belong to the original model's world too, but their renders are the undistorted images.
 
 A workspace records what it was made from (``source.json``: the model files and images, by size and modification
@@ -26,7 +27,9 @@ from twoxplat import console
 from twoxplat.errors import bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import distortion_models, find_model_dir
+from twoxplat.io.images import write_image
 from twoxplat.io.layout import UNDISTORTED
+from twoxplat.io.masks import check_folder, load_mask, mask_path
 
 SOURCE = "source.json"
 #: The undistorted workspace of ``2xplat poses`` and ``2xplat run``, inside their workspace.
@@ -42,7 +45,7 @@ def beside(output: str | Path) -> Path:
 
 def _owned(relative: str) -> bool:
     parts = Path(relative).parts
-    return relative == SOURCE or (len(parts) > 0 and parts[0] in ("images", "sparse"))
+    return relative == SOURCE or (len(parts) > 0 and parts[0] in ("images", "masks", "sparse"))
 
 
 def check_output(workspace: str | Path, overwrite: bool, may_reuse: bool = True) -> Path:
@@ -57,24 +60,27 @@ def _up_to_date_possible(workspace: Path) -> bool:
     return (workspace / SOURCE).is_file()
 
 
-def _source(model_dir: Path, images: Path | None, names: list[str]) -> dict:
+def _source(model_dir: Path, images: Path | None, names: list[str], masks: Path | None) -> dict:
     def stamp(path: Path) -> list:
         st = path.stat()
         return [os.path.realpath(path), st.st_size, st.st_mtime_ns]
 
     files = sorted(p for p in model_dir.iterdir() if p.is_file())
     return {"model": [stamp(p) for p in files],
-            "images": None if images is None else [stamp(images / n) for n in names]}
+            "images": None if images is None else [stamp(images / n) for n in names],
+            "masks": None if masks is None else [stamp(mask_path(masks, n)) for n in names]}
 
 
-def undistort(model: str | Path, images: str | Path | None, workspace: str | Path, overwrite: bool = False) -> Path:
+def undistort(model: str | Path, images: str | Path | None, workspace: str | Path, overwrite: bool = False,
+              masks: str | Path | None = None) -> Path:
     """Write the undistorted workspace of ``model`` into ``workspace`` (atomically); returns it.
 
     With ``images`` (the folder the model's image names are relative to) every registered image is resampled
     (``pycolmap.undistort_images``, COLMAP's default options: the largest pinhole image without blank borders);
     without, only the model is written (the cameras ``pycolmap.undistort_camera`` gives, the same ones), enough for
-    rendering. An up-to-date workspace made from the same files is reused; another existing one is replaced only
-    with ``overwrite``. Raises :class:`BadInputError` naming a missing image.
+    rendering. ``masks`` (with ``images``): the mask folder, undistorted into ``workspace/masks``. An up-to-date
+    workspace made from the same files is reused; another existing one is replaced only with ``overwrite``. Raises
+    :class:`BadInputError` naming a missing image or a bad mask.
     """
     model_dir, workspace = find_model_dir(model), Path(workspace)
     images = None if images is None else Path(images)
@@ -84,7 +90,8 @@ def undistort(model: str | Path, images: str | Path | None, workspace: str | Pat
         for name in names:
             if not (images / name).is_file():
                 raise bad_input(images / name, f"image of the model {model_dir} not found (needed to undistort it)")
-    source = _source(model_dir, images, names)
+    masks = None if masks is None or images is None else check_folder(masks)
+    source = _source(model_dir, images, names, masks)
     try:
         if json.loads((workspace / SOURCE).read_text()) == json.loads(json.dumps(source)):
             console.log(f"undistortion: {workspace} is up to date, reused")
@@ -101,10 +108,25 @@ def undistort(model: str | Path, images: str | Path | None, workspace: str | Pat
             shutil.move(tmp / "colmap" / "images", tmp / "images")
             shutil.move(tmp / "colmap" / "sparse", sparse)
             shutil.rmtree(tmp / "colmap")  # stereo/ and scripts for COLMAP's patch-match: not ours to keep
+            if masks is not None:
+                _undistort_masks(rec, masks, tmp / "masks")
         (tmp / SOURCE).write_text(json.dumps(source, indent=1) + "\n")
-    what = f"{len(names)} images and their model" if images is not None else "the cameras"
+    what = f"{len(names)} images{' and masks' if masks else ''} and their model" if images else "the cameras"
     console.log(f"undistorted {what} ({models} -> PINHOLE, pycolmap) into {workspace}")
     return workspace
+
+
+def _undistort_masks(rec: pycolmap.Reconstruction, masks: Path, output: Path) -> None:
+    """``output/<name>.png`` (0 / 255) for every registered image of ``rec``: its mask resampled as
+    ``pycolmap.undistort_images`` resamples the image (bilinear), kept only where fully kept (255)."""
+    options = pycolmap.UndistortCameraOptions()
+    for im in rec.images.values():
+        if not im.has_pose:
+            continue
+        cam = rec.cameras[im.camera_id]
+        keep = load_mask(masks, im.name, (cam.height, cam.width))
+        bitmap, _ = pycolmap.undistort_image(options, pycolmap.Bitmap.from_array(keep.astype(np.uint8) * 255), cam)
+        write_image(mask_path(output, im.name), (bitmap.to_array() == 255).astype(np.float32))
 
 
 def _mkdir(path: Path) -> Path:
@@ -129,16 +151,21 @@ def _undistort_cameras(rec: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
 
 
 def pinhole_inputs(model: str | Path, images: str | Path | None, output: str | Path, enabled: bool,
-                   overwrite: bool) -> tuple[Path, Path | None, Path | None]:
-    """What a stage writing ``output`` reads: ``(model, images, undistorted workspace or None)``.
+                   overwrite: bool, masks: str | Path | None = None
+                   ) -> tuple[Path, Path | None, Path | None, Path | None]:
+    """What a stage writing ``output`` reads: ``(model, images, masks, undistorted workspace or None)``.
 
     A model with lens distortion is undistorted (``enabled``) into :func:`beside` ``(output)`` and its workspace's
-    ``sparse/0`` and ``images`` are returned instead (``images`` None: cameras only); a pinhole model, or any with
+    ``sparse/0``, ``images`` and ``masks`` are returned instead (``images`` None: cameras only); a pinhole model, or
+    any with
     ``enabled`` off (which :func:`twoxplat.io.colmap.read_model` then refuses, naming the camera), is returned as
     given.
     """
     model, images = Path(model), None if images is None else Path(images)
+    masks = None if masks is None else Path(masks)
     if not enabled or not distortion_models(model):
-        return model, images, None
-    workspace = undistort(model, images, check_output(beside(output), overwrite), overwrite)
-    return workspace / "sparse" / "0", None if images is None else workspace / "images", workspace
+        return model, images, masks, None
+    workspace = undistort(model, images, check_output(beside(output), overwrite), overwrite, masks)
+    if images is None:
+        return workspace / "sparse" / "0", None, masks, workspace
+    return workspace / "sparse" / "0", workspace / "images", None if masks is None else workspace / "masks", workspace

@@ -44,6 +44,7 @@ from twoxplat.io.layout import DEPTH, MODEL, model_file, output_name
 from twoxplat.io.undistort import WORKSPACE_DIR as UNDISTORTED_DIR
 from twoxplat.io.undistort import check_output as check_undistorted
 from twoxplat.io.undistort import undistort
+from twoxplat.io.masks import check_masks
 from twoxplat.io.video import check_options as check_video_options
 from twoxplat.io.video import extract_frames, is_video
 from twoxplat.runtime import PRECISIONS, check_device_name
@@ -79,6 +80,10 @@ class PosesConfig:
     matcher: str = "auto"  #: sfm: auto | exhaustive | sequential
     mapper: str = "incremental"  #: sfm: incremental | global (global needs a focal prior)
     vocab_tree: Path | None = None  #: sfm: vocabulary tree enabling loop detection in sequential matching
+    #: folder of keep masks, DIR/<image name>.png (:mod:`twoxplat.io.masks`): sfm (and da3's --triangulate / --ba)
+    #: extract no SIFT feature from masked pixels (pycolmap's mask_path); the da3 network sees whole images (a
+    #: warning says so)
+    masks: str | None = None
     text: bool = False  #: write the text format instead of binary
     overwrite: bool = False
     seed: int = 0
@@ -252,8 +257,9 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
 
     Returns a summary dict: ``model`` (folder), ``expert``, ``images`` (used), ``registered``, ``unregistered``
     (names), ``mean_reprojection_error_px``, ``precision`` (da3: ``fp32`` or ``bf16``; sfm: None), ``points3D``,
-    ``reference_view``, ``frame``, ``depth`` (the depth folder or None), ``camera_models`` (COLMAP's names),
-    ``undistorted`` (the undistorted workspace of a model with lens distortion, or None), ``timings`` (s).
+    ``reference_view``, ``frame``, ``depth`` (the depth folder or None), ``masks`` (the mask folder or None),
+    ``camera_models`` (COLMAP's names), ``undistorted`` (the undistorted workspace of a model with lens distortion,
+    or None), ``timings`` (s).
     Raises BadInputError (unusable image folder or checkpoint), UsageError,
     OutputExistsError, MissingWeightsError, NotAvailableError, OutOfMemoryError or ReconstructionError; nothing is
     written then.
@@ -289,6 +295,8 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
     if len(names) < all_names:
         console.log(f"--max-views {config.max_views}: using {len(names)} of {all_names} images, evenly spaced")
     size = _common_size(image_dir, names)
+    if config.masks is not None:
+        check_masks(config.masks, image_dir, names)  # pycolmap would silently use an image whose mask is missing
     if config.intrinsics is not None:
         _check_intrinsics(config.intrinsics, size)
     expert, checkpoint = choose_expert(config)
@@ -336,6 +344,7 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         "depth": str(depth_dir) if out.depth is not None else None,
         "camera_models": sorted({rec.cameras[rec.find_image_with_name(n).camera_id].model.name for n in registered}),
         "undistorted": None if undistorted is None else str(undistorted),
+        "masks": None if config.masks is None else str(config.masks),
         "timings": timings,
         "video": None if video is None else {"file": str(video), "frames": str(image_dir),
                                              **{k: v for k, v in extracted.items() if k != "frames"}},

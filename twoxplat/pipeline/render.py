@@ -68,7 +68,7 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
     # of PNG photos would otherwise look like old renders.
     # the model folder itself, not the workspace it may be given as (WS/renders beside WS/sparse/0 is fine)
     output = check_writable(output, config.overwrite, is_dir=True, inputs=[ply, find_model_dir(poses)], by=RENDERS)
-    poses, _, undistorted = pinhole_inputs(poses, None, output, config.undistort, config.overwrite)
+    poses, _, _, undistorted = pinhole_inputs(poses, None, output, config.undistort, config.overwrite)
     cameras = read_cameras(poses)
     if config.names:
         missing = [n for n in config.names if n not in cameras.names]

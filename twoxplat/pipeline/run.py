@@ -40,6 +40,7 @@ from twoxplat.io.undistort import undistort
 from twoxplat.io.video import check_options as check_video_options
 from twoxplat.io.video import extract_frames, is_video
 from twoxplat.io.layout import MODEL, REFINED, RENDERS, model_file
+from twoxplat.io.masks import check_masks, mask_path
 from twoxplat.pipeline import evaluate, poses, refine, render, splat
 from twoxplat.runtime import check_device_name, resolve_device
 
@@ -68,6 +69,9 @@ class RunConfig:
     budget_s: float | None = None  #: classical splat: optional wall-clock cap of the optimisation, seconds
     iterations: int | None = None  #: classical splat: optimisation steps (None: the expert's schedule)
     resolution: int | None = None  #: splat working resolution (None: the appearance expert's default)
+    #: folder of keep masks, DIR/<image name>.png (:mod:`twoxplat.io.masks`), handed to poses, splat, refine and eval
+    #: (the held-out scores are masked)
+    masks: str | None = None
     precision: str = "auto"  #: da3 poses and mvp splat: auto | fp32 | bf16 (auto: bf16 on CUDA, fp32 elsewhere)
     fps: float | None = None  #: video input: frames kept per second (None: twoxplat.io.video.DEFAULT_FPS)
     max_frames: int = 300  #: video input: at most this many frames
@@ -290,7 +294,9 @@ def _check(images: Path, workspace: Path, config: RunConfig) -> tuple[list[str],
     if config.holdout and len(names) - len(held_out(names, config.holdout)) < 2:
         raise UsageError(f"--holdout {config.holdout}: {len(names)} images leave fewer than 2 for the splat")
     _check_outputs(workspace, images, names, config)
-    common = {"seed": config.seed, "device": config.device, "overwrite": True}
+    if config.masks is not None:
+        check_masks(config.masks, images, names)
+    common = {"seed": config.seed, "device": config.device, "overwrite": True, "masks": config.masks}
     poses_config = poses.PosesConfig(expert=config.geometry, checkpoint=config.geometry_checkpoint,
                                      variant=config.variant, precision=config.precision,
                                      undistort=False, **common)  # run undistorts as a stage of its own
@@ -388,29 +394,36 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
         poses_config.matcher = "sequential"  # frames in capture order, as poses does for a video
     summary["images"] = len(names)
     model_dir, ply = workspace / "sparse" / "0", workspace / "scene.ply"
-    options = {"seed": config.seed, "device": config.device}
+    options = {"seed": config.seed, "device": config.device, "masks": config.masks}
 
     def own(*paths: Path) -> list[list]:
         return fingerprint(*paths, base=workspace)
 
-    stages("poses", {"images": fingerprint(*(images / n for n in names)), "weights": _weights(poses_config.checkpoint),
-                     "options": _options(poses_config)},
+    masks = None if config.masks is None else Path(config.masks)
+    derived = False  # whether images and masks are the workspace's own (undistorted) files
+
+    def files(views: list[str], folder: Path | None, of_masks: bool = False) -> list[list]:
+        """The image (or mask) files of ``views`` in ``folder``, an input of every stage that reads them (none
+        without a folder): the workspace's own by their content, as every output of run."""
+        paths = [] if folder is None else [mask_path(folder, n) if of_masks else folder / n for n in views]
+        return own(*paths) if derived else fingerprint(*paths)
+
+    stages("poses", {"images": files(names, images), "masks": files(names, masks, True),
+                     "weights": _weights(poses_config.checkpoint), "options": _options(poses_config)},
            lambda: poses.main(images, workspace, poses_config), provided=True)
     registered = list(read_poses(model_dir))  # any camera model; sorted by name
     if config.undistort and distortion_models(model_dir):  # every later stage reads the undistorted workspace
         undistorted = workspace / UNDISTORTED_DIR
-        stages("undistort", {"model": own(model_dir), "images": fingerprint(*(images / n for n in registered))},
-               lambda: undistort(model_dir, images, undistorted, overwrite=True))
+        stages("undistort", {"model": own(model_dir), "images": files(registered, images),
+                             "masks": files(registered, masks, True)},
+               lambda: undistort(model_dir, images, undistorted, overwrite=True, masks=masks))
         model_dir, images = undistorted / "sparse" / "0", undistorted / "images"
+        masks = None if masks is None else undistorted / "masks"
+        derived = True
         summary["undistorted"] = str(undistorted)
-
-        def image_files(subset: list[str]) -> list[list]:
-            return own(*(images / n for n in subset))
+        splat_config.masks = None if masks is None else str(masks)
     else:
         stages.remove_earlier("undistort")
-
-        def image_files(subset: list[str]) -> list[list]:
-            return fingerprint(*(images / n for n in subset))
     wanted = held_out(names, config.holdout)
     test = [n for n in wanted if n in registered]
     if len(test) < len(wanted):  # an unregistered view has no camera to render it from: it cannot be scored
@@ -424,16 +437,19 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
                         f"{len(test)}")
     summary.update(registered=len(registered), context_views=len(context), held_out=test)
     splat_config.views = ",".join(context)
-    stages("splat", {"model": own(model_dir), "images": image_files(context),
-                     "weights": _weights(splat_config.checkpoint), "options": _options(splat_config)},
+    stages("splat", {"model": own(model_dir), "images": files(context, images),
+                     "masks": files(context, masks, True), "weights": _weights(splat_config.checkpoint),
+                     "options": _options(splat_config)},
            lambda: splat.main(images, model_dir, ply, splat_config))
 
     scored_model = model_dir
     if test and config.refine:
         refined = workspace / "refined"
-        stages("refine", {"ply": own(ply), "model": own(model_dir), "targets": test, "options": options},
+        stages("refine", {"ply": own(ply), "model": own(model_dir), "targets": test, "masks": files(test, masks, True),
+                          "options": options},
                lambda: refine.main(ply, model_dir, images, refined, refine.RefineConfig(
-                   targets=test, undistort=config.undistort, seed=config.seed, device=config.device, overwrite=True)))
+                   targets=test, masks=masks, undistort=config.undistort, seed=config.seed,
+                   device=config.device, overwrite=True)))
         scored_model = refined / "sparse" / "0"
     renders = workspace / "renders"
     stages("render", {"ply": own(ply), "model": own(model_dir)},
@@ -442,12 +458,13 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
 
     if test:
         scored, metrics_path = workspace / "heldout", workspace / "metrics.json"
-        stages("eval", {"ply": own(ply), "model": own(scored_model), "images": image_files(test), "options": options},
+        stages("eval", {"ply": own(ply), "model": own(scored_model), "images": files(test, images),
+                        "masks": files(test, masks, True), "options": options},
                lambda: (
                    render.main(ply, scored_model, scored, render.RenderConfig(
                        names=test, undistort=config.undistort, device=config.device, overwrite=True)),
                    evaluate.main(scored, images, output=metrics_path, config=evaluate.EvalConfig(
-                       device=config.device, overwrite=True, seed=config.seed))))
+                       masks=masks, device=config.device, overwrite=True, seed=config.seed))))
         image_metrics = json.loads(metrics_path.read_text())["images"]["summary"]
         summary["metrics"] = {k: v["mean"] for k, v in image_metrics.items()}
     else:  # the earlier scores are of another splat, or of views this run trains on

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import re
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -63,6 +63,9 @@ class SplatConfig:
     precision: str = "auto"  #: mvp: auto | fp32 | bf16 (:func:`twoxplat.runtime.resolve_precision`); classical: unused
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  #: classical: colour behind the Gaussians when fitting
     rasterize_mode: str = "antialiased"  #: classical: fit in gsplat's classic or antialiased mode (in the .ply)
+    #: classical: folder of keep masks, DIR/<image name>.png (:mod:`twoxplat.io.masks`): masked pixels place no
+    #: Gaussian and weigh nothing in the fit. mvp: not used (the network sees whole images; a warning says so).
+    masks: str | None = None
     #: a model with lens distortion is undistorted (pycolmap) into OUTPUT_undistorted/ and used from there
     undistort: bool = True
     seed: int = 0
@@ -205,10 +208,11 @@ def heldout_psnr(gaussians: Gaussians, images: Path, cameras: Cameras, resolutio
 def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = None) -> dict:
     """Predict Gaussians for the context views of ``poses`` from ``images`` and write them to ``output`` (.ply).
 
-    Returns a summary: ``output``, ``expert``, ``gaussians``, ``pruned``, ``context_views``, ``seconds`` per stage,
-    the expert's own stats and ``undistorted``: the workspace a model with lens distortion was undistorted into
-    (:func:`twoxplat.io.undistort.pinhole_inputs`; the Gaussians are fitted to its images, in the same world frame),
-    else None. The .ply header holds the same facts without the timings and free memory
+    Returns a summary: ``output``, ``expert``, ``gaussians``, ``pruned``, ``context_views``, ``masks`` (the mask
+    folder or None), ``seconds`` per stage, the expert's own stats and ``undistorted``: the workspace a model with
+    lens distortion was undistorted into (:func:`twoxplat.io.undistort.pinhole_inputs`; the Gaussians are fitted to
+    its images, in the same world frame), else None. The .ply header holds the same facts without the timings and
+    free memory
     (:data:`RUNTIME_STATS`), so the same inputs and seed give the same bytes. Nothing is written when anything fails.
     """
     config = config or SplatConfig()
@@ -219,15 +223,20 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     check_writable(output, config.overwrite)
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    poses, images, undistorted = pinhole_inputs(poses, images, output, config.undistort, config.overwrite)
+    poses, images, masks, undistorted = pinhole_inputs(poses, images, output, config.undistort, config.overwrite,
+                                                       config.masks)
     model = read_model(poses)
     context = select_context_views(model.cameras, config.views, poses)
     check_images_match(images, model.cameras, context, poses)
     expert, checkpoint = resolve_expert(config)
+    if config.masks is not None and expert == "mvp":
+        console.warn(f"--masks {config.masks}: not used by the mvp expert (its network sees the whole images); "
+                     "the classical expert honours masks")
     cams = model.cameras.select_names(context)
     entry = base.get("appearance", expert)
     resolution = config.resolution or entry.load().DEFAULT_RESOLUTION
-    result = entry.load().run(images, cams, model.points, entry.options_for(config), checkpoint, resolution)
+    fit = replace(config, masks=None if masks is None else str(masks))  # undistorted with an undistorted model
+    result = entry.load().run(images, cams, model.points, entry.options_for(fit), checkpoint, resolution)
     gaussians, stats = result.gaussians, result.stats
     timings.update(result.timings)
     before = len(gaussians)
@@ -252,8 +261,8 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
                 f"{config.prune_opacity:g})")
     return {
         "output": str(output), "expert": expert, "gaussians": len(gaussians), "pruned": pruned,
-        "context_views": context, "resolution": stats["resolution"], "seconds": timings, "stats": _jsonable(stats),
-        "undistorted": None if undistorted is None else str(undistorted),
+        "context_views": context, "resolution": stats["resolution"], "masks": gaussians.metadata["options"]["masks"],
+        "seconds": timings, "stats": _jsonable(stats), "undistorted": None if undistorted is None else str(undistorted),
     }
 
 
@@ -263,6 +272,7 @@ def _options(config: SplatConfig, resolution: int, checkpoint: str | None) -> di
     options.pop("overwrite")
     options["resolution"] = resolution
     options["checkpoint"] = checkpoint
+    options["masks"] = None if config.masks is None else str(config.masks)
     return options
 
 

@@ -24,6 +24,7 @@ class SfMExpertOptions:
     matcher: str = "auto"
     mapper: str = "incremental"
     vocab_tree: Path | None = None
+    masks: str | None = None
     threads: int = 1
     backend_log: str = "warning"
     triangulate: bool = False
@@ -43,7 +44,8 @@ def run(image_dir: Path, names: list[str], size: tuple[int, int], config: SfMExp
         camera_mode="single" if config.camera_mode == "auto" else config.camera_mode,
         intrinsics=config.intrinsics, camera_model=config.camera_model or "SIMPLE_RADIAL",
         focal_prior=config.focal_prior, matcher=config.matcher,
-        vocab_tree=config.vocab_tree, mapper=config.mapper, max_image_size=config.resolution, seed=config.seed,
+        vocab_tree=config.vocab_tree, mapper=config.mapper, max_image_size=config.resolution,
+        mask_path=config.masks, seed=config.seed,
         num_threads=config.threads, log_level=config.backend_log,
     )
     ignored = [f"--device {config.device}"] if config.device.startswith("cuda") else []
@@ -58,6 +60,7 @@ def run(image_dir: Path, names: list[str], size: tuple[int, int], config: SfMExp
         "models": result.num_models, "camera_mode": options.camera_mode,
         "camera_model": "PINHOLE" if config.intrinsics else options.camera_model,
         "intrinsics": "given (fixed)" if config.intrinsics else "estimated (principal point at the centre)",
+        "masks": None if config.masks is None else str(config.masks),
         "mean_reprojection_error_px": result.mean_reprojection_error,
         "mean_track_length": float(result.reconstruction.compute_mean_track_length()),
         "timings": result.timings,
