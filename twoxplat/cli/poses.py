@@ -116,7 +116,7 @@ def register(app: typer.Typer) -> None:
 
             config = stage.PosesConfig(
                 expert=expert, checkpoint=checkpoint, variant=variant, camera_mode=camera_mode,
-                camera_model=camera_model, undistort=undistort,
+                camera_model=None if camera_model is None else camera_model.upper(), undistort=undistort,
                 intrinsics=None if intrinsics is None else parse_floats(
                     intrinsics, 4, "--intrinsics", "fx,fy,cx,cy in pixels"),
                 focal_prior=focal_prior, fps=fps, max_frames=max_frames, max_views=max_views, resolution=resolution,
