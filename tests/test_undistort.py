@@ -198,6 +198,7 @@ def test_run_on_a_simple_radial_model(fox_sfm, tmp_path):
     assert test and load_image(ws / "heldout" / test[0].replace(".jpg", ".png")).shape[:2] == (camera.height,
                                                                                                 camera.width)
     assert all(np.isfinite(s["psnr"]) for s in json.loads((ws / "metrics.json").read_text())["images"]["per_image"])
+    assert record["contact_sheet"] == str(ws / "metrics_contact_sheet.png") and load_image(record["contact_sheet"]).size
     shutil.copytree(sfm_ws / "sparse", tmp_path / "ws2" / "sparse")
     no = runner.invoke(app, ["run", str(images), "-o", str(tmp_path / "ws2"), "--iterations", "5", "--no-undistort"])
     assert no.exit_code == 3 and "is SIMPLE_RADIAL" in no.output and not (tmp_path / "ws2" / "undistorted").exists()

@@ -31,6 +31,10 @@ def register(app: typer.Typer) -> None:
         lpips_weights: LpipsWeights = None,
         vgg_weights: Vgg16Weights = None,
         lpips: Annotated[bool, typer.Option("--lpips/--no-lpips", help="Compute LPIPS-VGG when weights exist.")] = True,
+        figures: Annotated[bool, typer.Option(
+            "--figures/--no-figures", help="With -o OUT.json, also draw OUT_contact_sheet.png (render | photo | error "
+            "heat map per image, with its PSNR) and OUT_poses.png (predicted vs reference cameras after the Sim(3) "
+            "alignment, top and side views, AUC in the title), named in the JSON.")] = True,
         protocol: Annotated[Optional[str], typer.Option(
             "--protocol", help="Run a paper benchmark instead: dl3dv-6v | dl3dv-12v | dl3dv-24v | re10k-6v "
             "(needs --data-root, --index, --checkpoint; default: none).", rich_help_panel="Benchmark protocols")] = None,
@@ -98,7 +102,7 @@ def register(app: typer.Typer) -> None:
 
             config = stage.EvalConfig(
                 lpips_weights=lpips_weights, vgg_weights=vgg_weights, lpips=lpips, resolution=resolution,
-                downscale=downscale, masks=None if masks is None else str(masks), device=device,
+                downscale=downscale, masks=None if masks is None else str(masks), figures=figures, device=device,
                 overwrite=overwrite, seed=seed,
             )
             result = stage.main(renders, images, poses, reference, output, config)

@@ -125,3 +125,5 @@ def print_run(result: dict[str, Any]) -> None:
         m = result["metrics"]
         console.log(f"held-out views ({len(result['held_out'])}): "
                     + ", ".join(f"{k} {v:.4f}" if v is not None else f"{k} n/a" for k, v in m.items()))
+    if "contact_sheet" in result:
+        console.log(f"contact sheet (render | photo | error of every held-out view): {result['contact_sheet']}")

@@ -26,6 +26,7 @@ from twoxplat.io.colmap import find_model_dir, read_poses
 from twoxplat.io.images import image_size, list_images, load_image
 from twoxplat.io.masks import KEEP_RULE, check_folder, kept, load_mask
 from twoxplat.io.preprocess import RESIZE_FILTER, resize_area
+from twoxplat.io import figures
 from twoxplat.metrics import image as image_metrics
 from twoxplat.metrics import pose as pose_metrics
 from twoxplat.metrics.lpips import load_lpips_vgg
@@ -43,9 +44,18 @@ class EvalConfig:
     #: folder of keep masks of the ground-truth images, DIR/<image name>.png (:mod:`twoxplat.io.masks`): PSNR and SSIM
     #: over the kept pixels; LPIPS of the images with the masked pixels of the ground truth set to the render's
     masks: str | None = None
+    #: with an output JSON, also draw OUTPUT_contact_sheet.png (renders | photos | errors) and OUTPUT_poses.png
+    figures: bool = True
     device: str = "auto"
     overwrite: bool = False
     seed: int = 0
+
+
+def figure_paths(output: Path) -> dict[str, Path]:
+    """The PNGs ``eval -o OUTPUT.json`` draws beside its JSON: ``contact_sheet`` and ``pose_plot``."""
+    output = Path(output)
+    return {"contact_sheet": output.with_name(f"{output.stem}_contact_sheet.png"),
+            "pose_plot": output.with_name(f"{output.stem}_poses.png")}
 
 
 # ------------------------------------------------------------------------------------------------- images
@@ -120,8 +130,10 @@ def _scored_pair(render: Path, image: Path, config: EvalConfig, mask: np.ndarray
             None if mask is None else torch.from_numpy(mask))
 
 
-def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str, Any]:
-    """Per-image and aggregate PSNR/SSIM/LPIPS of the renders against the ground truth (matched by name)."""
+def evaluate_images(renders: Path, images: Path, config: EvalConfig, sheet: Path | None = None) -> dict[str, Any]:
+    """Per-image and aggregate PSNR/SSIM/LPIPS of the renders against the ground truth (matched by name); with
+    ``sheet``, also their contact sheet there (:func:`twoxplat.io.figures.sheet_row`, at the scored size,
+    masked pixels shown without error)."""
     pairs, unmatched_pred, unmatched_gt = match_images(renders, images)
     # A render without its photo is a mistake; photos without renders are usual (e.g. a run's training views, when
     # only the held-out ones were rendered), so they are listed in the JSON but not announced.
@@ -139,7 +151,7 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str
             lpips_reason = str(exc)
             console.warn(f"LPIPS is not computed: {lpips_reason}")
     masks = None if config.masks is None else check_folder(config.masks)
-    per_image, sizes = [], set()
+    per_image, sizes, rows = [], set(), []
     with torch.no_grad():
         for pred_name, gt_name in console.track(pairs, "image metrics", unit="images"):
             stored = None if masks is None else load_mask(masks, gt_name, image_size(images / gt_name)[::-1])
@@ -156,6 +168,11 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig) -> dict[str
             if lpips_model is not None:
                 row["lpips"] = float(lpips_model(pred[None].to(device), gt[None].to(device))[0])
             per_image.append(row)
+            if sheet is not None:
+                rows.append(figures.sheet_row(gt_name, pred.permute(1, 2, 0).numpy(), gt.permute(1, 2, 0).numpy(),
+                                              image_metrics.finite_or_none(row["psnr"])))
+    if rows:
+        figures.write_contact_sheet(rows, sheet, overwrite=config.overwrite)
     keys = ("psnr", "ssim") + (("lpips",) if lpips_model is not None else ())
     summary = {k: _stats([r[k] for r in per_image]) for k in keys}
     if lpips_model is None:
@@ -197,8 +214,9 @@ def _err_stats(values: torch.Tensor) -> dict[str, float]:
     return {"mean": float(v.mean()), "median": float(v.median()), "max": float(v.max())}
 
 
-def evaluate_poses(poses: Path, reference: Path) -> dict[str, Any]:
-    """Compare a predicted COLMAP model with a reference one over their common image names."""
+def evaluate_poses(poses: Path, reference: Path, plot: Path | None = None, overwrite: bool = False) -> dict[str, Any]:
+    """Compare a predicted COLMAP model with a reference one over their common image names; with ``plot``, also
+    draw the cameras there after the Sim(3) alignment (:func:`twoxplat.io.figures.write_pose_plot`)."""
     pred_all, ref_all = read_poses(poses), read_poses(reference)
     common = sorted(set(pred_all) & set(ref_all))
     if len(common) < 2:
@@ -249,6 +267,14 @@ def evaluate_poses(poses: Path, reference: Path) -> dict[str, Any]:
                 "scale": float(centers["scale"]), "R": centers["R"].tolist(), "t": centers["t"].tolist(),
             },
         }
+    if plot is not None and centers is not None:
+        R, scale, t = centers["R"], centers["scale"], centers["t"]
+        figures.write_pose_plot(
+            (scale * (pred_c2w[:, :3, 3].double() @ R.T) + t).numpy(), ref_c2w[:, :3, 3].double().numpy(),
+            (pred_c2w[:, :3, 2].double() @ R.T).numpy(), ref_c2w[:, :3, 2].double().numpy(),
+            f"{len(common)} cameras after Sim(3) alignment   AUC@5/10/20: V1 "
+            + "/".join(f"{a:.3f}" for a in auc_v1) + "  V2 " + "/".join(f"{a:.3f}" for a in auc_v2), plot,
+            overwrite=overwrite)
     return {
         "prediction": str(find_model_dir(poses)), "reference": str(find_model_dir(reference)),
         "count": len(common), "unmatched_prediction": unmatched_pred, "unmatched_reference": unmatched_ref,
@@ -285,7 +311,8 @@ def main(
     output: Path | None = None,
     config: EvalConfig | None = None,
 ) -> dict[str, Any]:
-    """Evaluate renders against images and/or a pose model against a reference; write ``output`` (JSON) if given.
+    """Evaluate renders against images and/or a pose model against a reference; write ``output`` (JSON) if given,
+    with its figures beside it (:func:`figure_paths`, named in the JSON's ``figures``) unless ``figures`` is off.
 
     Raises :class:`UsageError` when neither pair (or only half of one) is given, :class:`BadInputError` for
     missing or unmatched inputs, :class:`OutputExistsError` when ``output`` exists without ``overwrite``.
@@ -299,19 +326,30 @@ def main(
         raise UsageError("--poses and --reference go together (a predicted model is compared with a reference)")
     if renders is None and poses is None:
         raise UsageError("nothing to evaluate: give --renders DIR --images DIR and/or --poses MODEL --reference MODEL")
+    drawn = {}
     if output is not None:
         # Every image of the two folders may be read: -o naming one of them must not replace it.
         files = [Path(folder) / n for folder in (renders, images) if folder is not None for n in list_images(folder)]
-        check_writable(output, config.overwrite, inputs=[renders, images, poses, reference, config.masks, *files])
+        inputs = [renders, images, poses, reference, config.masks, *files]
+        check_writable(output, config.overwrite, inputs=inputs)
+        if config.figures:
+            wanted = {"contact_sheet": renders is not None, "pose_plot": poses is not None}
+            drawn = {k: path for k, path in figure_paths(output).items() if wanted[k]}
+            for path in drawn.values():
+                check_writable(path, config.overwrite, inputs=inputs)
     metrics: dict[str, Any] = {"seed": config.seed, "versions": _versions(), "timings": {}}
     if renders is not None:
         with console.stage("image metrics") as timing:
-            metrics["images"] = evaluate_images(Path(renders), Path(images), config)
+            metrics["images"] = evaluate_images(Path(renders), Path(images), config, drawn.get("contact_sheet"))
         metrics["timings"]["images_s"] = timing["seconds"]
     if poses is not None:
         with console.stage("pose metrics") as timing:
-            metrics["poses"] = evaluate_poses(Path(poses), Path(reference))
+            metrics["poses"] = evaluate_poses(Path(poses), Path(reference), drawn.get("pose_plot"), config.overwrite)
         metrics["timings"]["poses_s"] = timing["seconds"]
+    drawn = {k: path for k, path in drawn.items() if path.is_file()}  # none for no image, or no alignment
+    if drawn:
+        metrics["figures"] = {k: path.name for k, path in drawn.items()}
+        console.log("drew " + ", ".join(str(path) for path in drawn.values()))
     if output is not None:
         with atomic_path(output, overwrite=config.overwrite) as tmp:
             tmp.write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")

@@ -4,7 +4,8 @@ held-out scores.
 Workspace ``WS/``: ``images/`` (the frames, for a video input), ``sparse/0`` (cameras), ``2xplat.json`` (the poses
 record), ``undistorted/`` (images + PINHOLE ``sparse/0``, when the model has lens distortion: every later stage
 reads these, :mod:`twoxplat.io.undistort`), ``scene.ply``, ``renders/`` (every camera), ``refined/`` (with
-``refine``), ``heldout/`` + ``metrics.json`` (with ``holdout``), ``run.json`` (this summary). Only these names are
+``refine``), ``heldout/`` + ``metrics.json`` + ``metrics_contact_sheet.png`` (with ``holdout``), ``run.json`` (this
+summary). Only these names are
 written; other files in the workspace (e.g. ``WS/images`` of photos) are left alone.
 
 A stage is reused when its output exists and ``run.json`` recorded it from the same inputs (the files' resolved
@@ -47,7 +48,8 @@ from twoxplat.runtime import check_device_name, resolve_device
 RECORD = "run.json"
 #: Each stage's outputs, relative to the workspace, in the order the stages run.
 OUTPUTS = {"frames": ("images",), "poses": ("sparse/0",), "undistort": (UNDISTORTED_DIR,), "splat": ("scene.ply",),
-           "refine": ("refined",), "render": ("renders",), "eval": ("metrics.json", "heldout")}
+           "refine": ("refined",), "render": ("renders",),
+           "eval": ("metrics.json", "heldout", "metrics_contact_sheet.png")}
 #: The stages whose outputs each stage reads.
 USES = {"poses": ("frames",), "undistort": ("poses",), "splat": ("poses", "undistort"),
         "refine": ("poses", "undistort", "splat"), "render": ("poses", "undistort", "splat"),
@@ -341,8 +343,9 @@ def _check_outputs(workspace: Path, images: Path, names: list[str], config: RunC
     if config.holdout:
         check_writable(workspace / "heldout", True, is_dir=True, inputs=[images], by=RENDERS)
         check_writable(workspace / "metrics.json", True, inputs=[images])
+        check_writable(workspace / "metrics_contact_sheet.png", True, inputs=[images])
     else:
-        unchecked += [workspace / "heldout", workspace / "metrics.json"]
+        unchecked += [workspace / "heldout", workspace / "metrics.json", workspace / "metrics_contact_sheet.png"]
     if config.refine:
         check_writable(workspace / "refined", True, is_dir=True, inputs=[images],
                        owned=refine.owned_renders(held_out(names, config.holdout)), by=REFINED)
@@ -467,6 +470,7 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
                        masks=masks, device=config.device, overwrite=True, seed=config.seed))))
         image_metrics = json.loads(metrics_path.read_text())["images"]["summary"]
         summary["metrics"] = {k: v["mean"] for k, v in image_metrics.items()}
+        summary["contact_sheet"] = str(workspace / "metrics_contact_sheet.png")
     else:  # the earlier scores are of another splat, or of views this run trains on
         stages.remove_earlier("eval")
     stages.write()
