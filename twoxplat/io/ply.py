@@ -67,10 +67,7 @@ def write_ply(
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     path = Path(path)
-    try:
-        metadata = json.dumps(gaussians.metadata)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"Gaussians.metadata is not JSON-serialisable: {exc}") from None
+    comments = header_comments(gaussians)
 
     def f32(t: torch.Tensor) -> torch.Tensor:
         return t.detach().to(device="cpu", dtype=torch.float32)
@@ -88,23 +85,36 @@ def write_ply(
         columns.append(f32(gaussians.opacity_sh))
         n_opacity_sh = gaussians.opacity_sh.shape[1]
     rows = torch.cat(columns, dim=1).numpy()
+    rows = rows[finite_rows(path, rows, drop_nonfinite)]
 
+    names = _property_names(3 * (coeffs - 1), n_opacity_sh)
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        _write_float_vertices(tmp, comments, names, rows)
+    return path
+
+
+def header_comments(gaussians: Gaussians) -> list[str]:
+    """Our two header comments (without ``comment ``): the true SH degree and the metadata as one-line JSON."""
+    try:
+        metadata = json.dumps(gaussians.metadata)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"Gaussians.metadata is not JSON-serialisable: {exc}") from None
+    return [f"{_TAG} sh_degree {gaussians.sh_degree}", f"{_TAG} metadata {metadata}"]
+
+
+def finite_rows(path: Path, rows: np.ndarray, drop_nonfinite: bool) -> np.ndarray:
+    """``[N]`` bool mask of the rows of ``rows`` ``[N, C]`` without NaN/Inf, the rule of every Gaussian writer: a
+    non-finite row is a :class:`ReconstructionError` unless ``drop_nonfinite``, then it is dropped with a warning."""
     finite = np.isfinite(rows).all(axis=1)
     if not finite.all():
-        bad = int((~finite).sum())
+        bad, n = int((~finite).sum()), len(rows)
         if not drop_nonfinite:
             raise ReconstructionError(
                 f"{path}: {bad} of {n} Gaussians have NaN/Inf values; refusing to write them (drop_nonfinite=True "
                 "drops those rows)"
             )
         warn(f"{path}: dropped {bad} of {n} Gaussians with NaN/Inf values")
-        rows = rows[finite]
-
-    names = _property_names(3 * (coeffs - 1), n_opacity_sh)
-    comments = [f"{_TAG} sh_degree {degree}", f"{_TAG} metadata {metadata}"]
-    with atomic_path(path, overwrite=overwrite) as tmp:
-        _write_float_vertices(tmp, comments, names, rows)
-    return path
+    return finite
 
 
 def _write_float_vertices(path: Path, comments: list[str], names: list[str], rows: np.ndarray) -> None:
@@ -135,16 +145,11 @@ def read_ply(path: str | os.PathLike, *, allow_empty: bool = False) -> Gaussians
     vertices, or every row dropped).
     """
     path = Path(path)
-    if not path.is_file():
-        raise bad_input(path, "PLY file not found")
-    try:
-        ply = _read_ply_file(path)
-    except (_Unreadable, OSError) as exc:
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise bad_input(path, f"not a readable PLY file ({reason})") from None
+    ply = read_ply_elements(path)
     elements = list(ply.elements)
     if "vertex" not in elements or "chunk" in elements:
-        problem = "compressed splat PLY ('chunk' element) is not supported" if "chunk" in elements else (
+        problem = ("compressed splat PLY ('chunk' element): make a plain one first with "
+                   "2xplat convert FILE -o OUT.ply") if "chunk" in elements else (
             f"no 'vertex' element (found: {', '.join(elements) or 'none'})")  # fmt: skip
         raise bad_input(path, problem)
     _warn_trailing_bytes(path, ply)
@@ -158,10 +163,10 @@ def read_ply(path: str | os.PathLike, *, allow_empty: bool = False) -> Gaussians
         lists = [k for k in names if k not in vertex.columns]
         if lists:
             raise bad_input(path, f"vertex property {lists[0]} is a list; a Gaussian splat stores one number there")
-        with np.errstate(over="ignore"):  # float64 values beyond float32 become Inf: dropped by _usable
+        with np.errstate(over="ignore"):  # float64 values beyond float32 become Inf: dropped by usable_gaussians
             return torch.from_numpy(np.stack([np.asarray(vertex.columns[k], dtype=np.float32) for k in names], axis=1))
 
-    header = _read_comments(path, ply.comments)
+    header = read_header_comments(path, ply.comments)
     f_rest = _numbered(path, props, "f_rest_")
     if len(f_rest) not in _F_REST_DEGREE:
         raise bad_input(path, f"{len(f_rest)} f_rest properties; expected 0, 9, 24 or 45 (SH degree 0-3)")
@@ -183,7 +188,19 @@ def read_ply(path: str | os.PathLike, *, allow_empty: bool = False) -> Gaussians
         opacity_sh=cols(opacity_sh_names) if opacity_sh_names else None,
         metadata=header.get("metadata", {}),
     )
-    return _usable(path, gaussians, allow_empty)
+    return usable_gaussians(path, gaussians, allow_empty)
+
+
+def read_ply_elements(path: Path) -> _PlyFile:
+    """Every element of the PLY file ``path`` (any PLY, not only splats); a missing or malformed file is a
+    :class:`BadInputError` naming it."""
+    if not path.is_file():
+        raise bad_input(path, "PLY file not found")
+    try:
+        return _read_ply_file(path)
+    except (_Unreadable, OSError) as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise bad_input(path, f"not a readable PLY file ({reason})") from None
 
 
 def _warn_trailing_bytes(path: Path, ply: _PlyFile) -> None:
@@ -196,7 +213,7 @@ def _warn_trailing_bytes(path: Path, ply: _PlyFile) -> None:
              "are not read (is the vertex count in the header too small?)")
 
 
-def _usable(path: Path, g: Gaussians, allow_empty: bool) -> Gaussians:
+def usable_gaussians(path: Path, g: Gaussians, allow_empty: bool) -> Gaussians:
     """``g`` without rows holding NaN/Inf or an all-zero quaternion (one NaN renders a black image; a zero
     quaternion has no rotation); refuses a file left without Gaussians unless ``allow_empty``."""
     n = len(g)
@@ -223,7 +240,7 @@ def _numbered(path: Path, props: set[str], prefix: str) -> list[str]:
     return [f"{prefix}{i}" for i in indices]
 
 
-def _read_comments(path: Path, comments: list[str]) -> dict:
+def read_header_comments(path: Path, comments: list[str]) -> dict:
     """Our header facts: ``{"sh_degree": int, "metadata": dict}`` (keys absent for other tools' files)."""
     out: dict = {}
     for line in comments:
