@@ -1,4 +1,5 @@
-"""``2xplat convert``: camera files between COLMAP, transforms.json (NeRF/instant-ngp/nerfstudio) and LLFF."""
+"""``2xplat convert``: camera files between COLMAP, transforms.json (NeRF/instant-ngp/nerfstudio) and LLFF; Gaussian
+files between .ply, .spz, .splat and .compressed.ply."""
 
 from __future__ import annotations
 
@@ -24,12 +25,18 @@ def register(app: typer.Typer) -> None:
     @app.command("convert")
     def convert(
         input: Annotated[Path, typer.Argument(
-            help="COLMAP model or workspace, transforms*.json (or a folder of them), or poses_bounds.npy.")],
+            help="COLMAP model or workspace, transforms*.json (or a folder of them), poses_bounds.npy; or a Gaussian "
+            "file: .ply, .compressed.ply, .spz (versions 1-3), .splat.")],
         output: Annotated[Path, typer.Option(
             "-o", "--output", help="colmap: workspace (writes OUTPUT/sparse/0); transforms: .json file or folder; "
-            "llff: .npy file or folder.")],
-        source: Annotated[str, typer.Option("--from", help="auto | colmap | transforms | llff.")] = "auto",
-        target: Annotated[str, typer.Option("--to", help="colmap | transforms | llff.")] = "colmap",
+            "llff: .npy file or folder; Gaussians: the file, its format from its extension (.ply, .spz, .splat, "
+            ".compressed.ply) unless --to says it.")],
+        source: Annotated[str, typer.Option(
+            "--from", help="auto | colmap | transforms | llff | ply | spz | splat | compressed-ply (auto: from the "
+            "input's contents and name). (default: auto)")] = "auto",
+        target: Annotated[str, typer.Option(
+            "--to", help="colmap | transforms | llff for cameras (auto: colmap); ply | spz | splat | compressed-ply "
+            "for Gaussians (auto: from the output's extension). (default: auto)")] = "auto",
         images: Annotated[Optional[Path], typer.Option(
             "--images", help="Image folder: LLFF names (default INPUT_DIR/images), where transforms images are "
             "looked up, or what written file_path entries point at.")] = None,
@@ -39,14 +46,18 @@ def register(app: typer.Typer) -> None:
         seed: Seed = 0, overwrite: Overwrite = False, device: Device = "auto",
         debug: Debug = False, quiet: Quiet = False, json_out: Json = False,
     ) -> None:
-        """Convert camera files. transforms.json is OpenGL c2w (camera_angle_x or fl_x/fl_y/cx/cy/w/h; lens
-        distortion is refused, 2xplat is pinhole-only); several transforms_*.json of one scene are merged.
-        COLMAP output is PINHOLE at the original resolution with names = image file names.
+        """Convert camera files, or Gaussian files for the web. transforms.json is OpenGL c2w (camera_angle_x or
+        fl_x/fl_y/cx/cy/w/h; lens distortion is refused, 2xplat is pinhole-only); several transforms_*.json of one
+        scene are merged. COLMAP output is PINHOLE at the original resolution with names = image file names.
+        Gaussians: SPZ keeps SH up to degree 3, .splat has no SH (base colour only), compressed PLY keeps SH; all
+        three quantise (see README) and drop view-dependent opacity, with a warning saying what is dropped.
 
         Examples:
           2xplat convert scene/transforms.json -o scene_ws
           2xplat convert scene/poses_bounds.npy --images scene/images -o scene_ws --text
           2xplat convert scene_ws --to transforms -o scene_ws/transforms.json
+          2xplat convert scene.ply -o scene.spz
+          2xplat convert scene.compressed.ply -o scene.ply
         """
 
         def go() -> dict:

@@ -1,4 +1,5 @@
-"""Convert stage: camera files between COLMAP, transforms.json (NeRF/instant-ngp/nerfstudio) and LLFF.
+"""Convert stage: camera files between COLMAP, transforms.json (NeRF/instant-ngp/nerfstudio) and LLFF; Gaussian
+files between INRIA .ply and the web formats (SPZ, .splat, compressed PLY; :mod:`twoxplat.io.splat_formats`).
 
 Every conversion goes through :class:`~twoxplat.cameras.Cameras` (w2c, OpenCV axes, pixel K at the original
 resolution). COLMAP output is a workspace: ``OUTPUT/sparse/0`` (binary unless ``text``), PINHOLE cameras,
@@ -7,7 +8,7 @@ names = image file names.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -19,15 +20,18 @@ from twoxplat.io import convert as formats
 from twoxplat.io import datasets
 from twoxplat.io.atomic import check_writable
 from twoxplat.io.colmap import SparseModel, find_model_dir, read_model, write_model
+from twoxplat.io import splat_formats
 from twoxplat.io.layout import MODEL, model_file
 
 FORMATS = ("colmap", "transforms", "llff")
+#: A file with one of these endings is a Gaussian scene (``.compressed.ply`` ends in ``.ply``).
+GAUSSIAN_SUFFIXES = (".ply", ".spz", ".splat")
 
 
 @dataclass
 class ConvertConfig:
-    source: str = "auto"  #: auto | colmap | transforms | llff
-    target: str = "colmap"  #: colmap | transforms | llff
+    source: str = "auto"  #: auto | colmap | transforms | llff | ply | spz | splat | compressed-ply
+    target: str = "auto"  #: auto (colmap for cameras, the output's extension for Gaussians) or a format of --from
     images: Path | None = None  #: image folder (names for LLFF input, file lookup/paths for transforms)
     text: bool = False  #: COLMAP text format instead of binary
     bounds: tuple[float, float] | None = None  #: near/far for LLFF output (else from the points)
@@ -105,13 +109,53 @@ def _output_file(output: Path, default_name: str, suffix: str) -> Path:
     return output if output.suffix.lower() == suffix else output / default_name
 
 
-def main(input: Path, output: Path, config: ConvertConfig | None = None) -> dict[str, Any]:
-    """Convert the cameras at ``input`` into ``output`` (see the module docstring for the layouts).
+def is_gaussian_input(input: Path, source: str) -> bool:
+    """Whether ``convert`` reads a Gaussian file: a format of :data:`splat_formats.FORMATS`, or a file named so."""
+    if source != "auto":
+        return source in splat_formats.FORMATS
+    return input.suffix.lower() in GAUSSIAN_SUFFIXES and not input.is_dir()
 
-    Returns a summary dict (``input``, ``from``, ``to``, ``output``, ``views``). Nothing is written on error.
+
+def _gaussian_target(output: Path, target: str) -> str:
+    if target == "auto":
+        target = splat_formats.format_of_name(output) or ""
+        if not target:
+            raise UsageError(f"{output}: say the Gaussian format with the output's extension (.ply, .spz, .splat, "
+                             ".compressed.ply) or --to ply|spz|splat|compressed-ply")
+    if target not in splat_formats.FORMATS:
+        raise UsageError(f"--to {target!r}: a Gaussian file converts to one of {', '.join(splat_formats.FORMATS)}")
+    return target
+
+
+def convert_gaussians(input: Path, output: Path, config: ConvertConfig) -> dict[str, Any]:
+    """Read the Gaussian file ``input`` and write it to the file ``output`` in the target format.
+
+    Returns ``input``, ``from``, ``to``, ``output``, ``gaussians`` (count written) and ``sh_degree`` (stored)."""
+    target = _gaussian_target(output, config.target)
+    source = splat_formats.detect_format(input) if config.source == "auto" else config.source
+    check_writable(output, config.overwrite, inputs=[input])
+    gaussians = splat_formats.read_gaussians(input, source)
+    console.log(f"read {len(gaussians)} Gaussians (SH degree {gaussians.sh_degree}, {splat_formats.NAMES[source]}) "
+                f"from {input}")
+    splat_formats.write_gaussians(output, gaussians, target, overwrite=config.overwrite)
+    degree = min(gaussians.sh_degree, splat_formats.MAX_SH_DEGREE[target])
+    console.log(f"wrote {splat_formats.NAMES[target]} to {output}")
+    return {"input": str(input), "from": source, "to": target, "output": str(output), "gaussians": len(gaussians),
+            "sh_degree": degree}
+
+
+def main(input: Path, output: Path, config: ConvertConfig | None = None) -> dict[str, Any]:
+    """Convert the cameras or Gaussians at ``input`` into ``output`` (see the module docstring for the layouts).
+
+    Returns a summary dict (``input``, ``from``, ``to``, ``output``, and ``views`` for cameras or ``gaussians`` and
+    ``sh_degree`` for Gaussians). Nothing is written on error.
     """
     config = config or ConvertConfig()
     input, output = Path(input), Path(output)
+    if is_gaussian_input(input, config.source):
+        return convert_gaussians(input, output, config)
+    if config.target == "auto":
+        config = replace(config, target="colmap")
     source = detect_format(input) if config.source == "auto" else config.source
     if source not in FORMATS or config.target not in FORMATS:
         raise UsageError(f"--from/--to must be one of {', '.join(FORMATS)} (got {config.source!r}, {config.target!r})")
