@@ -279,6 +279,9 @@ def decode_spz(path: Path) -> Gaussians:
         raise bad_input(path, f"not an SPZ file (magic {magic:#010x}, expected {_SPZ_MAGIC:#010x})")
     if version not in (1, 2, 3) or degree > 3:
         raise bad_input(path, f"SPZ version {version}, SH degree {degree}: only versions 1-3, degrees 0-3 are read")
+    if flags & 1:
+        warn(f"{path}: SPZ marks these splats as trained with antialiasing (mip-splatting); 2xplat renders them "
+             "without its filter")
     k = (degree + 1) ** 2
     sizes = {"positions": 6 if version == 1 else 9, "alphas": 1, "colors": 3, "scales": 3,
              "rotations": 4 if version == 3 else 3, "sh": 3 * (k - 1)}  # fmt: skip
