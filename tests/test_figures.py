@@ -98,3 +98,12 @@ def test_pose_plot_draws_both_camera_sets_after_alignment(data_dir, tmp_path):
         overlaps.append(_overlap(plot))
     # rings 6 px around 3 px dots, red arrows over green ones: about 0.7 when aligned, far less when not
     assert overlaps[0] > 0.6 and overlaps[1] < 0.5, overlaps
+
+
+def test_a_failed_eval_draws_nothing(pairs, data_dir):
+    out = pairs / "m.json"
+    result = runner.invoke(app, ["eval", "--renders", str(pairs / "renders"), "--images", str(pairs / "images"),
+                                 "--poses", str(data_dir / "fox" / "sparse" / "0"),
+                                 "--reference", str(data_dir / "lego" / "sparse" / "0"), "-o", str(out), "--no-lpips"])
+    assert result.exit_code == 3  # no image name in common: after the image metrics were computed
+    assert not out.exists() and not (pairs / "m_contact_sheet.png").exists() and not (pairs / "m_poses.png").exists()

@@ -245,3 +245,58 @@ def test_masks_are_undistorted_with_their_images(distorted_scene, tmp_path):
     source = camera.img_from_cam(np.stack([x.ravel(), y.ravel(), np.ones(x.size)], -1))[:, 0].reshape(x.shape)
     assert (source[undistorted] >= W // 3 - 1).all()
     assert undistorted[source >= W // 3 + 1].mean() > 0.99
+
+
+def test_a_broken_or_resized_image_of_a_distorted_model_is_bad_input(fox_sfm, tmp_path):
+    images, ws, _ = fox_sfm
+    broken = tmp_path / "broken"
+    shutil.copytree(images, broken)
+    name = sorted(p.name for p in broken.iterdir())[1]
+    (broken / name).write_bytes((images / name).read_bytes()[:1000])  # pycolmap would decode it half grey
+    result = runner.invoke(app, ["splat", str(broken), "--poses", str(ws), "-o", str(tmp_path / "b.ply"),
+                                 "--expert", "classical", "--iterations", "1"])
+    assert result.exit_code == 3 and name in result.output and "Traceback" not in result.output
+    resized = tmp_path / "resized"  # the undistorted photos given with the distorted model
+    result = runner.invoke(app, ["splat", str(ws / "undistorted" / "images"), "--poses", str(ws), "-o",
+                                 str(tmp_path / "r.ply"), "--expert", "classical", "--iterations", "1"])
+    assert result.exit_code == 3 and "but its camera is" in result.output, result.output
+    assert not resized.exists() and not (tmp_path / "b.ply").exists() and not (tmp_path / "r.ply").exists()
+
+
+def test_poses_then_run_and_run_without_undistortion(fox_sfm, tmp_path):
+    images, sfm_ws, _ = fox_sfm
+    ws = tmp_path / "ws"
+    assert runner.invoke(app, ["poses", str(images), "-o", str(ws), "--expert", "sfm"]).exit_code == 0
+    result = runner.invoke(app, ["run", str(images), "-o", str(ws), "--iterations", "2"])
+    assert result.exit_code == 0, result.output
+    stages = [(r["stage"], r["status"]) for r in json.loads((ws / "run.json").read_text())["stages"]]
+    assert stages[:2] == [("poses", "provided"), ("undistort", "provided")]
+    before = sorted(p.relative_to(ws) for p in (ws / "undistorted").rglob("*"))
+    refused = runner.invoke(app, ["run", str(images), "-o", str(ws), "--iterations", "2", "--no-undistort"])
+    assert refused.exit_code == 3 and "is SIMPLE_RADIAL" in refused.output
+    assert sorted(p.relative_to(ws) for p in (ws / "undistorted").rglob("*")) == before  # nothing removed
+
+
+def test_early_errors_leave_no_undistorted_copy(fox_sfm, tmp_path):
+    images, ws, _ = fox_sfm
+    ply = tmp_path / "s.ply"
+    assert runner.invoke(app, ["splat", str(images), "--poses", str(ws), "-o", str(ply), "--expert", "classical",
+                               "--iterations", "1"]).exit_code == 0
+    missing = runner.invoke(app, ["splat", str(images), "--poses", str(ws), "-o", str(tmp_path / "m.ply"),
+                                  "--expert", "mvp", "--checkpoint", str(tmp_path / "none.pt")])
+    bad_name = runner.invoke(app, ["render", str(ply), "--poses", str(ws), "-o", str(tmp_path / "r"),
+                                   "--names", "nope.jpg"])
+    bad_backend = runner.invoke(app, ["render", str(ply), "--poses", str(ws), "-o", str(tmp_path / "q"),
+                                      "--backend", "nope"])
+    assert (missing.exit_code, bad_name.exit_code, bad_backend.exit_code) == (5, 3, 2)
+    assert not any(p.name.endswith("_undistorted") and p.name != "s_undistorted" for p in tmp_path.iterdir())
+
+
+def test_poses_replacing_a_distorted_model_removes_its_undistorted_workspace(fox_sfm, tmp_path):
+    images, sfm_ws, _ = fox_sfm
+    ws = tmp_path / "ws"
+    shutil.copytree(sfm_ws, ws)
+    result = runner.invoke(app, ["poses", str(images), "-o", str(ws), "--expert", "sfm", "--camera-model", "PINHOLE",
+                                 "--overwrite"])
+    assert result.exit_code == 0, result.output
+    assert not (ws / "undistorted").exists()  # it was of the SIMPLE_RADIAL model just replaced

@@ -81,7 +81,7 @@ def _pinhole_K(cam: pycolmap.Camera, cameras_file: Path, image_name: str) -> np.
         raise bad_input(
             cameras_file,
             f"camera {cam.camera_id} of image {image_name!r} is {name}; only PINHOLE and SIMPLE_PINHOLE cameras are "
-            "used directly (undistort it: --undistort, the default of splat/render/refine/run, or `colmap "
+            "used directly (2xplat's stages undistort it unless given --no-undistort; or run `colmap "
             "image_undistorter`)",
         )
     _check_intrinsics(cam, cameras_file, image_name)

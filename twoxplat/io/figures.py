@@ -33,11 +33,14 @@ def error_heat_map(render: np.ndarray, photo: np.ndarray) -> np.ndarray:
     return cv2.applyColorMap(level, cv2.COLORMAP_INFERNO)[..., ::-1].astype(np.float32) / 255.0
 
 
-def sheet_row(name: str, render: np.ndarray, photo: np.ndarray, psnr: float | None) -> np.ndarray:
-    """One row of the contact sheet, ``[h, w, 3]`` uint8 RGB: render | photo | error heat map, each at most
-    :data:`PANEL` px on the long side, under a label with the name and PSNR."""
+def sheet_row(name: str, render: np.ndarray, photo: np.ndarray, psnr: float | None,
+              scored: np.ndarray | None = None) -> np.ndarray:
+    """One row of the contact sheet, ``[h, w, 3]`` uint8 RGB: render | photo | error heat map (of the render
+    against ``scored``, the photo as scored, e.g. with masked pixels set to the render's; default the photo), each
+    at most :data:`PANEL` px on the long side, under a label with the name and PSNR."""
     w, h = _panel_size(*photo.shape[:2])
-    panels = [resize_area(render, w, h), resize_area(photo, w, h), error_heat_map(render, photo)]
+    panels = [resize_area(render, w, h), resize_area(photo, w, h),
+              error_heat_map(render, photo if scored is None else scored)]
     panels[2] = resize_area(panels[2], w, h)
     gap = np.ones((h, 4, 3), np.float32)
     row = np.concatenate([panels[0], gap, panels[1], gap, panels[2]], axis=1)

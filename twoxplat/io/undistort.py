@@ -6,8 +6,9 @@ RADIAL, OPENCV, FULL_OPENCV, OPENCV_FISHEYE, ...) is turned into an *undistorted
 images resampled by pycolmap as if taken by the pinhole camera) and ``sparse/0`` (PINHOLE cameras, the same poses
 and 3D points, undistorted 2D observations) — COLMAP's ``image_undistorter`` output with the model in ``sparse/0``,
 the layout 3D Gaussian splatting trainers read. Masks (``--masks``, :mod:`twoxplat.io.masks`) are undistorted with
-their images into ``masks/``: a pixel stays kept only where every distorted pixel it is interpolated from is. The world frame is unchanged: Gaussians made from the undistorted
-workspace belong to the original model's world too, but their renders are the undistorted images.
+their images into ``masks/``: a pixel stays kept only where every distorted pixel it is interpolated from is.
+The world frame is unchanged: Gaussians made from the undistorted workspace belong to the original model's world
+too, but their renders are the undistorted images.
 
 A workspace records what it was made from (``source.json``: the model files and images, by size and modification
 time), so a stage run again on the same inputs reuses it instead of resampling every image once more.
@@ -25,9 +26,9 @@ import pycolmap
 
 from twoxplat import console
 from twoxplat.errors import bad_input
-from twoxplat.io.atomic import atomic_path, check_writable
+from twoxplat.io.atomic import MANIFEST, atomic_path, check_writable
 from twoxplat.io.colmap import distortion_models, find_model_dir
-from twoxplat.io.images import write_image
+from twoxplat.io.images import size_mismatch, verify_images, write_image
 from twoxplat.io.layout import UNDISTORTED
 from twoxplat.io.masks import check_folder, load_mask, mask_path
 
@@ -51,13 +52,8 @@ def _owned(relative: str) -> bool:
 def check_output(workspace: str | Path, overwrite: bool, may_reuse: bool = True) -> Path:
     """Check before any work that :func:`undistort` can write ``workspace``; with ``may_reuse`` an existing one
     that :func:`undistort` may find up to date passes too."""
-    reusable = may_reuse and _up_to_date_possible(Path(workspace))
+    reusable = may_reuse and (Path(workspace) / SOURCE).is_file()  # undistort decides once the inputs are read
     return check_writable(workspace, overwrite or reusable, is_dir=True, owned=_owned, by=UNDISTORTED)
-
-
-def _up_to_date_possible(workspace: Path) -> bool:
-    """Whether ``workspace`` holds a source record (whether it is up to date is decided once the inputs are read)."""
-    return (workspace / SOURCE).is_file()
 
 
 def _source(model_dir: Path, images: Path | None, names: list[str], masks: Path | None) -> dict:
@@ -66,7 +62,7 @@ def _source(model_dir: Path, images: Path | None, names: list[str], masks: Path 
         return [os.path.realpath(path), st.st_size, st.st_mtime_ns]
 
     files = sorted(p for p in model_dir.iterdir() if p.is_file())
-    return {"model": [stamp(p) for p in files],
+    return {"model": [stamp(p) for p in files if p.name != MANIFEST],
             "images": None if images is None else [stamp(images / n) for n in names],
             "masks": None if masks is None else [stamp(mask_path(masks, n)) for n in names]}
 
@@ -86,23 +82,25 @@ def undistort(model: str | Path, images: str | Path | None, workspace: str | Pat
     images = None if images is None else Path(images)
     rec = pycolmap.Reconstruction(str(model_dir))
     names = sorted(im.name for im in rec.images.values() if im.has_pose)
-    if images is not None:
-        for name in names:
-            if not (images / name).is_file():
-                raise bad_input(images / name, f"image of the model {model_dir} not found (needed to undistort it)")
     masks = None if masks is None or images is None else check_folder(masks)
+    if images is not None:
+        _check_found(images, names, model_dir)
     source = _source(model_dir, images, names, masks)
-    try:
-        if json.loads((workspace / SOURCE).read_text()) == json.loads(json.dumps(source)):
-            console.log(f"undistortion: {workspace} is up to date, reused")
-            return workspace
-    except (OSError, ValueError):
-        pass
+    if _recorded(workspace) == source:
+        console.log(f"undistortion: {workspace} is up to date, reused")
+        return workspace
+    if images is not None:  # pycolmap decodes a truncated JPEG without complaint and stops on a size mismatch
+        by_name = {im.name: rec.cameras[im.camera_id] for im in rec.images.values() if im.has_pose}
+        for name, (h, w) in zip(names, verify_images(images, names)):
+            cam = by_name[name]
+            if (w, h) != (cam.width, cam.height):
+                raise size_mismatch(images / name, (w, h), (cam.width, cam.height))
     models = ", ".join(distortion_models(model_dir)) or "pinhole"
     with atomic_path(workspace, overwrite=overwrite, is_dir=True, owned=_owned, by=UNDISTORTED) as tmp:
         sparse = tmp / "sparse" / "0"
         if images is None:
-            _undistort_cameras(rec).write_binary(str(_mkdir(sparse)))
+            sparse.mkdir(parents=True)
+            _undistort_cameras(rec).write_binary(str(sparse))
         else:
             pycolmap.undistort_images(str(tmp / "colmap"), str(model_dir), str(images), image_names=names)
             shutil.move(tmp / "colmap" / "images", tmp / "images")
@@ -116,6 +114,41 @@ def undistort(model: str | Path, images: str | Path | None, workspace: str | Pat
     return workspace
 
 
+def remove(workspace: str | Path) -> bool:
+    """Remove the undistorted workspace ``workspace`` (made by :func:`undistort`; a folder holding anything else is
+    refused as by :func:`check_output`); returns whether there was one."""
+    workspace = Path(workspace)
+    if not (workspace / SOURCE).is_file():
+        return False
+    check_writable(workspace, True, is_dir=True, owned=_owned, by=UNDISTORTED)
+    shutil.rmtree(workspace)
+    return True
+
+
+def _check_found(images: Path, names: list[str], model_dir: Path) -> None:
+    for name in names:
+        if not (images / name).is_file():
+            raise bad_input(images / name, f"image of the model {model_dir} not found (needed to undistort it)")
+
+
+def _recorded(workspace: Path) -> dict | None:
+    """The source record of ``workspace`` (None: none, or unreadable)."""
+    try:
+        return json.loads((workspace / SOURCE).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def is_current(model: str | Path, images: str | Path, workspace: str | Path, masks: str | Path | None = None) -> bool:
+    """Whether ``workspace`` was undistorted (by :func:`undistort`) from exactly these files, as they are now."""
+    model_dir, images = find_model_dir(model), Path(images)
+    rec = pycolmap.Reconstruction(str(model_dir))
+    names = sorted(im.name for im in rec.images.values() if im.has_pose)
+    if not all((images / n).is_file() for n in names):
+        return False
+    return _recorded(Path(workspace)) == _source(model_dir, images, names, None if masks is None else Path(masks))
+
+
 def _undistort_masks(rec: pycolmap.Reconstruction, masks: Path, output: Path) -> None:
     """``output/<name>.png`` (0 / 255) for every registered image of ``rec``: its mask resampled as
     ``pycolmap.undistort_images`` resamples the image (bilinear), kept only where fully kept (255)."""
@@ -127,11 +160,6 @@ def _undistort_masks(rec: pycolmap.Reconstruction, masks: Path, output: Path) ->
         keep = load_mask(masks, im.name, (cam.height, cam.width))
         bitmap, _ = pycolmap.undistort_image(options, pycolmap.Bitmap.from_array(keep.astype(np.uint8) * 255), cam)
         write_image(mask_path(output, im.name), (bitmap.to_array() == 255).astype(np.float32))
-
-
-def _mkdir(path: Path) -> Path:
-    path.mkdir(parents=True, exist_ok=True)
-    return path
 
 
 def _undistort_cameras(rec: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
@@ -157,9 +185,8 @@ def pinhole_inputs(model: str | Path, images: str | Path | None, output: str | P
 
     A model with lens distortion is undistorted (``enabled``) into :func:`beside` ``(output)`` and its workspace's
     ``sparse/0``, ``images`` and ``masks`` are returned instead (``images`` None: cameras only); a pinhole model, or
-    any with
-    ``enabled`` off (which :func:`twoxplat.io.colmap.read_model` then refuses, naming the camera), is returned as
-    given.
+    any with ``enabled`` off (which :func:`twoxplat.io.colmap.read_model` then refuses, naming the camera), is
+    returned as given.
     """
     model, images = Path(model), None if images is None else Path(images)
     masks = None if masks is None else Path(masks)

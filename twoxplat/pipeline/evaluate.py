@@ -130,10 +130,10 @@ def _scored_pair(render: Path, image: Path, config: EvalConfig, mask: np.ndarray
             None if mask is None else torch.from_numpy(mask))
 
 
-def evaluate_images(renders: Path, images: Path, config: EvalConfig, sheet: Path | None = None) -> dict[str, Any]:
+def evaluate_images(renders: Path, images: Path, config: EvalConfig, sheet: list | None = None) -> dict[str, Any]:
     """Per-image and aggregate PSNR/SSIM/LPIPS of the renders against the ground truth (matched by name); with
-    ``sheet``, also their contact sheet there (:func:`twoxplat.io.figures.sheet_row`, at the scored size,
-    masked pixels shown without error)."""
+    ``sheet``, also a contact-sheet row per image appended to it (:func:`twoxplat.io.figures.sheet_row`, at the
+    scored size; with masks, the masked pixels shown without error)."""
     pairs, unmatched_pred, unmatched_gt = match_images(renders, images)
     # A render without its photo is a mistake; photos without renders are usual (e.g. a run's training views, when
     # only the held-out ones were rendered), so they are listed in the JSON but not announced.
@@ -151,7 +151,7 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig, sheet: Path
             lpips_reason = str(exc)
             console.warn(f"LPIPS is not computed: {lpips_reason}")
     masks = None if config.masks is None else check_folder(config.masks)
-    per_image, sizes, rows = [], set(), []
+    per_image, sizes = [], set()
     with torch.no_grad():
         for pred_name, gt_name in console.track(pairs, "image metrics", unit="images"):
             stored = None if masks is None else load_mask(masks, gt_name, image_size(images / gt_name)[::-1])
@@ -162,6 +162,7 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig, sheet: Path
                 "psnr": float(image_metrics.psnr(pred, gt, mask)),
                 "ssim": float(image_metrics.ssim(pred, gt, mask=mask)), "lpips": None,
             }
+            photo = gt
             if mask is not None:
                 row["kept_fraction"] = float(mask.float().mean())
                 gt = image_metrics.fill_masked(pred, gt, mask)  # LPIPS sees no difference where masked
@@ -169,10 +170,8 @@ def evaluate_images(renders: Path, images: Path, config: EvalConfig, sheet: Path
                 row["lpips"] = float(lpips_model(pred[None].to(device), gt[None].to(device))[0])
             per_image.append(row)
             if sheet is not None:
-                rows.append(figures.sheet_row(gt_name, pred.permute(1, 2, 0).numpy(), gt.permute(1, 2, 0).numpy(),
-                                              image_metrics.finite_or_none(row["psnr"])))
-    if rows:
-        figures.write_contact_sheet(rows, sheet, overwrite=config.overwrite)
+                sheet.append(figures.sheet_row(gt_name, pred.permute(1, 2, 0).numpy(), photo.permute(1, 2, 0).numpy(),
+                                               image_metrics.finite_or_none(row["psnr"]), gt.permute(1, 2, 0).numpy()))
     keys = ("psnr", "ssim") + (("lpips",) if lpips_model is not None else ())
     summary = {k: _stats([r[k] for r in per_image]) for k in keys}
     if lpips_model is None:
@@ -338,14 +337,17 @@ def main(
             for path in drawn.values():
                 check_writable(path, config.overwrite, inputs=inputs)
     metrics: dict[str, Any] = {"seed": config.seed, "versions": _versions(), "timings": {}}
+    rows = [] if "contact_sheet" in drawn else None
     if renders is not None:
         with console.stage("image metrics") as timing:
-            metrics["images"] = evaluate_images(Path(renders), Path(images), config, drawn.get("contact_sheet"))
+            metrics["images"] = evaluate_images(Path(renders), Path(images), config, rows)
         metrics["timings"]["images_s"] = timing["seconds"]
     if poses is not None:
         with console.stage("pose metrics") as timing:
             metrics["poses"] = evaluate_poses(Path(poses), Path(reference), drawn.get("pose_plot"), config.overwrite)
         metrics["timings"]["poses_s"] = timing["seconds"]
+    if rows:  # drawn once every metric is computed: a failure leaves no figure behind
+        figures.write_contact_sheet(rows, drawn["contact_sheet"], overwrite=config.overwrite)
     drawn = {k: path for k, path in drawn.items() if path.is_file()}  # none for no image, or no alignment
     if drawn:
         metrics["figures"] = {k: path.name for k, path in drawn.items()}

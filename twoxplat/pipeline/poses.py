@@ -43,6 +43,7 @@ from twoxplat.io.images import image_size, list_images, write_image
 from twoxplat.io.layout import DEPTH, MODEL, model_file, output_name
 from twoxplat.io.undistort import WORKSPACE_DIR as UNDISTORTED_DIR
 from twoxplat.io.undistort import check_output as check_undistorted
+from twoxplat.io.undistort import remove as remove_undistorted
 from twoxplat.io.undistort import undistort
 from twoxplat.io.masks import check_masks
 from twoxplat.io.video import check_options as check_video_options
@@ -278,8 +279,7 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         if config.matcher == "auto":
             config = replace(config, matcher="sequential")
     undistorted_dir = workspace / UNDISTORTED_DIR
-    if config.undistort:
-        check_undistorted(undistorted_dir, config.overwrite, may_reuse=False)  # made anew from the new model
+    check_undistorted(undistorted_dir, config.overwrite, may_reuse=False)  # made anew, or removed, with the model
     depth_dir = workspace / DEPTH_DIR
     if config.depth:
         check_writable(depth_dir, config.overwrite, is_dir=True, inputs=[image_dir], owned=_depth_file, by=DEPTH)
@@ -327,6 +327,8 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
     undistorted = None
     if config.undistort and distortion_models(model_dir):
         undistorted = undistort(model_dir, image_dir, undistorted_dir, config.overwrite)
+    elif remove_undistorted(undistorted_dir):  # made from the model this one replaced
+        console.log(f"removed {undistorted_dir}: the undistorted workspace of the model replaced")
     timings = {**out.stats.get("timings", {}), "write": time.perf_counter() - write_start}
     timings["total"] = time.perf_counter() - start
     unregistered = [n for n in names if n not in set(registered)]

@@ -13,7 +13,7 @@ from twoxplat import console
 from twoxplat.errors import UsageError, bad_input
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.layout import RENDERS, output_name
-from twoxplat.io.colmap import find_model_dir, read_cameras
+from twoxplat.io.colmap import find_model_dir, read_cameras, read_poses
 from twoxplat.io.images import write_image
 from twoxplat.io.undistort import pinhole_inputs
 from twoxplat.io.ply import read_ply
@@ -68,19 +68,21 @@ def main(ply: Path, poses: Path, output: Path, config: RenderConfig | None = Non
     # of PNG photos would otherwise look like old renders.
     # the model folder itself, not the workspace it may be given as (WS/renders beside WS/sparse/0 is fine)
     output = check_writable(output, config.overwrite, is_dir=True, inputs=[ply, find_model_dir(poses)], by=RENDERS)
+    if config.names:  # checked on the model as given, before an undistorted copy is written
+        registered = read_poses(poses)
+        missing = [n for n in config.names if n not in registered]
+        if missing:
+            raise bad_input(poses, f"no camera named {missing[0]!r} in the model ({len(missing)} names not found)")
+    device = resolve_device(config.device)
+    pick_backend(config.backend, device)  # an explicit backend that cannot run fails before any work
     poses, _, _, undistorted = pinhole_inputs(poses, None, output, config.undistort, config.overwrite)
     cameras = read_cameras(poses)
     if config.names:
-        missing = [n for n in config.names if n not in cameras.names]
-        if missing:
-            raise bad_input(poses, f"no camera named {missing[0]!r} in the model ({len(missing)} names not found)")
         cameras = cameras.select_names(config.names)
     cameras = cameras.scaled(config.resolution, config.downscale)
     if int(torch.maximum(cameras.width, cameras.height).max()) > 16384:
         raise UsageError(f"--downscale {config.downscale:g}: the images would be "
                          f"{int(cameras.width.max())}x{int(cameras.height.max())} px, more than 16384 a side")
-    device = resolve_device(config.device)
-    pick_backend(config.backend, device)  # an explicit backend that cannot run fails before any work
     gaussians = read_ply(ply)
     mode = config.rasterize_mode
     if mode not in ("auto", *RASTERIZE_MODES):

@@ -33,11 +33,11 @@ from twoxplat import console
 from twoxplat.errors import OutputExistsError, TwoxplatError, UsageError, bad_input
 from twoxplat.experts.checkpoints import probe_file, resolve_checkpoint, sha256_file
 from twoxplat.io.atomic import atomic_path, check_writable
-from twoxplat.io.colmap import distortion_models, has_model, read_poses
+from twoxplat.io.colmap import distortion_models, has_model, read_cameras, read_poses
 from twoxplat.io.images import list_images
 from twoxplat.io.undistort import WORKSPACE_DIR as UNDISTORTED_DIR
 from twoxplat.io.undistort import check_output as check_undistorted
-from twoxplat.io.undistort import undistort
+from twoxplat.io.undistort import is_current, undistort
 from twoxplat.io.video import check_options as check_video_options
 from twoxplat.io.video import extract_frames, is_video
 from twoxplat.io.layout import MODEL, REFINED, RENDERS, model_file
@@ -157,8 +157,8 @@ def _valid(record: Any) -> bool:
     stage, status = record["stage"], record["status"]
     if not _is_fingerprint(record.get("result"), stage):
         return False
-    if status == "provided":  # only a model can be put there by hand; it has no inputs
-        return stage == "poses"
+    if status == "provided":  # only a model (or `poses`' own undistortion of it) is put there by another command
+        return stage in ("poses", "undistort")
     return isinstance(record.get("inputs"), dict)
 
 
@@ -221,7 +221,7 @@ class _Stages:
             same_output = before is not None and before.get("result") == result
             if provided and (before is None or status == "provided" or not same_output):
                 # put there by hand (or replaced since): used as given, and identified by its own files only
-                console.log(f"{name}: using the model in {shown} as given")
+                console.log(f"{name}: using {shown} as given")
                 self.rows.append({"stage": name, "output": output, "result": result, "status": "provided",
                                   "seconds": 0.0})
                 return
@@ -251,7 +251,7 @@ class _Stages:
                           "seconds": round(time.perf_counter() - start, 3)})
         self.write()
 
-    def remove_earlier(self, name: str) -> None:
+    def remove_earlier(self, name: str, why: str) -> None:
         """Remove the outputs an earlier run made for ``name`` (this run does not make them, so they would describe
         something else): only the files its record lists and unchanged since; any other file stays."""
         before = self.earlier.get(name)
@@ -267,13 +267,17 @@ class _Stages:
                 removed += 1
         outputs = [self.workspace / out for out in OUTPUTS[name]]
         for folder in outputs:
-            if folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
-                folder.rmdir()
+            if folder.is_dir() and not folder.is_symlink():
+                for sub in sorted((p for p in folder.rglob("*") if p.is_dir() and not p.is_symlink()), reverse=True):
+                    if not any(sub.iterdir()):  # deepest first: folders emptied by the removal above
+                        sub.rmdir()
+                if not any(folder.iterdir()):
+                    folder.rmdir()
         del self.earlier[name]
         kept = len(fingerprint(*(p for p in outputs if p.exists())))
         if removed:
             console.log(f"{name}: removed {removed} file(s) of an earlier run's "
-                        f"{' and '.join(OUTPUTS[name])} (this run scores no held-out view)"
+                        f"{' and '.join(OUTPUTS[name])} ({why})"
                         + (f"; kept {kept} file(s) it did not write or that changed since" if kept else ""))
 
 
@@ -417,16 +421,20 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
     registered = list(read_poses(model_dir))  # any camera model; sorted by name
     if config.undistort and distortion_models(model_dir):  # every later stage reads the undistorted workspace
         undistorted = workspace / UNDISTORTED_DIR
+        # WS/undistorted made by `poses` from this very model is used as it is, like a model put in sparse/0
         stages("undistort", {"model": own(model_dir), "images": files(registered, images),
                              "masks": files(registered, masks, True)},
-               lambda: undistort(model_dir, images, undistorted, overwrite=True, masks=masks))
+               lambda: undistort(model_dir, images, undistorted, overwrite=True, masks=masks),
+               provided=is_current(model_dir, images, undistorted, masks))
         model_dir, images = undistorted / "sparse" / "0", undistorted / "images"
         masks = None if masks is None else undistorted / "masks"
         derived = True
         summary["undistorted"] = str(undistorted)
         splat_config.masks = None if masks is None else str(masks)
     else:
-        stages.remove_earlier("undistort")
+        if distortion_models(model_dir):
+            read_cameras(model_dir)  # --no-undistort: refused (exit 3, naming the camera) before anything changes
+        stages.remove_earlier("undistort", "this model has no lens distortion")
     wanted = held_out(names, config.holdout)
     test = [n for n in wanted if n in registered]
     if len(test) < len(wanted):  # an unregistered view has no camera to render it from: it cannot be scored
@@ -472,6 +480,6 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
         summary["metrics"] = {k: v["mean"] for k, v in image_metrics.items()}
         summary["contact_sheet"] = str(workspace / "metrics_contact_sheet.png")
     else:  # the earlier scores are of another splat, or of views this run trains on
-        stages.remove_earlier("eval")
+        stages.remove_earlier("eval", "this run scores no held-out view")
     stages.write()
     return stages.record()

@@ -223,12 +223,12 @@ def main(images: Path, poses: Path, output: Path, config: SplatConfig | None = N
     check_writable(output, config.overwrite)
     timings: dict[str, float] = {}
     start = time.perf_counter()
+    expert, checkpoint = resolve_expert(config)  # weights before any undistortion is written
     poses, images, masks, undistorted = pinhole_inputs(poses, images, output, config.undistort, config.overwrite,
                                                        config.masks)
     model = read_model(poses)
     context = select_context_views(model.cameras, config.views, poses)
     check_images_match(images, model.cameras, context, poses)
-    expert, checkpoint = resolve_expert(config)
     if config.masks is not None and expert == "mvp":
         console.warn(f"--masks {config.masks}: not used by the mvp expert (its network sees the whole images); "
                      "the classical expert honours masks")
