@@ -39,9 +39,8 @@ def sheet_row(name: str, render: np.ndarray, photo: np.ndarray, psnr: float | No
     against ``scored``, the photo as scored, e.g. with masked pixels set to the render's; default the photo), each
     at most :data:`PANEL` px on the long side, under a label with the name and PSNR."""
     w, h = _panel_size(*photo.shape[:2])
-    panels = [resize_area(render, w, h), resize_area(photo, w, h),
-              error_heat_map(render, photo if scored is None else scored)]
-    panels[2] = resize_area(panels[2], w, h)
+    heat = error_heat_map(render, photo if scored is None else scored)  # at the scored size, then shrunk
+    panels = [resize_area(image, w, h) for image in (render, photo, heat)]
     gap = np.ones((h, 4, 3), np.float32)
     row = np.concatenate([panels[0], gap, panels[1], gap, panels[2]], axis=1)
     row = (np.clip(row, 0, 1) * 255 + 0.5).astype(np.uint8)

@@ -78,10 +78,8 @@ def undistort(model: str | Path, images: str | Path | None, workspace: str | Pat
     workspace made from the same files is reused; another existing one is replaced only with ``overwrite``. Raises
     :class:`BadInputError` naming a missing image or a bad mask.
     """
-    model_dir, workspace = find_model_dir(model), Path(workspace)
-    images = None if images is None else Path(images)
-    rec = pycolmap.Reconstruction(str(model_dir))
-    names = sorted(im.name for im in rec.images.values() if im.has_pose)
+    workspace, images = Path(workspace), None if images is None else Path(images)
+    model_dir, rec, names = _registered(model)
     masks = None if masks is None or images is None else check_folder(masks)
     if images is not None:
         _check_found(images, names, model_dir)
@@ -139,11 +137,17 @@ def _recorded(workspace: Path) -> dict | None:
         return None
 
 
+def _registered(model: str | Path) -> tuple[Path, pycolmap.Reconstruction, list[str]]:
+    """The folder, reconstruction and sorted registered image names of the model at ``model``."""
+    model_dir = find_model_dir(model)
+    rec = pycolmap.Reconstruction(str(model_dir))
+    return model_dir, rec, sorted(im.name for im in rec.images.values() if im.has_pose)
+
+
 def is_current(model: str | Path, images: str | Path, workspace: str | Path, masks: str | Path | None = None) -> bool:
     """Whether ``workspace`` was undistorted (by :func:`undistort`) from exactly these files, as they are now."""
-    model_dir, images = find_model_dir(model), Path(images)
-    rec = pycolmap.Reconstruction(str(model_dir))
-    names = sorted(im.name for im in rec.images.values() if im.has_pose)
+    images = Path(images)
+    model_dir, _, names = _registered(model)
     if not all((images / n).is_file() for n in names):
         return False
     return _recorded(Path(workspace)) == _source(model_dir, images, names, None if masks is None else Path(masks))

@@ -348,7 +348,9 @@ def main(
         metrics["timings"]["poses_s"] = timing["seconds"]
     if rows:  # drawn once every metric is computed: a failure leaves no figure behind
         figures.write_contact_sheet(rows, drawn["contact_sheet"], overwrite=config.overwrite)
-    drawn = {k: path for k, path in drawn.items() if path.is_file()}  # none for no image, or no alignment
+    made = {"contact_sheet": bool(rows),  # none without images, or without a Sim(3) alignment of the cameras
+            "pose_plot": poses is not None and "unavailable" not in metrics["poses"]["center_error"]}
+    drawn = {k: path for k, path in drawn.items() if made[k]}
     if drawn:
         metrics["figures"] = {k: path.name for k, path in drawn.items()}
         console.log("drew " + ", ".join(str(path) for path in drawn.values()))

@@ -41,10 +41,7 @@ from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import PINHOLE_MODELS, check_text_names, distortion_models
 from twoxplat.io.images import image_size, list_images, write_image
 from twoxplat.io.layout import DEPTH, MODEL, model_file, output_name
-from twoxplat.io.undistort import WORKSPACE_DIR as UNDISTORTED_DIR
-from twoxplat.io.undistort import check_output as check_undistorted
-from twoxplat.io.undistort import remove as remove_undistorted
-from twoxplat.io.undistort import undistort
+from twoxplat.io import undistort as undistortion
 from twoxplat.io.masks import check_masks
 from twoxplat.io.video import check_options as check_video_options
 from twoxplat.io.video import extract_frames, is_video
@@ -278,8 +275,9 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         extracted = extract_frames(video, image_dir, config.fps, config.max_frames, config.overwrite)
         if config.matcher == "auto":
             config = replace(config, matcher="sequential")
-    undistorted_dir = workspace / UNDISTORTED_DIR
-    check_undistorted(undistorted_dir, config.overwrite, may_reuse=False)  # made anew, or removed, with the model
+    undistorted_dir = workspace / undistortion.WORKSPACE_DIR
+    # made anew, or removed, with the model
+    undistortion.check_output(undistorted_dir, config.overwrite, may_reuse=False)
     depth_dir = workspace / DEPTH_DIR
     if config.depth:
         check_writable(depth_dir, config.overwrite, is_dir=True, inputs=[image_dir], owned=_depth_file, by=DEPTH)
@@ -326,8 +324,8 @@ def main(images: str | Path, workspace: str | Path, config: PosesConfig | None =
         _write_depth(depth_dir, out.depth, scale, config.overwrite)
     undistorted = None
     if config.undistort and distortion_models(model_dir):
-        undistorted = undistort(model_dir, image_dir, undistorted_dir, config.overwrite)
-    elif remove_undistorted(undistorted_dir):  # made from the model this one replaced
+        undistorted = undistortion.undistort(model_dir, image_dir, undistorted_dir, config.overwrite)
+    elif undistortion.remove(undistorted_dir):  # made from the model this one replaced
         console.log(f"removed {undistorted_dir}: the undistorted workspace of the model replaced")
     timings = {**out.stats.get("timings", {}), "write": time.perf_counter() - write_start}
     timings["total"] = time.perf_counter() - start

@@ -35,9 +35,7 @@ from twoxplat.experts.checkpoints import probe_file, resolve_checkpoint, sha256_
 from twoxplat.io.atomic import atomic_path, check_writable
 from twoxplat.io.colmap import distortion_models, has_model, read_cameras, read_poses
 from twoxplat.io.images import list_images
-from twoxplat.io.undistort import WORKSPACE_DIR as UNDISTORTED_DIR
-from twoxplat.io.undistort import check_output as check_undistorted
-from twoxplat.io.undistort import is_current, undistort
+from twoxplat.io import undistort as undistortion
 from twoxplat.io.video import check_options as check_video_options
 from twoxplat.io.video import extract_frames, is_video
 from twoxplat.io.layout import MODEL, REFINED, RENDERS, model_file
@@ -47,8 +45,8 @@ from twoxplat.runtime import check_device_name, resolve_device
 
 RECORD = "run.json"
 #: Each stage's outputs, relative to the workspace, in the order the stages run.
-OUTPUTS = {"frames": ("images",), "poses": ("sparse/0",), "undistort": (UNDISTORTED_DIR,), "splat": ("scene.ply",),
-           "refine": ("refined",), "render": ("renders",),
+OUTPUTS = {"frames": ("images",), "poses": ("sparse/0",), "undistort": (undistortion.WORKSPACE_DIR,),
+           "splat": ("scene.ply",), "refine": ("refined",), "render": ("renders",),
            "eval": ("metrics.json", "heldout", "metrics_contact_sheet.png")}
 #: The stages whose outputs each stage reads.
 USES = {"poses": ("frames",), "undistort": ("poses",), "splat": ("poses", "undistort"),
@@ -131,7 +129,7 @@ def _exists(workspace: Path, stage: str) -> bool:
     if stage == "poses":
         return has_model(workspace / "sparse" / "0")
     if stage == "undistort":
-        return has_model(workspace / UNDISTORTED_DIR / "sparse" / "0")
+        return has_model(workspace / undistortion.WORKSPACE_DIR / "sparse" / "0")
     if stage == "refine":
         return has_model(workspace / "refined" / "sparse" / "0")
     return all((workspace / out).exists() for out in OUTPUTS[stage])
@@ -341,7 +339,7 @@ def _check_outputs(workspace: Path, images: Path, names: list[str], config: RunC
         unchecked.append(model_dir)
     else:
         check_writable(model_dir, True, is_dir=True, inputs=[images], owned=model_file, by=MODEL)
-    check_undistorted(workspace / UNDISTORTED_DIR, True)
+    undistortion.check_output(workspace / undistortion.WORKSPACE_DIR, True)
     check_writable(workspace / "scene.ply", True, inputs=[images])
     check_writable(workspace / "renders", True, is_dir=True, inputs=[images], by=RENDERS)  # manifest only
     if config.holdout:
@@ -419,21 +417,22 @@ def main(images: Path, workspace: Path, config: RunConfig | None = None) -> dict
                      "weights": _weights(poses_config.checkpoint), "options": _options(poses_config)},
            lambda: poses.main(images, workspace, poses_config), provided=True)
     registered = list(read_poses(model_dir))  # any camera model; sorted by name
-    if config.undistort and distortion_models(model_dir):  # every later stage reads the undistorted workspace
-        undistorted = workspace / UNDISTORTED_DIR
+    distorted = bool(distortion_models(model_dir))
+    if distorted and not config.undistort:
+        read_cameras(model_dir)  # --no-undistort: refused (exit 3, naming the camera) before anything changes
+    if distorted:  # every later stage reads the undistorted workspace
+        undistorted = workspace / undistortion.WORKSPACE_DIR
         # WS/undistorted made by `poses` from this very model is used as it is, like a model put in sparse/0
         stages("undistort", {"model": own(model_dir), "images": files(registered, images),
                              "masks": files(registered, masks, True)},
-               lambda: undistort(model_dir, images, undistorted, overwrite=True, masks=masks),
-               provided=is_current(model_dir, images, undistorted, masks))
+               lambda: undistortion.undistort(model_dir, images, undistorted, overwrite=True, masks=masks),
+               provided=undistortion.is_current(model_dir, images, undistorted, masks))
         model_dir, images = undistorted / "sparse" / "0", undistorted / "images"
         masks = None if masks is None else undistorted / "masks"
         derived = True
         summary["undistorted"] = str(undistorted)
         splat_config.masks = None if masks is None else str(masks)
     else:
-        if distortion_models(model_dir):
-            read_cameras(model_dir)  # --no-undistort: refused (exit 3, naming the camera) before anything changes
         stages.remove_earlier("undistort", "this model has no lens distortion")
     wanted = held_out(names, config.holdout)
     test = [n for n in wanted if n in registered]
