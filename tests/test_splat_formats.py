@@ -39,7 +39,7 @@ from typer.testing import CliRunner
 
 from twoxplat.cli.main import app
 from twoxplat.errors import ReconstructionError
-from twoxplat.gaussians import SH_C0, Gaussians
+from twoxplat.gaussians import MODE_KEY, SH_C0, Gaussians
 from twoxplat.io import splat_formats
 from twoxplat.io.ply import read_ply, write_ply
 
@@ -162,6 +162,20 @@ def test_what_a_format_drops_is_said(tmp_path, capsys):
     splat_formats.write_gaussians(tmp_path / "s.compressed.ply", g, "compressed-ply")
     err = capsys.readouterr().err
     assert "opacity_sh" in err and "SH bands" not in err and "metadata" not in err
+
+
+def test_the_antialiased_mode_survives_spz_and_is_named_when_splat_drops_it(tmp_path, capsys):
+    """A classical splat is fitted in gsplat's antialiased mode; rendered classic it loses about 2 dB (fox)."""
+    g = scene(n=50)
+    g.metadata = {MODE_KEY: "antialiased"}
+    assert splat_formats.read_gaussians(splat_formats.write_gaussians(tmp_path / "a.spz", g, "spz")).metadata == {
+        MODE_KEY: "antialiased"}
+    g.metadata = {MODE_KEY: "classic"}
+    assert splat_formats.read_gaussians(splat_formats.write_gaussians(tmp_path / "c.spz", g, "spz")).metadata == {}
+    capsys.readouterr()
+    g.metadata = {MODE_KEY: "antialiased"}
+    splat_formats.write_gaussians(tmp_path / "a.splat", g, "splat")
+    assert "--rasterize-mode antialiased" in capsys.readouterr().err
 
 
 def test_values_beyond_a_format_are_clamped_with_a_warning(tmp_path, capsys):

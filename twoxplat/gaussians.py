@@ -18,6 +18,8 @@ from twoxplat.sh import rotate_sh
 
 #: Real SH constant of band 0; RGB = 0.5 + SH_C0 * f_dc.
 SH_C0 = 0.28209479177387814
+#: The metadata key (in the .ply header) of the rasterize mode a splat was fitted in: classic | antialiased.
+MODE_KEY = "rasterize_mode"
 
 
 @dataclass

@@ -16,8 +16,9 @@ Conventions shared by the three formats:
   so a decoded logit is finite.
 * ``f_dc`` colour is ``0.5 + SH_C0 * f_dc`` (or SPZ's own scale, below).
 * Lost in every web format: view-dependent opacity (``opacity_sh_*``; the static opacity, the sphere average,
-  is kept) and, except in compressed PLY (which keeps our header comments), :attr:`Gaussians.metadata`. What is
-  dropped for a scene is said in one warning line; values outside a format's range are clamped to it and counted
+  is kept) and, except in compressed PLY (which keeps our header comments), :attr:`Gaussians.metadata`; SPZ keeps
+  the one entry a renderer needs, the rasterize mode (``MODE_KEY``), as its antialiasing flag (the Mip-Splatting 2D
+  filter, gsplat's antialiased mode). What is dropped for a scene is said in one warning line; values outside a format's range are clamped to it and counted
   in another. NaN/Inf never reach a file: a writer refuses them unless ``drop_nonfinite`` (the ``.ply`` rule),
   and decoders drop rows that decode to NaN/Inf, as :func:`~twoxplat.io.ply.read_ply` does.
 """
@@ -37,7 +38,7 @@ import torch
 
 from twoxplat.console import warn
 from twoxplat.errors import bad_input
-from twoxplat.gaussians import SH_C0, Gaussians
+from twoxplat.gaussians import MODE_KEY, SH_C0, Gaussians
 from twoxplat.io.atomic import atomic_path
 from twoxplat.io.ply import (finite_rows, header_comments, read_header_comments, read_ply, read_ply_elements,
                              usable_gaussians, write_ply)
@@ -114,6 +115,7 @@ class _Splats:
     sh: np.ndarray
     comments: list[str]
     clamped: dict[str, int]
+    antialiased: bool  #: fitted in gsplat's antialiased mode (the Mip-Splatting 2D filter), metadata MODE_KEY
 
     @classmethod
     def of(cls, path: Path, g: Gaussians, fmt: str, drop_nonfinite: bool) -> "_Splats":
@@ -136,7 +138,7 @@ class _Splats:
                  "(no rotation to store)")
             rows, norm = rows[norm[:, 0] > 0], norm[norm[:, 0] > 0]
         return cls(path, rows[:, :3], rows[:, 3:7] / norm, rows[:, 7:10], rows[:, 10],
-                   rows[:, 11:].reshape(len(rows), -1, 3), comments, {})
+                   rows[:, 11:].reshape(len(rows), -1, 3), comments, {}, g.metadata.get(MODE_KEY) == "antialiased")
 
     def clip(self, name: str, values: np.ndarray, lo: float, hi: float) -> np.ndarray:
         """``values`` clamped to ``[lo, hi]``, counting the clamped ones under ``name`` for :meth:`report`."""
@@ -160,6 +162,9 @@ def _warn_lost(path: Path, g: Gaussians, fmt: str, degree: int) -> None:
         lost.append("view-dependent opacity (opacity_sh_*; the average opacity is written)")
     if g.metadata and fmt != "compressed-ply":
         lost.append("the 2xplat metadata (producer, options)")
+        if fmt == "splat" and g.metadata.get(MODE_KEY) == "antialiased":  # SPZ has a flag for it
+            lost.append("the antialiased rasterize mode the splats were fitted in (render the .ply read back with "
+                        "--rasterize-mode antialiased)")
     if lost:
         warn(f"{path}: {NAMES[fmt]} does not store {'; '.join(lost)}: dropped")
 
@@ -245,7 +250,7 @@ def encode_spz(s: _Splats) -> bytes:
     for k in range(3):
         magnitude = np.minimum(np.round(np.abs(others[:, k]) * math.sqrt(2) * 511), 511).astype(np.uint32)
         rotations |= (((others[:, k] < 0).astype(np.uint32) << 9) | magnitude) << (10 * (2 - k))
-    header = _SPZ_HEADER.pack(_SPZ_MAGIC, _SPZ_VERSION, n, degree, bits, 0, 0)
+    header = _SPZ_HEADER.pack(_SPZ_MAGIC, _SPZ_VERSION, n, degree, bits, int(s.antialiased), 0)
     body = [positions, _alpha_bytes(s), colors.astype(np.uint8), scales.astype(np.uint8),
             rotations.astype("<u4"), _spz_sh_bytes(s)]  # fmt: skip
     s.report("spz")
@@ -279,9 +284,6 @@ def decode_spz(path: Path) -> Gaussians:
         raise bad_input(path, f"not an SPZ file (magic {magic:#010x}, expected {_SPZ_MAGIC:#010x})")
     if version not in (1, 2, 3) or degree > 3:
         raise bad_input(path, f"SPZ version {version}, SH degree {degree}: only versions 1-3, degrees 0-3 are read")
-    if flags & 1:
-        warn(f"{path}: SPZ marks these splats as trained with antialiasing (mip-splatting); 2xplat renders them "
-             "without its filter")
     k = (degree + 1) ** 2
     sizes = {"positions": 6 if version == 1 else 9, "alphas": 1, "colors": 3, "scales": 3,
              "rotations": 4 if version == 3 else 3, "sh": 3 * (k - 1)}  # fmt: skip
@@ -301,7 +303,8 @@ def decode_spz(path: Path) -> Gaussians:
     sh = np.concatenate([(streams["colors"][:, None] / 255 - 0.5) / _SPZ_COLOR_SCALE,
                          (streams["sh"].reshape(n, k - 1, 3).astype(np.float32) - 128) / 128], axis=1)
     return _gaussians(means, _spz_quats(streams["rotations"], version), streams["scales"] / 16 - 10,
-                      _logits_from_bytes(streams["alphas"][:, 0]), sh)
+                      _logits_from_bytes(streams["alphas"][:, 0]), sh,
+                      {MODE_KEY: "antialiased"} if flags & 1 else {})  # flag 1: the Mip-Splatting filter
 
 
 def _spz_quats(rotations: np.ndarray, version: int) -> np.ndarray:

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from twoxplat.cameras import Cameras, camera_centers
-from twoxplat.gaussians import Gaussians
+from twoxplat.gaussians import MODE_KEY, Gaussians
 from twoxplat.render.api import RASTERIZE_MODES, rasterization
 from twoxplat.sh import eval_sh
 
@@ -23,10 +23,6 @@ def view_dependent_opacity(opacity_sh: Tensor, means: Tensor, centers: Tensor) -
     dirs = means[None, :, :] - centers[:, None, :]
     logits = eval_sh(opacity_sh[None, :, :, None], dirs)[..., 0]
     return torch.sigmoid(logits)
-
-
-#: The metadata key (in the .ply header) of the rasterize mode a splat was fitted in.
-MODE_KEY = "rasterize_mode"
 
 
 def fitted_mode(gaussians: Gaussians) -> str:
